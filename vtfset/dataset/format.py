@@ -1,0 +1,319 @@
+"""One shard sample: what its members hold and how they are encoded (docs/data-format.md).
+
+A sample is a clip: `<key>.json` (metadata), `<key>.flac` (or `.wav`, 16 kHz mono), `<key>.npz`
+(per-frame arrays) and optionally `<key>.mp4` (the 512 crops). Every encoder here is byte-
+reproducible: the same inputs give the same bytes, on any machine with the same library versions
+(FLAC through FFmpeg's bit-exact mode, npz written entry by entry with a fixed date).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import math
+import re
+import wave
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+
+import av
+import numpy as np
+
+from vtfset import __version__
+from vtfset.encoder.contract import OUTPUTS
+
+from .config import SampleConfig
+
+FORMAT_NAME = "vtfset-webdataset"
+FORMAT_VERSION = 1
+SAMPLE_RATE = 16000
+AUDIO_EXTENSIONS = ("flac", "wav")
+EXTENSIONS = ("json", "flac", "wav", "npz", "mp4")
+
+# The contract's per-frame coefficient arrays and their widths, in the contract's order.
+COEFFICIENTS: dict[str, int] = dict(OUTPUTS)
+RAW_PREFIX = "raw_"
+IDENTITY_WIDTHS = {"identity_shape": COEFFICIENTS["shape"], "identity_tex": COEFFICIENTS["tex"]}
+# Per-frame arrays besides the coefficients: name -> (trailing shape, dtype).
+PER_FRAME_EXTRA: dict[str, tuple[tuple[int, ...], str]] = {
+    "crop_transform": ((3, 3), "float32"),
+    "landmarks": ((5, 2), "float32"),
+    "time": ((), "float64"),
+}
+COEFFICIENT_KINDS = ("smoothed", "truth")
+QA_VERDICTS = ("accepted", "rejected", "unreviewed")
+REQUIRED_META = ("key", "video_id", "clip_id", "subject", "split", "fps", "sample_rate", "frames",
+                 "audio_samples", "start_s", "end_s", "source", "vtfset_version", "pack", "fingerprints",
+                 "qa", "coefficients")
+
+# Letters, digits, '_' and '-': WebDataset splits a member's name at its first dot, so a key has none.
+KEY_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
+MAX_KEY_LENGTH = 200
+
+# PCM scale shared with vtfset.media.audio (write_wav / read_wav), so a clip's float samples read
+# from its audio.wav and from its shard are the same numbers.
+_PCM_SCALE = 32767.0
+# zip's earliest representable date; every npz entry carries it instead of the time of writing.
+_ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+
+
+class SampleError(ValueError):
+    """A sample that cannot be built or decoded; the message names the key and what was expected."""
+
+
+def check_key(key: str) -> str:
+    if not isinstance(key, str) or not KEY_PATTERN.match(key) or len(key) > MAX_KEY_LENGTH:
+        raise SampleError(f"sample key {key!r}: expected 1-{MAX_KEY_LENGTH} letters, digits, '_' or '-', "
+                          "starting with a letter or digit (no dots)")
+    return key
+
+
+def expected_audio_samples(frames: int, fps: float, sample_rate: int = SAMPLE_RATE) -> int:
+    return round(frames * sample_rate / fps)
+
+
+# --- audio -----------------------------------------------------------------------------------------
+
+def to_pcm16(samples: np.ndarray) -> np.ndarray:
+    """Float samples in [-1, 1] to 16-bit PCM, rounding as vtfset.media.audio.write_wav does."""
+    x = np.asarray(samples)
+    if x.dtype == np.int16:
+        return x
+    return np.clip(np.round(x.astype(np.float64) * _PCM_SCALE), -32768, 32767).astype(np.int16)
+
+
+def from_pcm16(pcm: np.ndarray) -> np.ndarray:
+    return np.maximum(pcm.astype(np.float32) / np.float32(_PCM_SCALE), np.float32(-1.0))
+
+
+def read_wav_pcm(path: str | Path) -> tuple[np.ndarray, int]:
+    """A 16-bit PCM mono WAV's samples, as int16, and its rate (the crop stage's audio.wav)."""
+    with wave.open(str(path), "rb") as w:
+        if w.getnchannels() != 1 or w.getsampwidth() != 2:
+            raise SampleError(f"{path}: expected 16-bit PCM mono, got {w.getnchannels()} channel(s) of "
+                              f"{8 * w.getsampwidth()} bits")
+        return np.frombuffer(w.readframes(w.getnframes()), dtype="<i2").astype(np.int16), w.getframerate()
+
+
+def encode_wav(samples: np.ndarray, rate: int) -> bytes:
+    buffer = io.BytesIO()
+    with wave.open(buffer, "wb") as w:
+        w.setnchannels(1)
+        w.setsampwidth(2)
+        w.setframerate(rate)
+        w.writeframes(to_pcm16(samples).astype("<i2").tobytes())
+    return buffer.getvalue()
+
+
+def encode_flac(samples: np.ndarray, rate: int) -> bytes:
+    """16-bit mono FLAC. FFmpeg's bit-exact flags keep its version string out of the stream (the
+    vendor string reads just "ffmpeg"); the muxer's 8 KiB padding block is removed afterwards."""
+    pcm = to_pcm16(samples)
+    buffer = io.BytesIO()
+    with av.open(buffer, "w", format="flac") as container:
+        container.flags = container.flags | av.container.Flags.bitexact.value
+        stream = container.add_stream("flac", rate=rate, layout="mono")
+        stream.format = "s16"
+        stream.codec_context.flags = stream.codec_context.flags | av.codec.context.Flags.bitexact.value
+        if len(pcm):
+            frame = av.AudioFrame.from_ndarray(pcm[None, :], format="s16", layout="mono")
+            frame.sample_rate, frame.pts = rate, 0
+            for packet in stream.encode(frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return _strip_flac_padding(buffer.getvalue())
+
+
+def _strip_flac_padding(data: bytes) -> bytes:
+    """Drop PADDING metadata blocks (type 1), marking the new last block (FLAC format, section
+    METADATA_BLOCK_HEADER: 1 bit last-block flag, 7 bits type, 24 bits length)."""
+    if data[:4] != b"fLaC":
+        raise SampleError("the FLAC encoder wrote no fLaC marker")
+    blocks, pos, last = [], 4, False
+    while not last:
+        header = data[pos]
+        last, kind = bool(header & 0x80), header & 0x7F
+        length = int.from_bytes(data[pos + 1:pos + 4], "big")
+        blocks.append((kind, data[pos + 4:pos + 4 + length]))
+        pos += 4 + length
+    kept = [(kind, body) for kind, body in blocks if kind != 1]
+    out = bytearray(b"fLaC")
+    for i, (kind, body) in enumerate(kept):
+        out.append(kind | (0x80 if i == len(kept) - 1 else 0))
+        out += len(body).to_bytes(3, "big") + body
+    return bytes(out) + data[pos:]
+
+
+def decode_audio(data: bytes, extension: str) -> tuple[np.ndarray, int]:
+    """Mono float32 samples in [-1, 1] and the sample rate of a `.flac` or `.wav` member."""
+    if extension == "wav":
+        with wave.open(io.BytesIO(data), "rb") as w:
+            if w.getnchannels() != 1 or w.getsampwidth() != 2:
+                raise SampleError(f"wav: expected 16-bit PCM mono, got {w.getnchannels()} channel(s) of "
+                                  f"{8 * w.getsampwidth()} bits")
+            return from_pcm16(np.frombuffer(w.readframes(w.getnframes()), dtype="<i2")), w.getframerate()
+    if extension != "flac":
+        raise SampleError(f"audio member .{extension}: expected one of {AUDIO_EXTENSIONS}")
+    chunks, rate = [], None
+    try:
+        with av.open(io.BytesIO(data), format="flac") as container:
+            stream = container.streams.audio[0]
+            if stream.channels != 1:
+                raise SampleError(f"flac: expected mono, got {stream.channels} channels")
+            rate = stream.sample_rate
+            for frame in container.decode(stream):
+                chunks.append(frame.to_ndarray().reshape(-1))
+    except av.error.FFmpegError as e:
+        raise SampleError(f"flac: cannot decode ({e})") from None
+    pcm = np.concatenate(chunks) if chunks else np.zeros(0, np.int16)
+    if pcm.dtype != np.int16:
+        raise SampleError(f"flac: expected 16-bit samples, decoded {pcm.dtype}")
+    return from_pcm16(pcm), rate
+
+
+# --- arrays ----------------------------------------------------------------------------------------
+
+def encode_npz(arrays: Mapping[str, np.ndarray]) -> bytes:
+    """An uncompressed npz that np.load reads, with entries in name order and a fixed date, so the
+    same arrays always give the same bytes (np.savez stamps each entry with the current time)."""
+    buffer = io.BytesIO()
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as archive:
+        for name in sorted(arrays):
+            entry = io.BytesIO()
+            np.lib.format.write_array(entry, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
+            info.create_system = 3  # unix, whatever the writing machine
+            info.external_attr = 0o644 << 16
+            info.compress_type = zipfile.ZIP_STORED
+            archive.writestr(info, entry.getvalue())
+    return buffer.getvalue()
+
+
+def decode_npz(data: bytes) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+        return {name: npz[name] for name in npz.files}
+
+
+def encode_json(obj: Mapping) -> bytes:
+    return (json.dumps(obj, sort_keys=True, ensure_ascii=False, allow_nan=False, indent=1) + "\n").encode("utf-8")
+
+
+# --- building one sample ---------------------------------------------------------------------------
+
+def build_sample(meta: Mapping, audio: str | Path | tuple[np.ndarray, int], coefficients: Mapping[str, np.ndarray],
+                 raw: Mapping[str, np.ndarray] | None, identity_shape: np.ndarray, identity_tex: np.ndarray,
+                 crop_transform: np.ndarray, landmarks: np.ndarray, mp4: bytes | None = None,
+                 config: SampleConfig = SampleConfig()) -> dict[str, bytes]:
+    """The members {extension: bytes} of one clip's sample.
+
+    meta: the provenance fields of docs/data-format.md (key, video_id, clip_id, subject, split,
+      start_s, end_s, source, pack, fingerprints, qa, coefficients, and any extra fields); `fps`
+      defaults to 30, `sample_rate` to 16000, `vtfset_version` to this package's; `frames` and
+      `audio_samples` are filled in from the arrays and checked against any given.
+    audio: the clip's 16-bit PCM mono WAV (the crop stage's audio.wav) or (samples, rate).
+    coefficients: the seven contract arrays, N rows each (smoothed, or the truth); raw: the
+      encoder's raw arrays under the same names (None for truth sets).
+    """
+    meta = dict(meta)
+    key = check_key(meta.get("key", ""))
+    fps = float(meta.setdefault("fps", 30.0))
+    rate = int(meta.setdefault("sample_rate", SAMPLE_RATE))
+    meta.setdefault("vtfset_version", __version__)
+    if rate != SAMPLE_RATE:
+        raise SampleError(f"{key}: sample_rate {rate}, expected {SAMPLE_RATE}")
+    if not math.isfinite(fps) or fps <= 0:
+        raise SampleError(f"{key}: fps {fps}, expected a positive number")
+
+    n = len(coefficients.get("pose", ()))
+    arrays: dict[str, np.ndarray] = {}
+    for prefix, source in (("", coefficients), (RAW_PREFIX, raw)):
+        if source is None:
+            continue
+        for name, width in COEFFICIENTS.items():
+            arrays[prefix + name] = _rows(key, prefix + name, source.get(name), n, (width,), np.float32)
+    for name, width in IDENTITY_WIDTHS.items():
+        value = identity_shape if name == "identity_shape" else identity_tex
+        value = np.asarray(value, dtype=np.float32)
+        if value.shape != (width,):
+            raise SampleError(f"{key}: {name} has shape {value.shape}, expected ({width},)")
+        arrays[name] = value
+    arrays["crop_transform"] = _rows(key, "crop_transform", crop_transform, n, (3, 3), np.float32)
+    arrays["landmarks"] = _rows(key, "landmarks", landmarks, n, (5, 2), np.float32)
+    arrays["time"] = np.arange(n, dtype=np.float64) / fps
+    for name, value in arrays.items():
+        if not np.all(np.isfinite(value)):
+            row = int(np.flatnonzero(~np.isfinite(value.reshape(value.shape[0], -1)).all(axis=1))[0])
+            raise SampleError(f"{key}: {name} has NaN or Inf (first at row {row})")
+
+    if isinstance(audio, tuple):
+        pcm, audio_rate = to_pcm16(audio[0]), int(audio[1])
+    else:
+        pcm, audio_rate = read_wav_pcm(audio)
+    if audio_rate != rate:
+        raise SampleError(f"{key}: audio at {audio_rate} Hz, expected {rate}")
+    expected = expected_audio_samples(n, fps, rate)
+    if abs(len(pcm) - expected) > config.audio_tolerance:
+        raise SampleError(f"{key}: {len(pcm)} audio samples for {n} frames at {fps:g} fps, expected {expected} "
+                          f"(+-{config.audio_tolerance})")
+    for field_name, value in (("frames", n), ("audio_samples", len(pcm))):
+        if field_name in meta and meta[field_name] != value:
+            raise SampleError(f"{key}: meta says {field_name} {meta[field_name]}, the data holds {value}")
+        meta[field_name] = value
+    if meta.get("coefficients") not in COEFFICIENT_KINDS:
+        raise SampleError(f"{key}: coefficients {meta.get('coefficients')!r}, expected one of {COEFFICIENT_KINDS}")
+    if meta["coefficients"] == "smoothed" and raw is None:
+        raise SampleError(f"{key}: smoothed coefficients need the raw ones beside them")
+    verdict = (meta.get("qa") or {}).get("verdict")
+    if verdict not in QA_VERDICTS:
+        raise SampleError(f"{key}: qa.verdict {verdict!r}, expected one of {QA_VERDICTS}")
+    missing = [name for name in REQUIRED_META if name not in meta]
+    if missing:
+        raise SampleError(f"{key}: metadata lacks {missing}")
+
+    if config.audio_format == "flac":
+        audio_member = ("flac", encode_flac(pcm, rate))
+    elif config.audio_format == "wav":
+        audio_member = ("wav", encode_wav(pcm, rate))
+    else:
+        raise SampleError(f"audio_format {config.audio_format!r}, expected one of {AUDIO_EXTENSIONS}")
+    members = {"json": encode_json(meta), "npz": encode_npz(arrays), audio_member[0]: audio_member[1]}
+    if mp4 is not None:
+        members["mp4"] = bytes(mp4)
+    return members
+
+
+def _rows(key: str, name: str, value, n: int, trailing: tuple[int, ...], dtype) -> np.ndarray:
+    if value is None:
+        raise SampleError(f"{key}: array {name} is missing")
+    array = np.asarray(value)
+    if array.shape != (n, *trailing):
+        raise SampleError(f"{key}: {name} has shape {array.shape}, expected {(n, *trailing)}")
+    return array.astype(dtype, copy=False)
+
+
+# --- reading one sample ----------------------------------------------------------------------------
+
+def decode_sample(members: Mapping[str, bytes], key: str | None = None) -> dict:
+    """The reader's dict for one sample's raw members ({extension: bytes}, as tarfile or WebDataset
+    gives them): {"__key__", "json", "npz", "audio", "sample_rate"}, plus "mp4" bytes when present."""
+    key = key if key is not None else members.get("__key__")
+    try:
+        meta = json.loads(members["json"])
+        arrays = decode_npz(members["npz"])
+    except KeyError as e:
+        raise SampleError(f"{key}: no .{e.args[0]} member") from None
+    except (ValueError, zipfile.BadZipFile, OSError) as e:
+        raise SampleError(f"{key}: cannot decode its json or npz ({e})") from None
+    extension = next((ext for ext in AUDIO_EXTENSIONS if ext in members), None)
+    if extension is None:
+        raise SampleError(f"{key}: no audio member (.flac or .wav)")
+    try:
+        audio, rate = decode_audio(members[extension], extension)
+    except SampleError as e:
+        raise SampleError(f"{key}: {e}") from None
+    sample = {"__key__": key, "json": meta, "npz": arrays, "audio": audio, "sample_rate": rate}
+    if "mp4" in members:
+        sample["mp4"] = members["mp4"]
+    return sample

@@ -1,0 +1,304 @@
+"""WebDataset tar shards, byte-reproducible and written atomically, and their index.json.
+
+A shard is a POSIX pax tar (ustar headers; a pax extended header only for a member name over 100
+bytes) of regular files `<key>.<extension>`, a sample's members adjacent and in extension order,
+each with mtime 0, uid/gid 0, empty user and group names and mode 0644. The same samples in the
+same order therefore give the same bytes. A shard is written under a temporary name in its folder,
+fsynced and renamed, so a killed writer leaves at most a hidden `.<name>.*.tmp`, never a partial
+file under a shard's name.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tarfile
+import uuid
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import BinaryIO
+
+from vtfset import __version__
+from vtfset.workspace import atomic_write_bytes, fsync_dir
+
+from .config import ShardConfig
+from .format import EXTENSIONS, FORMAT_NAME, FORMAT_VERSION, SampleError, check_key
+
+INDEX = "index.json"
+TAR_FORMAT = tarfile.PAX_FORMAT
+MEMBER_MODE = 0o644
+MEMBER_MTIME = 0
+_BLOCK = tarfile.BLOCKSIZE
+_RECORD = tarfile.RECORDSIZE
+
+
+@dataclass
+class ShardInfo:
+    """One finished shard: `path` relative to the dataset root (e.g. "train/train-000000.tar")."""
+    path: str
+    split: str
+    samples: int
+    bytes: int
+    sha256: str
+    subjects: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+    frames: int = 0
+
+    def entry(self) -> dict:
+        return {"path": self.path, "split": self.split, "samples": self.samples, "bytes": self.bytes,
+                "sha256": self.sha256}
+
+
+def shard_name(split: str, index: int) -> str:
+    return f"{split}-{index:06d}.tar"
+
+
+def shard_order(keys: Iterable[str], seed: int = 0) -> list[str]:
+    """The keys in the order the shard stage lays them out: by sha256 of (seed, key), so that
+    consecutive clips (one subject's, one video's) spread over the shards, and the order depends
+    on nothing but the keys and the seed."""
+    return sorted(keys, key=lambda k: hashlib.sha256(f"{seed}:{k}".encode()).hexdigest())
+
+
+def member_bytes(size: int) -> int:
+    """The bytes one member of `size` bytes takes in a shard with a short (ustar) name."""
+    return _BLOCK + -(-size // _BLOCK) * _BLOCK
+
+
+class _HashingWriter:
+    """The file a shard is written to: counts and hashes every byte on its way to disk."""
+
+    def __init__(self, file: BinaryIO):
+        self.file, self.sha256, self.size = file, hashlib.sha256(), 0
+
+    def write(self, data) -> int:
+        self.sha256.update(data)
+        self.size += len(data)
+        return self.file.write(data)
+
+    def tell(self) -> int:
+        return self.size
+
+
+class ShardWriter:
+    """Writes one split's samples into `<directory>/<split>-000000.tar`, `-000001.tar`, ...
+
+        with ShardWriter(root / "train", "train", config) as writer:
+            for key in shard_order(keys, config.order_seed):
+                writer.write(key, build_sample(...))
+        infos = writer.shards
+
+    A sample never straddles shards. On an exception inside the `with`, the shard being written is
+    deleted and the shards already finished stay (each is complete). `paths_relative_to` is the
+    dataset root that ShardInfo.path is relative to (default: the directory's parent).
+    """
+
+    def __init__(self, directory: str | Path, split: str, config: ShardConfig = ShardConfig(),
+                 paths_relative_to: str | Path | None = None):
+        check_key(split)
+        self.directory, self.split, self.config = Path(directory), split, config
+        self.root = Path(paths_relative_to) if paths_relative_to is not None else self.directory.parent
+        self.directory.mkdir(parents=True, exist_ok=True)
+        # Left by a killed writer of this split: never a shard, so safe to drop.
+        for stale in self.directory.glob(f".{split}-*.tmp"):
+            stale.unlink()
+        self.shards: list[ShardInfo] = []
+        self._keys: set[str] = set()
+        self._tar: tarfile.TarFile | None = None
+        self._file: BinaryIO | None = None
+        self._hashing: _HashingWriter | None = None
+        self._temporary: Path | None = None
+        self._current: ShardInfo | None = None
+
+    def __enter__(self) -> "ShardWriter":
+        return self
+
+    def __exit__(self, kind, value, traceback) -> None:
+        if kind is None:
+            self.close()
+        else:
+            self.abort()
+
+    def write(self, key: str, members: dict[str, bytes]) -> None:
+        check_key(key)
+        if key in self._keys:
+            raise SampleError(f"{self.split}: sample key {key!r} written twice")
+        unknown = sorted(set(members) - set(EXTENSIONS))
+        if unknown:
+            raise SampleError(f"{key}: unknown member extension(s) {unknown}, expected some of {EXTENSIONS}")
+        if "json" not in members:
+            raise SampleError(f"{key}: a sample needs its .json member")
+        size = sum(member_bytes(len(data)) for data in members.values())
+        current = self._current
+        if current is not None and current.samples and (
+                current.bytes + size > self.config.target_bytes
+                or (self.config.max_samples is not None and current.samples >= self.config.max_samples)):
+            self._finish()
+        if self._current is None:
+            self._start()
+        for extension in sorted(members):
+            data = members[extension]
+            info = tarfile.TarInfo(f"{key}.{extension}")
+            info.size, info.mtime, info.mode = len(data), MEMBER_MTIME, MEMBER_MODE
+            info.uid = info.gid = 0
+            info.uname = info.gname = ""
+            info.type = tarfile.REGTYPE
+            self._tar.addfile(info, io.BytesIO(data))
+        self._keys.add(key)
+        meta = json.loads(members["json"])
+        shard = self._current
+        shard.samples += 1
+        shard.bytes = self._hashing.size
+        shard.frames += int(meta.get("frames", 0))
+        fps = float(meta.get("fps") or 0)
+        shard.seconds += int(meta.get("frames", 0)) / fps if fps > 0 else 0.0
+        if meta.get("subject") is not None and meta["subject"] not in shard.subjects:
+            shard.subjects.append(meta["subject"])
+
+    def close(self) -> list[ShardInfo]:
+        if self._current is not None:
+            self._finish()
+        return self.shards
+
+    def abort(self) -> None:
+        """Drop the shard being written (its temporary file); finished shards stay."""
+        if self._tar is not None:
+            self._file.close()
+        if self._temporary is not None and self._temporary.exists():
+            self._temporary.unlink()
+        self._tar = self._file = self._hashing = self._temporary = self._current = None
+
+    def _start(self) -> None:
+        name = shard_name(self.split, len(self.shards))
+        self._temporary = self.directory / f".{name}.{uuid.uuid4().hex[:8]}.tmp"
+        self._file = open(self._temporary, "wb")
+        self._hashing = _HashingWriter(self._file)
+        self._tar = tarfile.open(fileobj=self._hashing, mode="w", format=TAR_FORMAT)
+        path = (self.directory / name).resolve().relative_to(self.root.resolve()).as_posix()
+        self._current = ShardInfo(path=path, split=self.split, samples=0, bytes=0, sha256="")
+
+    def _finish(self) -> None:
+        self._tar.close()  # writes the end-of-archive blocks and pads to a whole record
+        self._file.flush()
+        os.fsync(self._file.fileno())
+        self._file.close()
+        shard = self._current
+        shard.bytes, shard.sha256 = self._hashing.size, self._hashing.sha256.hexdigest()
+        shard.subjects.sort()
+        os.replace(self._temporary, self.directory / Path(shard.path).name)
+        fsync_dir(self.directory)
+        self.shards.append(shard)
+        self._tar = self._file = self._hashing = self._temporary = self._current = None
+
+
+# --- index -----------------------------------------------------------------------------------------
+
+def split_summaries(shards: Iterable[ShardInfo]) -> dict[str, dict]:
+    """Per split: shards, samples, subjects (count and ids), frames and hours, from the shard infos."""
+    out: dict[str, dict] = {}
+    for shard in shards:
+        entry = out.setdefault(shard.split, {"shards": 0, "samples": 0, "frames": 0, "seconds": 0.0,
+                                             "subject_ids": set()})
+        entry["shards"] += 1
+        entry["samples"] += shard.samples
+        entry["frames"] += shard.frames
+        entry["seconds"] += shard.seconds
+        entry["subject_ids"].update(shard.subjects)
+    for entry in out.values():
+        entry["subject_ids"] = sorted(entry["subject_ids"])
+        entry["subjects"] = len(entry["subject_ids"])
+        entry["hours"] = round(entry.pop("seconds") / 3600, 6)
+    return dict(sorted(out.items()))
+
+
+def write_index(root: str | Path, shards: Iterable[ShardInfo], stats: dict | None = None,
+                fingerprint: str = "") -> Path:
+    """Write `<root>/index.json` atomically: every shard (path, split, samples, bytes, sha256), the
+    per-split summaries, the dataset fingerprint and any further statistics the caller adds (e.g.
+    the shard stage's QA counts). Nothing in it depends on when it was written."""
+    shards = sorted(shards, key=lambda s: s.path)
+    index = {
+        "format": FORMAT_NAME,
+        "format_version": FORMAT_VERSION,
+        "vtfset_version": __version__,
+        "fingerprint": fingerprint,
+        "shards": [shard.entry() for shard in shards],
+        "splits": split_summaries(shards),
+        "stats": stats or {},
+    }
+    path = Path(root) / INDEX
+    atomic_write_bytes(path, (json.dumps(index, indent=2, sort_keys=True) + "\n").encode())
+    return path
+
+
+def read_index(root: str | Path) -> dict:
+    path = Path(root) / INDEX
+    try:
+        index = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no index (expected a dataset written by the shard stage)") from None
+    except ValueError as e:
+        raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if index.get("format") != FORMAT_NAME:
+        raise ValueError(f"{path}: format {index.get('format')!r}, expected {FORMAT_NAME!r}")
+    return index
+
+
+def shard_paths(root: str | Path, split: str | None = None) -> list[Path]:
+    """The shards of a dataset (or of one split) in index order."""
+    root = Path(root)
+    index = read_index(root)
+    paths = [root / s["path"] for s in index["shards"] if split is None or s["split"] == split]
+    if split is not None and not paths:
+        raise ValueError(f"{root / INDEX}: no shards of split {split!r} (splits: {sorted(index['splits'])})")
+    return paths
+
+
+# --- reading members -------------------------------------------------------------------------------
+
+class TarMemberError(ValueError):
+    """A member that breaks the shard layout: not a regular file, a bad name, a repeated key."""
+
+
+def iter_members(file: BinaryIO) -> Iterator[tarfile.TarInfo | tuple[tarfile.TarInfo, bytes]]:
+    """(info, data) for each regular member of a tar read as a stream (one member in memory at a
+    time); other entries (directories, links) are yielded as their bare TarInfo."""
+    with tarfile.open(fileobj=file, mode="r|") as tar:
+        for info in tar:
+            if not info.isreg():
+                yield info
+                continue
+            yield info, tar.extractfile(info).read()
+
+
+def split_name(name: str) -> tuple[str, str]:
+    """(key, extension) of a member name, as WebDataset splits it: at the first dot of the basename."""
+    directory, _, base = name.rpartition("/")
+    stem, dot, extension = base.partition(".")
+    if not dot or not stem:
+        raise TarMemberError(f"member {name!r}: expected <key>.<extension>")
+    return (f"{directory}/{stem}" if directory else stem), extension
+
+
+def iter_tar_samples(file: BinaryIO) -> Iterator[tuple[str, dict[str, bytes]]]:
+    """(key, {extension: bytes}) per sample of a shard stream, grouping adjacent members by key as
+    WebDataset does. Raises TarMemberError on a member that is not a regular `<key>.<ext>` file or
+    that repeats an extension of its sample."""
+    key, members = None, {}
+    for entry in iter_members(file):
+        if isinstance(entry, tarfile.TarInfo):
+            raise TarMemberError(f"member {entry.name!r}: expected a regular file")
+        info, data = entry
+        member_key, extension = split_name(info.name)
+        if member_key != key:
+            if key is not None:
+                yield key, members
+            key, members = member_key, {}
+        if extension in members:
+            raise TarMemberError(f"member {info.name!r}: sample {key!r} has a second .{extension}")
+        members[extension] = data
+    if key is not None:
+        yield key, members
