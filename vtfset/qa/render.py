@@ -1,0 +1,230 @@
+"""The render stage's work for one clip: QA metrics, flags, the sampled frames' panels, the contact
+sheet, the trajectory plot and, optionally, a full overlay video.
+
+    model = RenderModel.from_pack(load_pack("standin"))
+    result = render_clip(ClipFiles.from_stage_dirs(clip, crop_dir, encode_dir, smooth_dir), model,
+                         RenderConfig(), out_dir)
+
+Frames are chosen from the metrics before any pixel is decoded (evenly spaced, plus the worst by
+landmark error and shake), then the crop video is decoded once, front to back, keeping only those
+frames: memory is bounded by the sampled frames, never the clip. Rendering costs most (pyrender on
+Mesa's software rasteriser), so by default only the sampled frames are rendered.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict
+from fractions import Fraction
+from pathlib import Path
+from typing import Iterator
+
+import av
+import numpy as np
+
+from vtfset.media.audio import read_wav
+from vtfset.synth.astronaut import mux_audio
+
+from .config import RenderConfig
+from .inputs import ClipArrays, ClipFiles, ClipInputError, load_clip
+from .metrics import choose_frames, clip_metrics, crop_view, flags
+from .panels import PanelRenderer, RenderModel
+from .plot import audio_envelope, trajectory_plot
+from .sheet import Tile, contact_sheet, write_exr, write_image
+
+VERSION = "1"
+SHEET = "sheet"
+PLOT = "trajectory.png"
+VIDEO = "overlay.mp4"
+METRICS = "qa.json"
+FRAMES_DIR = "frames"
+
+
+def crop_frames(path: Path, wanted: set[int] | None) -> Iterator[tuple[int, np.ndarray]]:
+    """(position, H x W x 3 RGB) for the wanted frame positions of the crop video (all when None)."""
+    try:
+        with av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "AUTO"
+            last = max(wanted) if wanted else None
+            for k, frame in enumerate(container.decode(stream)):
+                if wanted is None or k in wanted:
+                    yield k, frame.to_ndarray(format="rgb24")
+                if last is not None and k >= last:
+                    return
+    except av.error.FFmpegError as e:
+        raise ClipInputError("undecodable", f"{path}: the crop video does not decode ({e})") from None
+
+
+def _round(value):
+    if isinstance(value, float):
+        return round(value, 6)
+    if isinstance(value, dict):
+        return {k: _round(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_round(v) for v in value]
+    return value
+
+
+def _caption(arrays: ClipArrays, per_frame: dict[str, np.ndarray], k: int, worst: bool) -> tuple[str, ...]:
+    err = per_frame["landmark_error_smoothed"][k]
+    jit = per_frame["jitter_smoothed"][k]
+    head = f"{'WORST ' if worst else ''}frame {int(arrays.frame_index[k])}  t={arrays.time[k]:.2f}s"
+    metrics = (f"lmk err {err:.3f}  jitter {jit:.4f}" if np.isfinite(err) else "no model landmarks")
+    extra = f"face {per_frame['face_size'][k]:.0f}px (crop)"
+    if arrays.scores is not None:
+        extra += f"  score {arrays.scores[k]:.2f}" + ("  bridged (no detection)" if per_frame["bridged"][k] else "")
+    return head, metrics, extra
+
+
+def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out: Path,
+                crop_size: int | None = None) -> dict:
+    """Render one clip's QA outputs into `out` (created if missing) and return its JSON-able record.
+
+    Raises ClipInputError (with .reason) for a missing or unreadable crop, NaN coefficients or
+    arrays that disagree; the message names the file.
+    """
+    started = time.perf_counter()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    arrays = load_clip(files)
+    if crop_size is None:
+        with av.open(str(files.crop_video)) as container:
+            crop_size = container.streams.video[0].codec_context.width
+    measured = clip_metrics(arrays, model.head, crop_size, config.thresholds)
+    metrics, per_frame = measured["clip"], measured["frames"]
+    raised, ratios, suspicion = flags(metrics, config.thresholds)
+    fps = _fps(arrays)
+    even, worst = choose_frames(per_frame["badness"], config.sample_frames, config.worst_frames,
+                                max(1, round(config.worst_min_gap_s * fps)))
+    shown = sorted(set(even) | set(worst))
+    ext = config.extension
+    written: list[str] = []
+    tiles: list[Tile] = []
+    frames_out = []
+    renders = 0
+    with PanelRenderer(model, config.detail_subdivisions) as renderer:
+        sm = arrays.smoothed
+        for k, crop in crop_frames(files.crop_video, set(shown)):
+            vertices = renderer.posed(sm, k)
+            view = crop_view(sm["cam"][k], arrays.crop224_from_crop512, crop_size)
+            overlay = renderer.overlay(crop, vertices, sm["tex"][k], sm["light"][k], view, config.overlay_alpha)
+            displacement = renderer.displacement(sm, k)
+            detail = renderer.detail(vertices, displacement, sm["light"][k], view, config.detail_albedo, config.detail_gain)
+            renders += 2
+            panels = np.concatenate([crop, overlay, detail], axis=1)
+            name = f"f{int(arrays.frame_index[k]):06d}"
+            entry = {"position": k, "frame_index": int(arrays.frame_index[k]), "time": float(arrays.time[k]),
+                     "worst": k in worst, "landmark_error": _finite(per_frame["landmark_error_smoothed"][k]),
+                     "jitter": _finite(per_frame["jitter_smoothed"][k]), "badness": float(per_frame["badness"][k])}
+            if config.frame_images:
+                (out / FRAMES_DIR).mkdir(exist_ok=True)
+                write_image(out / FRAMES_DIR / f"{name}.{ext}", panels, config.image_format, config.jpeg_quality)
+                entry["image"] = f"{FRAMES_DIR}/{name}.{ext}"
+                written.append(entry["image"])
+            if config.keep_displacement and displacement is not None:
+                (out / FRAMES_DIR).mkdir(exist_ok=True)
+                write_exr(out / FRAMES_DIR / f"{name}_displacement.exr", displacement)
+                entry["displacement"] = f"{FRAMES_DIR}/{name}_displacement.exr"
+                written.append(entry["displacement"])
+            tiles.append(Tile(panels, _caption(arrays, per_frame, k, k in worst), k in worst))
+            frames_out.append(entry)
+        if len(tiles) != len(shown):
+            raise ClipInputError("crop_ended_early", f"{files.crop_video}: {len(tiles)} of the {len(shown)} "
+                                                     f"sampled frames decoded (the clip has {len(arrays)} frames)")
+        if config.full_video:
+            renders += _overlay_video(out / VIDEO, files, arrays, renderer, crop_size, fps, config)
+            written.append(VIDEO)
+
+    subject = f"  subject {files.subject}" if files.subject else ""
+    subtitle = (f"{len(arrays)} frames, {len(arrays) / fps:.1f} s{subject}   suspicion {suspicion:.2f}   "
+                f"flags: {', '.join(raised) or 'none'}   " + _summary(metrics))
+    sheet = contact_sheet(f"{files.clip_id}   crop | overlay | detail", subtitle, tiles,
+                          config.sheet_panel_px, config.sheet_columns)
+    write_image(out / f"{SHEET}.{ext}", sheet, config.image_format, config.jpeg_quality)
+    written.append(f"{SHEET}.{ext}")
+
+    envelope = None
+    if files.audio is not None and Path(files.audio).is_file():
+        samples, rate = read_wav(files.audio)
+        envelope = audio_envelope(samples, rate, arrays.time)
+    trajectory_plot(out / PLOT, f"{files.clip_id}: head rotation and jaw, raw vs smoothed", arrays.time,
+                    arrays.raw["pose"], arrays.smoothed["pose"], envelope, shown, config.plot_dpi)
+    written.append(PLOT)
+
+    result = _round({
+        "clip": files.clip_id, "subject": files.subject, "frames": len(arrays), "fps": fps,
+        "metrics": metrics, "flags": raised, "ratios": ratios, "suspicion": suspicion,
+        "sampled": frames_out, "even_frames": even, "worst_frames": worst,
+        "detail": _detail_note(model, renderer),
+        "sheet": f"{SHEET}.{ext}", "plot": PLOT, "video": VIDEO if config.full_video else None,
+        "files": sorted(written + [METRICS]), "renders": renders,
+        "seconds": time.perf_counter() - started,
+        "thresholds": asdict(config.thresholds),
+    })
+    tmp = out / f".{METRICS}.partial"
+    tmp.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    tmp.replace(out / METRICS)
+    return result
+
+
+def _fps(arrays: ClipArrays) -> float:
+    if len(arrays) < 2:
+        return 30.0
+    return float(1.0 / np.median(np.diff(arrays.time)))
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
+
+
+def _summary(metrics: dict) -> str:
+    parts = []
+    for key, label, fmt in (("landmark_error", "lmk err", "{:.3f}"), ("jitter_smoothed", "jitter", "{:.4f}"),
+                            ("face_size_px", "face", "{:.0f}px"), ("detection_score", "score", "{:.2f}"),
+                            ("interpolated_share", "interp", "{:.0%}"), ("identity_spread", "id spread", "{:.3f}")):
+        if metrics.get(key) is not None:
+            parts.append(f"{label} {fmt.format(metrics[key])}")
+    return "  ".join(parts)
+
+
+def _detail_note(model: RenderModel, renderer: PanelRenderer) -> str:
+    if model.detail_decoder is None:
+        return "no detail decoder: grey render without detail"
+    if renderer.subdivision.uv is None:
+        return f"{model.head.name} has no UV map: grey render without detail"
+    return "UV displacement on the subdivided mesh"
+
+
+def _overlay_video(path: Path, files: ClipFiles, arrays: ClipArrays, renderer: PanelRenderer, crop_size: int,
+                   fps: float, config: RenderConfig) -> int:
+    """Every frame as crop | overlay, H.264, with the clip's audio (AAC) when it has one; returns renders."""
+    tmp = path.with_name(f".{path.stem}.partial.mp4")
+    sm = arrays.smoothed
+    n = 0
+    with av.open(str(tmp), "w") as container:
+        stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
+        stream.width, stream.height, stream.pix_fmt = 2 * crop_size, crop_size, "yuv420p"
+        stream.options = {"crf": str(config.video_crf), "preset": "veryfast"}
+        sound = None
+        if files.audio is not None and Path(files.audio).is_file():
+            samples, rate = read_wav(files.audio)
+            sound = container.add_stream("aac", rate=rate, layout="mono")
+        for k, crop in crop_frames(files.crop_video, None):
+            if k >= len(arrays):
+                break
+            view = crop_view(sm["cam"][k], arrays.crop224_from_crop512, crop_size)
+            overlay = renderer.overlay(crop, renderer.posed(sm, k), sm["tex"][k], sm["light"][k], view,
+                                       config.overlay_alpha)
+            frame = av.VideoFrame.from_ndarray(np.concatenate([crop, overlay], axis=1), format="rgb24")
+            frame.pts = n
+            for packet in stream.encode(frame):
+                container.mux(packet)
+            n += 1
+        for packet in stream.encode():
+            container.mux(packet)
+        if sound is not None:
+            mux_audio(container, sound, samples.astype(np.float32))
+    tmp.replace(path)
+    return n
