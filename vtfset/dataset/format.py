@@ -80,7 +80,8 @@ def to_pcm16(samples: np.ndarray) -> np.ndarray:
     x = np.asarray(samples)
     if x.dtype == np.int16:
         return x
-    return np.clip(np.round(x.astype(np.float64) * _PCM_SCALE), -32768, 32767).astype(np.int16)
+    # The same arithmetic as write_wav (in the samples' own precision), so the same floats give the same PCM.
+    return np.clip(np.round(x * _PCM_SCALE), -32768, 32767).astype(np.int16)
 
 
 def from_pcm16(pcm: np.ndarray) -> np.ndarray:

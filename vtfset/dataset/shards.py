@@ -129,8 +129,12 @@ class ShardWriter:
         unknown = sorted(set(members) - set(EXTENSIONS))
         if unknown:
             raise SampleError(f"{key}: unknown member extension(s) {unknown}, expected some of {EXTENSIONS}")
-        if "json" not in members:
-            raise SampleError(f"{key}: a sample needs its .json member")
+        try:
+            meta = json.loads(members["json"])
+        except KeyError:
+            raise SampleError(f"{key}: a sample needs its .json member") from None
+        except ValueError as e:
+            raise SampleError(f"{key}: its .json does not parse ({e})") from None
         size = sum(member_bytes(len(data)) for data in members.values())
         current = self._current
         if current is not None and current.samples and (
@@ -148,7 +152,6 @@ class ShardWriter:
             info.type = tarfile.REGTYPE
             self._tar.addfile(info, io.BytesIO(data))
         self._keys.add(key)
-        meta = json.loads(members["json"])
         shard = self._current
         shard.samples += 1
         shard.bytes = self._hashing.size

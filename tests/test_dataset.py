@@ -1,0 +1,496 @@
+"""vtfset.dataset: identity, splits, sample encoding, shards, validation, statistics and readers."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import tarfile
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dataset_fixtures import FPS, ClipSpec, clip_members, clip_specs, write_dataset
+from vtfset.dataset.config import IdentityConfig, ReaderConfig, ShardConfig, WindowConfig
+from vtfset.dataset.format import (SAMPLE_RATE, SampleError, build_sample, decode_audio, encode_flac, encode_json,
+                                   encode_npz, read_wav_pcm, from_pcm16)
+from vtfset.dataset.identity import subject_identity
+from vtfset.dataset.reader import iter_samples, windows
+from vtfset.dataset.shards import ShardWriter, read_index, shard_order, write_index
+from vtfset.dataset.split import SplitError, SubjectInfo, assign_splits, split_sizes
+from vtfset.dataset.stats import dataset_card, dataset_stats, to_markdown, write_stats
+from vtfset.dataset.validate import validate
+
+RATIOS = {"train": 0.8, "val": 0.1, "test": 0.1}
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> tuple[Path, list[ClipSpec]]:
+    """Four subjects in three splits, two clips each; a small size target gives several train shards."""
+    base = tmp_path_factory.mktemp("dataset")
+    specs = clip_specs(subjects=4, clips_per_subject=2)
+    write_dataset(base / "shards", specs, base / "work", ShardConfig(target_bytes=150_000))
+    return base / "shards", specs
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _tar_paths(root: Path) -> list[Path]:
+    return sorted(root.glob("*/*.tar"))
+
+
+# --- identity --------------------------------------------------------------------------------------
+
+def test_identity_flags_a_mislabelled_clip_and_no_genuine_one():
+    rng = np.random.default_rng(3)
+    person = rng.normal(0, 0.8, 100), rng.normal(0, 0.8, 50)
+    clips = {}
+    for c in range(5):  # per-frame identities with the encoder's frame-to-frame noise and a per-clip bias
+        bias_shape, bias_tex = rng.normal(0, 0.03, 100), rng.normal(0, 0.05, 50)
+        clips[f"good-{c}"] = (person[0] + bias_shape + rng.normal(0, 0.05, (40, 100)),
+                              person[1] + bias_tex + rng.normal(0, 0.05, (40, 50)))
+    clips["other-person"] = (rng.normal(0, 0.8, (40, 100)), rng.normal(0, 0.8, (40, 50)))
+    result = subject_identity(clips, IdentityConfig())
+    assert result["flagged"] == ["other-person"]
+    assert result["assessable"] and result["n_clips"] == 6
+    assert all(result["clips"][f"good-{c}"]["distance"] < 2.5 for c in range(5))
+    assert result["clips"]["other-person"]["distance"] > 10
+    # The median over clips ignores the wrong one.
+    assert np.abs(result["shape"] - person[0]).mean() < 0.05
+    assert result["shape"].dtype == np.float32 and result["spread_tex"].shape == (50,)
+
+
+def test_identity_with_too_few_clips_flags_nothing():
+    rng = np.random.default_rng(0)
+    clips = {"a": (rng.normal(size=100), rng.normal(size=50)), "b": (rng.normal(size=100), rng.normal(size=50))}
+    result = subject_identity(clips)
+    assert not result["assessable"] and result["flagged"] == []
+
+
+# --- splits ----------------------------------------------------------------------------------------
+
+def _subjects(n: int) -> dict[str, SubjectInfo]:
+    return {f"spk{i:03d}": SubjectInfo(clips=1 + i % 4, seconds=30.0 + 7 * (i % 5)) for i in range(n)}
+
+
+def test_splits_are_deterministic_disjoint_and_sized_by_the_ratios():
+    subjects = _subjects(200)
+    a = assign_splits(subjects, RATIOS, seed=7)
+    assert a == assign_splits(dict(reversed(list(subjects.items()))), RATIOS, seed=7)
+    assert set(a) == set(subjects) and set(a.values()) == set(RATIOS)
+    sizes = split_sizes(subjects, a)
+    total = sum(s["hours"] for s in sizes.values())
+    for split, ratio in RATIOS.items():
+        assert abs(sizes[split]["hours"] / total - ratio) < 0.02, sizes
+    assert sum(s["subjects"] for s in sizes.values()) == 200
+    assert sum(s["clips"] for s in sizes.values()) == sum(s.clips for s in subjects.values())
+    assert assign_splits(subjects, RATIOS, seed=8) != a
+
+
+def test_adding_a_subject_moves_few_others():
+    subjects = _subjects(200)
+    before = assign_splits(subjects, RATIOS, seed=1)
+    after = assign_splits({**subjects, "newcomer": SubjectInfo(2, 40.0)}, RATIOS, seed=1)
+    moved = [s for s in before if before[s] != after[s]]
+    assert len(moved) <= 4, moved
+
+
+def test_manifest_pins_are_honoured():
+    subjects = _subjects(30)
+    subjects["spk000"] = SubjectInfo(1, 30.0, forced_split="test")
+    subjects["spk001"] = SubjectInfo(1, 30.0, forced_split="val")
+    a = assign_splits(subjects, RATIOS, seed=0)
+    assert a["spk000"] == "test" and a["spk001"] == "val"
+    with pytest.raises(SplitError, match="spk002.*'holdout'"):
+        assign_splits({**subjects, "spk002": SubjectInfo(1, 1.0, forced_split="holdout")}, RATIOS)
+
+
+def test_three_subjects_fill_three_splits_and_two_cannot():
+    three = assign_splits(_subjects(3), RATIOS, seed=0)
+    assert sorted(three.values()) == ["test", "train", "val"]
+    with pytest.raises(SplitError) as error:
+        assign_splits(_subjects(2), RATIOS, seed=0)
+    message = str(error.value)
+    assert "would be empty" in message and "2 subject(s)" in message and "3 split(s)" in message
+    assert assign_splits(_subjects(2), {"train": 0.9, "val": 0.1, "test": 0.0}, seed=0)
+
+
+# --- sample encoding -------------------------------------------------------------------------------
+
+def test_flac_and_npz_bytes_reproduce_and_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    samples = (0.5 * np.sin(np.arange(8000) / 7) + 0.01 * rng.normal(size=8000)).astype(np.float32)
+    first, second = encode_flac(samples, SAMPLE_RATE), encode_flac(samples, SAMPLE_RATE)
+    assert first == second
+    assert b"Lavf" not in first and b"Lavc" not in first  # no FFmpeg version in the stream
+    decoded, rate = decode_audio(first, "flac")
+    assert rate == SAMPLE_RATE and len(decoded) == 8000
+    from vtfset.media.audio import read_wav, write_wav
+    write_wav(tmp_path / "a.wav", samples, SAMPLE_RATE)
+    assert np.array_equal(decoded, np.maximum(read_wav(tmp_path / "a.wav")[0], -1.0))  # lossless from the wav
+    assert np.array_equal(decode_audio(encode_flac(read_wav_pcm(tmp_path / "a.wav")[0], SAMPLE_RATE), "flac")[0],
+                          decoded)
+
+    arrays = {"b": rng.normal(size=(4, 3)).astype(np.float32), "a": np.arange(5, dtype=np.float64)}
+    data = encode_npz(arrays)
+    assert data == encode_npz(dict(reversed(list(arrays.items()))))
+    with np.load(__import__("io").BytesIO(data)) as z:
+        assert z.files == ["a", "b"] and np.array_equal(z["b"], arrays["b"])
+
+
+def test_build_sample_refuses_misaligned_audio_and_bad_keys(tmp_path):
+    spec = ClipSpec("k1-c00", "s1", "train", 30)
+    members = clip_members(spec, tmp_path)
+    assert set(members) == {"json", "npz", "flac"}
+    meta = json.loads(members["json"])
+    assert meta["frames"] == 30 and meta["audio_samples"] == 16000 and meta["fps"] == 30.0
+    arrays = {k: np.zeros((30, w), np.float32) for k, w in
+              {"shape": 100, "tex": 50, "exp": 50, "pose": 6, "cam": 3, "light": 27, "detail": 128}.items()}
+    base = {**meta}
+    short = (np.zeros(15990, np.float32), SAMPLE_RATE)
+    with pytest.raises(SampleError, match="15990 audio samples for 30 frames.*expected 16000"):
+        build_sample(base, short, arrays, arrays, arrays["shape"][0], arrays["tex"][0],
+                     np.zeros((30, 3, 3)), np.zeros((30, 5, 2)))
+    with pytest.raises(SampleError, match="no dots"):
+        build_sample({**base, "key": "a.b"}, (np.zeros(16000), SAMPLE_RATE), arrays, arrays, arrays["shape"][0],
+                     arrays["tex"][0], np.zeros((30, 3, 3)), np.zeros((30, 5, 2)))
+    with pytest.raises(SampleError, match="pose has shape"):
+        build_sample(base, (np.zeros(16000), SAMPLE_RATE), {**arrays, "pose": np.zeros((30, 3))}, arrays,
+                     arrays["shape"][0], arrays["tex"][0], np.zeros((30, 3, 3)), np.zeros((30, 5, 2)))
+
+
+# --- shards ----------------------------------------------------------------------------------------
+
+def test_shards_have_fixed_headers_and_sorted_members(dataset):
+    root, specs = dataset
+    index = read_index(root)
+    assert [s["split"] for s in index["shards"]].count("train") >= 2  # the size target split train
+    assert index["splits"]["train"]["samples"] == sum(s.split == "train" for s in specs)
+    for path in _tar_paths(root):
+        with tarfile.open(path) as tar:
+            members = tar.getmembers()
+        for m in members:
+            assert (m.mtime, m.uid, m.gid, m.uname, m.gname, m.mode) == (0, 0, 0, "", "", 0o644)
+        names = [m.name for m in members]
+        keys = list(dict.fromkeys(n.split(".")[0] for n in names))
+        assert names == [f"{k}.{e}" for k in keys for e in ("flac", "json", "npz")]
+    assert not list(root.rglob("*.tmp"))
+
+
+def test_rebuild_gives_identical_sha256(dataset, tmp_path):
+    root, specs = dataset
+    write_dataset(tmp_path / "again", specs, tmp_path / "work", ShardConfig(target_bytes=150_000))
+    assert [_sha(p) for p in _tar_paths(root)] == [_sha(p) for p in _tar_paths(tmp_path / "again")]
+    assert (root / "index.json").read_bytes() == (tmp_path / "again" / "index.json").read_bytes()
+
+
+def test_a_failing_writer_leaves_no_partial_shard(tmp_path):
+    specs = [ClipSpec(f"s{i}-c00", "s", "train", 30) for i in range(4)]
+    members = {s.key: clip_members(s, tmp_path) for s in specs}
+    with pytest.raises(RuntimeError, match="disk gone"):
+        with ShardWriter(tmp_path / "out" / "train", "train", ShardConfig(max_samples=2)) as writer:
+            for i, spec in enumerate(specs):
+                if i == 3:
+                    raise RuntimeError("disk gone")
+                writer.write(spec.key, members[spec.key])
+    # The first shard (two samples) was finished; the second, open when the error came, is gone.
+    assert [p.name for p in (tmp_path / "out" / "train").iterdir()] == ["train-000000.tar"]
+    assert [s.samples for s in writer.shards] == [2]
+    assert len(list(iter_samples(tmp_path / "out" / "train"))) == 2
+
+
+_KILLED_WRITER = textwrap.dedent("""
+    import sys, time
+    from pathlib import Path
+    sys.path.insert(0, {tests!r})
+    from dataset_fixtures import ClipSpec, clip_members
+    from vtfset.dataset.shards import ShardWriter
+    work = Path({work!r})
+    specs = [ClipSpec(f"s{{i}}-c00", "s", "train", 30) for i in range(3)]
+    with ShardWriter(Path({out!r}) / "train", "train") as writer:
+        for spec in specs:
+            writer.write(spec.key, clip_members(spec, work))
+            print("wrote", spec.key, flush=True)
+            if spec.key == "s1-c00":
+                time.sleep(60)  # killed here, mid-shard
+""")
+
+
+def test_sigkill_mid_shard_leaves_no_final_shard_and_a_rerun_gives_the_same_bytes(tmp_path):
+    out = tmp_path / "out"
+    script = _KILLED_WRITER.format(tests=str(Path(__file__).parent), work=str(tmp_path / "w1"), out=str(out))
+    (tmp_path / "w1").mkdir()
+    process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
+    try:
+        for line in process.stdout:
+            if "s1-c00" in line:
+                break
+        os.kill(process.pid, signal.SIGKILL)
+    finally:
+        process.wait(timeout=30)
+    assert process.returncode == -signal.SIGKILL
+    left = [p.name for p in (out / "train").iterdir()]
+    assert not any(name.endswith(".tar") for name in left), left
+    assert left and all(name.startswith(".train-000000.tar.") and name.endswith(".tmp") for name in left)
+
+    # The rerun clears the stale temporary file and writes what an uninterrupted run writes.
+    specs = [ClipSpec(f"s{i}-c00", "s", "train", 30) for i in range(3)]
+    for target in (out, tmp_path / "clean"):
+        with ShardWriter(target / "train", "train") as writer:
+            for spec in specs:
+                writer.write(spec.key, clip_members(spec, tmp_path))
+    assert [p.name for p in (out / "train").iterdir()] == ["train-000000.tar"]
+    assert _sha(out / "train" / "train-000000.tar") == _sha(tmp_path / "clean" / "train" / "train-000000.tar")
+
+
+def test_duplicate_keys_are_refused_by_the_writer(tmp_path):
+    spec = ClipSpec("dup-c00", "s", "train", 10)
+    members = clip_members(spec, tmp_path)
+    with pytest.raises(SampleError, match="written twice"):
+        with ShardWriter(tmp_path / "o" / "train", "train") as writer:
+            writer.write(spec.key, members)
+            writer.write(spec.key, members)
+    assert not list((tmp_path / "o" / "train").iterdir())
+
+
+# --- readers ---------------------------------------------------------------------------------------
+
+def test_webdataset_reads_every_sample_and_the_tarfile_reader_agrees(dataset):
+    import webdataset as wds
+
+    from vtfset.dataset.format import decode_sample
+
+    root, specs = dataset
+    urls = [str(p) for p in _tar_paths(root)]
+    by_wds = {}
+    for raw in wds.WebDataset(urls, shardshuffle=False, empty_check=False):
+        members = {k: v for k, v in raw.items() if not k.startswith("__")}
+        by_wds[raw["__key__"]] = decode_sample(members, raw["__key__"])
+    assert sorted(by_wds) == sorted(s.key for s in specs)
+    by_tarfile = {s["__key__"]: s for s in iter_samples(root)}
+    assert sorted(by_tarfile) == sorted(by_wds)
+    for key, sample in by_tarfile.items():
+        other = by_wds[key]
+        assert sample["json"] == other["json"] and sample["sample_rate"] == other["sample_rate"] == SAMPLE_RATE
+        assert sample["npz"].keys() == other["npz"].keys()
+        for name, value in sample["npz"].items():
+            assert value.dtype == other["npz"][name].dtype and np.array_equal(value, other["npz"][name])
+        assert np.array_equal(sample["audio"], other["audio"])
+        assert sample["audio"].dtype == np.float32 and len(sample["audio"]) == sample["json"]["audio_samples"]
+    # The arrays are the ones written, and the audio is the clip's audio.wav.
+    spec = specs[0]
+    from dataset_fixtures import clip_arrays, write_clip_audio
+    arrays = clip_arrays(spec)
+    sample = by_tarfile[spec.key]
+    assert np.array_equal(sample["npz"]["exp"], arrays["exp"])
+    assert np.allclose(sample["npz"]["raw_exp"], arrays["exp"] + np.float32(0.01))
+    assert np.array_equal(sample["npz"]["time"], np.arange(spec.frames) / FPS)
+    pcm, _ = read_wav_pcm(write_clip_audio(root.parent / "check.wav", spec.frames))
+    assert np.array_equal(sample["audio"], from_pcm16(pcm))
+    assert len(list(iter_samples(root, split="val"))) == sum(s.split == "val" for s in specs)
+
+
+def test_windows_are_time_aligned_and_the_last_is_padded():
+    n, fps = 29, 30.0
+    audio = np.arange(round(n * SAMPLE_RATE / fps), dtype=np.float32)  # each sample holds its own index
+    pose = np.arange(n, dtype=np.float32)[:, None] * np.ones(6, np.float32)
+    sample = {"__key__": "k", "json": {"fps": fps, "frames": n}, "npz": {"pose": pose}, "audio": audio,
+              "sample_rate": SAMPLE_RATE}
+    got = list(windows(sample, WindowConfig(window=12, stride=12, arrays=("pose",))))
+    assert [w["start"] for w in got] == [0, 12, 24]
+    assert [w["frames"] for w in got] == [12, 12, 5]
+    for w in got:
+        assert w["pose"].shape == (12, 6) and w["audio"].shape == (6400,)
+        a0 = round(w["start"] * SAMPLE_RATE / fps)
+        real = int(w["audio_mask"].sum())
+        assert np.array_equal(w["audio"][:real], audio[a0:a0 + real])
+        assert np.array_equal(w["pose"][w["mask"], 0], np.arange(w["start"], w["start"] + w["frames"]))
+    last = got[-1]
+    assert last["mask"].sum() == 5 and not last["pose"][5:].any()
+    assert last["audio_mask"].sum() == len(audio) - round(24 * SAMPLE_RATE / fps)
+    assert [w["start"] for w in windows(sample, WindowConfig(12, 12, pad_last=False, arrays=("pose",)))] == [0, 12]
+    assert [w["start"] for w in windows(sample, WindowConfig(12, 6, arrays=("pose",)))] == [0, 6, 12, 18]
+
+
+def _window_ids(dataset) -> list[tuple[str, int]]:
+    return [(w["__key__"], int(w["start"])) for w in dataset]
+
+
+def test_shard_dataset_yields_every_window_once_across_workers_and_nodes(dataset, monkeypatch):
+    import torch
+
+    from vtfset.dataset.reader import ShardDataset
+
+    root, specs = dataset
+    config = ReaderConfig(windows=WindowConfig(window=12, stride=12, pad_last=True))
+    expected = sorted((s.key, start) for s in specs for start in range(0, s.frames, 12))
+    single = ShardDataset(root, "train", config)
+    train = sorted(e for e in expected if e[0] in {s.key for s in specs if s.split == "train"})
+    first = _window_ids(single)
+    assert sorted(first) == train
+    assert first == _window_ids(single)  # same seed and epoch, same order
+    single.set_epoch(1)
+    assert sorted(_window_ids(single)) == train
+
+    loader = torch.utils.data.DataLoader(ShardDataset(root, None, config), batch_size=None, num_workers=2)
+    assert sorted((w["__key__"], int(w["start"])) for w in loader) == expected
+    batch = next(iter(torch.utils.data.DataLoader(ShardDataset(root, "train", config), batch_size=2)))
+    assert batch["exp"].shape == (2, 12, 50) and batch["audio"].shape == (2, 6400) and batch["mask"].dtype == torch.bool
+
+    halves = []
+    for rank in (0, 1):
+        monkeypatch.setenv("RANK", str(rank))
+        monkeypatch.setenv("WORLD_SIZE", "2")
+        halves.append(_window_ids(ShardDataset(root, "train", config)))
+    assert halves[0] and halves[1] and not set(halves[0]) & set(halves[1])
+    assert sorted(halves[0] + halves[1]) == train
+
+
+# --- validation ------------------------------------------------------------------------------------
+
+def test_a_clean_dataset_validates(dataset):
+    root, _ = dataset
+    assert validate(root) == []
+
+
+def _copy(root: Path, tmp_path: Path) -> Path:
+    import shutil
+    return Path(shutil.copytree(root, tmp_path / "copy"))
+
+
+def test_one_flipped_byte_is_caught(dataset, tmp_path):
+    root = _copy(dataset[0], tmp_path)
+    shard = _tar_paths(root)[0]
+    data = bytearray(shard.read_bytes())
+    data[700] ^= 0x01  # inside the first member's data
+    shard.write_bytes(bytes(data))
+    problems = validate(root)
+    name = shard.relative_to(root).as_posix()
+    assert any(p.kind == "checksum" and p.shard == name for p in problems), problems
+    assert all(p.shard == name for p in problems)
+
+
+def test_a_subject_leak_and_a_duplicate_key_are_caught(tmp_path):
+    specs = [ClipSpec("a-v00-c00", "alice", "train", 12), ClipSpec("b-v00-c00", "bob", "val", 12),
+             ClipSpec("a-v01-c00", "alice", "test", 12), ClipSpec("c-v00-c00", "carol", "test", 12)]
+    write_dataset(tmp_path / "leak", specs, tmp_path / "w")
+    problems = validate(tmp_path / "leak")
+    leaks = [p for p in problems if p.kind == "leak"]
+    assert len(leaks) == 1 and "'alice'" in leaks[0].message and "test" in leaks[0].message
+    assert "train" in leaks[0].message and len(problems) == 1
+
+    # The same key in two splits: a duplicate (and, here, a leak of its subject).
+    specs = [ClipSpec("same-c00", "dan", "train", 12), ClipSpec("same-c00", "erin", "val", 12)]
+    write_dataset(tmp_path / "dup", specs, tmp_path / "w")
+    problems = validate(tmp_path / "dup")
+    assert [(p.kind, p.shard, p.key) for p in problems] == [("duplicate", "val/val-000000.tar", "same-c00")]
+
+
+def _write_raw(root: Path, members_by_key: dict[str, dict[str, bytes]], split: str = "train") -> None:
+    """A shard of any members, even ones ShardWriter refuses, and an index that lists it."""
+    from io import BytesIO
+
+    from vtfset.dataset.shards import ShardInfo
+
+    path = root / split / f"{split}-000000.tar"
+    path.parent.mkdir(parents=True)
+    with tarfile.open(path, "w", format=tarfile.PAX_FORMAT) as tar:
+        for key, members in members_by_key.items():
+            for extension in sorted(members):
+                info = tarfile.TarInfo(f"{key}.{extension}")
+                info.size = len(members[extension])
+                tar.addfile(info, BytesIO(members[extension]))
+    subjects = set()
+    for members in members_by_key.values():
+        try:
+            subjects.add(json.loads(members["json"])["subject"])
+        except ValueError:
+            pass
+    write_index(root, [ShardInfo(f"{split}/{path.name}", split, len(members_by_key), path.stat().st_size,
+                                 _sha(path), sorted(subjects))])
+
+
+def test_schema_shape_nonfinite_and_alignment_problems_name_shard_and_key(tmp_path):
+    good = clip_members(ClipSpec("ok-c00", "s1", "train", 15), tmp_path)
+    arrays = dict(np.load(__import__("io").BytesIO(good["npz"])))
+    meta = json.loads(good["json"])
+
+    nan = dict(arrays)
+    nan["exp"] = nan["exp"].copy()
+    nan["exp"][7, 3] = np.nan
+    wide = {**arrays, "pose": np.zeros((15, 5), np.float32)}
+    no_raw = {k: v for k, v in arrays.items() if k != "raw_detail"}
+    samples = {
+        "nan-c00": {**good, "json": encode_json({**meta, "key": "nan-c00"}), "npz": encode_npz(nan)},
+        "wide-c00": {**good, "json": encode_json({**meta, "key": "wide-c00"}), "npz": encode_npz(wide)},
+        "noraw-c00": {**good, "json": encode_json({**meta, "key": "noraw-c00"}), "npz": encode_npz(no_raw)},
+        "long-c00": {**good, "json": encode_json({**meta, "key": "long-c00", "frames": 16}),
+                     "npz": encode_npz(arrays)},
+        "nojson-c00": {"npz": good["npz"], "flac": good["flac"], "json": b"{not json"},
+        "leaky-c00": {**good, "json": encode_json({**meta, "key": "leaky-c00", "split": "val"})},
+    }
+    _write_raw(tmp_path / "bad", samples)
+    problems = {(p.key, p.kind): p for p in validate(tmp_path / "bad")}
+    assert all(p.shard == "train/train-000000.tar" for p in problems.values())
+    assert "row 7" in problems[("nan-c00", "nonfinite")].message
+    assert "pose is float32 (15, 5), expected float32 (15, 6)" in problems[("wide-c00", "array")].message
+    assert "lacks raw_detail" in problems[("noraw-c00", "array")].message
+    assert ("long-c00", "alignment") in problems  # 16 frames claimed, 15 frames of audio
+    assert ("nojson-c00", "schema") in problems
+    assert "split 'val' in a shard of split 'train'" in problems[("leaky-c00", "schema")].message
+
+
+def test_a_shard_missing_from_disk_or_the_index_is_reported(dataset, tmp_path):
+    root = _copy(dataset[0], tmp_path)
+    victim = _tar_paths(root)[-1]
+    victim.rename(victim.with_name("stray-000009.tar"))
+    kinds = {(p.kind, p.shard) for p in validate(root)}
+    relative = victim.relative_to(root).as_posix()
+    assert ("index", relative) in kinds
+    assert ("index", victim.with_name("stray-000009.tar").relative_to(root).as_posix()) in kinds
+
+
+# --- statistics ------------------------------------------------------------------------------------
+
+def test_stats_on_the_tiny_set(dataset, tmp_path):
+    root, specs = dataset
+    stats = dataset_stats(root, name="tiny")
+    t = stats["table1"]
+    assert (t["Subjects"], t["Sentences"]) == (4, 8)
+    assert t["Hours"] == round(sum(s.frames for s in specs) / FPS / 3600, 2)
+    assert (t["Mouth movement"], t["Detailed shape"], t["Head pose"], t["In-the-wild"]) == ("yes", "yes", "yes", "yes")
+    assert stats["splits"]["train"]["clips"] == 4 and stats["splits"]["val"]["subjects"] == 1
+    assert sum(stats["histograms"]["clip_seconds"]["counts"]) == 8
+    assert stats["qa"]["verdicts"] == {"accepted": 8}
+    markdown = to_markdown(stats)
+    assert "| tiny | 4 | 8 |" in markdown and "| train | 2 | 4 |" in markdown
+    assert "| Subjects | 4 |" in dataset_card(stats)
+    written = write_stats(root, tmp_path / "stats", name="tiny")
+    assert written["table1"] == t
+    for name in ("stats.json", "stats.md", "card.md", "clip_length.png", "head_pose_range.png"):
+        assert (tmp_path / "stats" / name).stat().st_size > 0
+    assert (tmp_path / "stats" / "clip_length.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_stats_say_no_motion_when_the_data_holds_none(tmp_path):
+    spec = ClipSpec("still-c00", "s1", "train", 20)
+    members = clip_members(spec, tmp_path, meta_extra={"synthetic": True})
+    arrays = dict(np.load(__import__("io").BytesIO(members["npz"])))
+    for name in ("pose", "detail", "raw_pose", "raw_detail"):
+        arrays[name] = np.zeros_like(arrays[name])
+    _write_raw(tmp_path / "still", {spec.key: {**members, "npz": encode_npz(arrays)}})
+    t = dataset_stats(tmp_path / "still")["table1"]
+    assert (t["Mouth movement"], t["Detailed shape"], t["Head pose"], t["In-the-wild"]) == ("no", "no", "no", "no")
+
+
+def test_shard_order_depends_on_keys_and_seed_only():
+    keys = [f"k{i}" for i in range(20)]
+    assert shard_order(keys, 0) == shard_order(list(reversed(keys)), 0)
+    assert shard_order(keys, 0) != shard_order(keys, 1) and sorted(shard_order(keys, 0)) == sorted(keys)

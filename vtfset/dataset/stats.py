@@ -1,0 +1,225 @@
+"""`vtfset stats DIR`: the dataset's row of the paper's Table 1, per-split counts, QA figures and
+histograms of clip length and head-pose range, read from the shards one sample at a time.
+
+Table 1's yes/no columns are decided from what the shards hold, not from what the pipeline meant
+to write:
+- mouth movement: at least half of the clips open and close the jaw by `moving_degrees` or more;
+- detailed shape: at least half of the clips carry a detail code that changes over time (mean std
+  over frames of its 128 values at least `moving_detail`);
+- head pose: at least half of the clips turn the head by `moving_degrees` or more (the largest
+  rotation away from the clip's mean head orientation);
+- in-the-wild: "yes" when no clip comes from generated video (json `synthetic`), "no" when all
+  do, "partly" otherwise.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from vtfset import __version__
+
+from .config import StatsConfig
+from .format import decode_npz
+from .shards import iter_tar_samples, read_index
+
+TABLE1_COLUMNS = ("Dataset", "Subjects", "Sentences", "Hours", "Mouth movement", "Detailed shape", "Head pose",
+                  "In-the-wild")
+PLOTS = {"clip_seconds": ("clip_length.png", "Clip length (s)"),
+         "pose_range_deg": ("head_pose_range.png", "Head rotation away from the clip's mean (degrees)")}
+
+
+def clip_motion(arrays: dict[str, np.ndarray]) -> dict[str, float]:
+    """A clip's motion figures: jaw opening range and head rotation range (degrees), detail std."""
+    pose = np.asarray(arrays["pose"], dtype=np.float64)
+    if len(pose) == 0:
+        return {"jaw_range_deg": 0.0, "pose_range_deg": 0.0, "detail_std": 0.0}
+    jaw = np.degrees(np.linalg.norm(pose[:, 3:6], axis=1))
+    head = Rotation.from_rotvec(pose[:, :3])
+    away = (head.mean().inv() * head).magnitude()
+    return {"jaw_range_deg": float(jaw.max() - jaw.min()), "pose_range_deg": float(np.degrees(away.max())),
+            "detail_std": float(np.asarray(arrays["detail"], dtype=np.float64).std(axis=0).mean())}
+
+
+def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: str | None = None) -> dict:
+    """Statistics of the dataset at root (json-ready). Streams the shards; keeps a few numbers per clip."""
+    root = Path(root)
+    index = read_index(root)
+    per_clip: list[dict] = []
+    splits: dict[str, dict] = {}
+    verdicts: Counter = Counter()
+    flags: Counter = Counter()
+    synthetic = Counter()
+    coefficients = Counter()
+    for entry in index["shards"]:
+        with open(root / entry["path"], "rb") as file:
+            for key, members in iter_tar_samples(file):
+                meta = json.loads(members["json"])
+                arrays = decode_npz(members["npz"])
+                seconds = meta["frames"] / meta["fps"]
+                figures = clip_motion(arrays)
+                per_clip.append({"seconds": seconds, **figures})
+                split = splits.setdefault(meta["split"], {"clips": 0, "subjects": set(), "seconds": 0.0,
+                                                          "frames": 0})
+                split["clips"] += 1
+                split["subjects"].add(meta["subject"])
+                split["seconds"] += seconds
+                split["frames"] += meta["frames"]
+                qa = meta.get("qa") or {}
+                verdicts[qa.get("verdict", "unreviewed")] += 1
+                flags.update(qa.get("flags") or [])
+                synthetic[bool(meta.get("synthetic", False))] += 1
+                coefficients[meta.get("coefficients")] += 1
+    subjects = set().union(*(s["subjects"] for s in splits.values())) if splits else set()
+    clips = len(per_clip)
+    hours = sum(c["seconds"] for c in per_clip) / 3600
+
+    def most(values: list[float], threshold: float) -> str:
+        return "yes" if values and np.mean(np.asarray(values) >= threshold) >= 0.5 else "no"
+
+    in_the_wild = "yes" if not synthetic[True] else ("no" if not synthetic[False] else "partly")
+    table1 = {
+        "Dataset": name or root.resolve().name,
+        "Subjects": len(subjects),
+        "Sentences": clips,
+        "Hours": round(hours, 2),
+        "Mouth movement": most([c["jaw_range_deg"] for c in per_clip], config.moving_degrees),
+        "Detailed shape": most([c["detail_std"] for c in per_clip], config.moving_detail),
+        "Head pose": most([c["pose_range_deg"] for c in per_clip], config.moving_degrees),
+        "In-the-wild": in_the_wild,
+    }
+    histograms = {}
+    for field in PLOTS:
+        values = np.asarray([c["seconds" if field == "clip_seconds" else field] for c in per_clip], dtype=np.float64)
+        if len(values):
+            counts, edges = np.histogram(values, bins=config.histogram_bins)
+            histograms[field] = {"counts": counts.tolist(), "edges": [round(e, 6) for e in edges.tolist()],
+                                 "min": float(values.min()), "median": float(np.median(values)),
+                                 "max": float(values.max())}
+    return {
+        "name": table1["Dataset"],
+        "vtfset_version": __version__,
+        "fingerprint": index.get("fingerprint", ""),
+        "table1": table1,
+        "splits": {s: {"subjects": len(v["subjects"]), "clips": v["clips"], "hours": round(v["seconds"] / 3600, 4),
+                       "frames": v["frames"]} for s, v in sorted(splits.items())},
+        "qa": {"verdicts": dict(sorted(verdicts.items())), "flags": dict(sorted(flags.items()))},
+        "coefficients": {str(k): v for k, v in sorted(coefficients.items(), key=lambda kv: str(kv[0]))},
+        "motion": {"jaw_range_deg_median": _median(per_clip, "jaw_range_deg"),
+                   "pose_range_deg_median": _median(per_clip, "pose_range_deg"),
+                   "detail_std_median": _median(per_clip, "detail_std")},
+        "histograms": histograms,
+    }
+
+
+def _median(rows: list[dict], field: str) -> float | None:
+    return float(np.median([r[field] for r in rows])) if rows else None
+
+
+def write_plots(stats: dict, out: str | Path) -> list[Path]:
+    """The histograms as PNG files in out (matplotlib's Agg backend: no display needed)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    for field, (filename, label) in PLOTS.items():
+        histogram = stats["histograms"].get(field)
+        if histogram is None:
+            continue
+        figure = Figure(figsize=(5, 3), dpi=100)
+        axes = figure.subplots()
+        edges = np.asarray(histogram["edges"])
+        axes.bar(edges[:-1], histogram["counts"], width=np.diff(edges), align="edge", edgecolor="black")
+        axes.set_xlabel(label)
+        axes.set_ylabel("clips")
+        axes.set_title(f"{stats['name']}: {sum(histogram['counts'])} clips")
+        figure.tight_layout()
+        path = out / filename
+        figure.savefig(path, metadata={"Software": None})
+        written.append(path)
+    return written
+
+
+def to_markdown(stats: dict) -> str:
+    """Table 1's row, the per-split counts and the QA figures as markdown."""
+    t = stats["table1"]
+    lines = ["| " + " | ".join(TABLE1_COLUMNS) + " |", "|" + "---|" * len(TABLE1_COLUMNS),
+             "| " + " | ".join(str(t[c]) for c in TABLE1_COLUMNS) + " |", "",
+             "| split | subjects | clips | hours | frames |", "|---|---|---|---|---|"]
+    for split, s in stats["splits"].items():
+        lines.append(f"| {split} | {s['subjects']} | {s['clips']} | {s['hours']:.4f} | {s['frames']} |")
+    verdicts = ", ".join(f"{k} {v}" for k, v in stats["qa"]["verdicts"].items()) or "none"
+    flags = ", ".join(f"{k} {v}" for k, v in stats["qa"]["flags"].items()) or "none"
+    lines += ["", f"QA verdicts: {verdicts}. QA flags: {flags}."]
+    for field, (filename, label) in PLOTS.items():
+        h = stats["histograms"].get(field)
+        if h:
+            lines.append(f"{label}: min {h['min']:.2f}, median {h['median']:.2f}, max {h['max']:.2f} "
+                         f"(histogram: {filename}).")
+    return "\n".join(lines) + "\n"
+
+
+def dataset_card(stats: dict, description: str = "", license: str = "", source: str = "") -> str:
+    """The dataset card of docs/data-format.md, filled in from the statistics."""
+    t = stats["table1"]
+    coefficient_kinds = ", ".join(stats["coefficients"]) or "none"
+    return f"""# Dataset card: {stats['name']}
+
+## Summary
+{description or '(what the dataset is and what it is for)'}
+
+| | |
+|---|---|
+| Subjects | {t['Subjects']} |
+| Sentences (clips) | {t['Sentences']} |
+| Hours | {t['Hours']} |
+| Mouth movement | {t['Mouth movement']} |
+| Detailed shape | {t['Detailed shape']} |
+| Head pose | {t['Head pose']} |
+| In-the-wild | {t['In-the-wild']} |
+| Coefficients | {coefficient_kinds} |
+| Format | vtfset WebDataset shards, docs/data-format.md (format version in index.json) |
+| Built with | vtfset {stats['vtfset_version']}, dataset fingerprint `{stats['fingerprint']}` |
+
+## Splits (subject-disjoint)
+{chr(10).join(f"- {s}: {v['subjects']} subjects, {v['clips']} clips, {v['hours']:.4f} h" for s, v in stats['splits'].items())}
+
+## Source videos and licence
+{source or '(where the videos come from, how they were selected)'}
+
+Licence: {license or '(the licence of the videos and of the derived coefficients)'}
+
+## Processing
+Faces cropped to 512x512 at 30 fps, audio 16 kHz mono; per-frame FLAME coefficients from the
+model pack named in each sample's json (`pack`), smoothed as recorded in `fingerprints`. QA
+verdicts: {', '.join(f"{k} {v}" for k, v in stats['qa']['verdicts'].items()) or 'none'}; flags:
+{', '.join(f"{k} {v}" for k, v in stats['qa']['flags'].items()) or 'none'}.
+
+## Known limitations
+(encoder accuracy on this material, subjects or conditions under-represented, known faults)
+
+## Ethics and consent
+(consent of the people shown, intended uses, uses to avoid)
+"""
+
+
+def write_stats(root: str | Path, out: str | Path | None = None, config: StatsConfig = StatsConfig(),
+                name: str | None = None) -> dict:
+    """stats.json, stats.md, card.md and the PNG histograms into out (default: root); returns the stats."""
+    from vtfset.workspace import atomic_write_bytes
+
+    out = Path(out) if out is not None else Path(root)
+    stats = dataset_stats(root, config, name)
+    write_plots(stats, out)
+    atomic_write_bytes(out / "stats.json", (json.dumps(stats, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(out / "stats.md", to_markdown(stats).encode())
+    atomic_write_bytes(out / "card.md", dataset_card(stats).encode())
+    return stats

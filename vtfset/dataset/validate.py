@@ -1,0 +1,269 @@
+"""`vtfset shards validate DIR`: every check a consumer relies on, streaming one sample at a time.
+
+Each shard is read once, as a stream, through a hash: its sha256 and size are compared with the
+index while its samples are checked, so memory holds one sample (plus a key and a subject per clip
+for the duplicate and leakage checks), whatever the dataset's size. Every problem names its shard
+and, where there is one, its key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import tarfile
+import zipfile
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import BinaryIO
+
+import av
+import numpy as np
+
+from .format import (AUDIO_EXTENSIONS, COEFFICIENT_KINDS, COEFFICIENTS, EXTENSIONS, FORMAT_VERSION,
+                     IDENTITY_WIDTHS, PER_FRAME_EXTRA, QA_VERDICTS, RAW_PREFIX, REQUIRED_META, SAMPLE_RATE,
+                     SampleError, check_key, decode_audio, decode_npz, expected_audio_samples)
+from .shards import INDEX, TarMemberError, iter_tar_samples, read_index
+
+AUDIO_TOLERANCE = 1  # samples: frames vs audio may differ by this rounding (docs/data-format.md)
+_TIME_TOLERANCE = 1e-9  # seconds
+
+
+@dataclass(frozen=True)
+class Problem:
+    shard: str  # relative to the dataset root; "index.json" for the index itself
+    key: str | None
+    kind: str  # index, checksum, size, tar, member, schema, array, nonfinite, audio, alignment, duplicate, leak
+    message: str
+
+    def __str__(self) -> str:
+        where = f"{self.shard}:{self.key}" if self.key else self.shard
+        return f"{where}: {self.kind}: {self.message}"
+
+
+class _HashingReader:
+    def __init__(self, file: BinaryIO):
+        self.file, self.sha256, self.size = file, hashlib.sha256(), 0
+
+    def read(self, n: int = -1) -> bytes:
+        data = self.file.read(n)
+        self.sha256.update(data)
+        self.size += len(data)
+        return data
+
+    def drain(self) -> None:
+        while self.read(1 << 20):
+            pass
+
+
+def validate(root: str | Path) -> list[Problem]:
+    return list(iter_problems(root))
+
+
+def iter_problems(root: str | Path) -> Iterator[Problem]:
+    root = Path(root)
+    try:
+        index = read_index(root)
+    except (OSError, ValueError) as e:
+        yield Problem(INDEX, None, "index", str(e))
+        return
+    if index.get("format_version") != FORMAT_VERSION:
+        yield Problem(INDEX, None, "index", f"format_version {index.get('format_version')!r}, "
+                                            f"expected {FORMAT_VERSION}")
+    listed = {entry["path"] for entry in index.get("shards", [])}
+    on_disk = {p.relative_to(root).as_posix() for p in root.glob("*/*.tar")}
+    for path in sorted(on_disk - listed):
+        yield Problem(path, None, "index", "shard on disk but not in the index")
+    keys: dict[str, str] = {}  # key -> shard it was first seen in
+    subject_splits: dict[str, dict[str, str]] = {}  # subject -> {split: first key seen there}
+    counts: dict[str, dict] = {}
+    for entry in index.get("shards", []):
+        shard, split = entry["path"], entry["split"]
+        if Path(shard).parent.name != split:
+            yield Problem(shard, None, "index", f"listed under split {split!r} but lies in folder "
+                                                f"{Path(shard).parent.name!r}")
+        path = root / shard
+        if not path.is_file():
+            yield Problem(shard, None, "index", "listed in the index but missing")
+            continue
+        tally = counts.setdefault(split, {"samples": 0, "subjects": set()})
+        samples = 0
+        with open(path, "rb") as file:
+            reader = _HashingReader(file)
+            try:
+                for key, members in iter_tar_samples(reader):
+                    samples += 1
+                    if key in keys:
+                        yield Problem(shard, key, "duplicate", f"key also in {keys[key]}")
+                    else:
+                        keys[key] = shard
+                    yield from check_sample(shard, split, key, members)
+                    meta = _meta(members)
+                    if meta is not None and isinstance(meta.get("subject"), str):
+                        subject = meta["subject"]
+                        tally["subjects"].add(subject)
+                        subject_splits.setdefault(subject, {}).setdefault(split, key)
+            except (tarfile.TarError, TarMemberError, EOFError) as e:
+                yield Problem(shard, None, "tar", f"unreadable after {samples} sample(s): {e}")
+            reader.drain()
+        tally["samples"] += samples
+        if reader.size != entry.get("bytes"):
+            yield Problem(shard, None, "size", f"{reader.size} bytes, the index says {entry.get('bytes')}")
+        if reader.sha256.hexdigest() != entry.get("sha256"):
+            yield Problem(shard, None, "checksum", f"sha256 {reader.sha256.hexdigest()}, the index says "
+                                                   f"{entry.get('sha256')}")
+        if samples != entry.get("samples"):
+            yield Problem(shard, None, "index", f"{samples} sample(s), the index says {entry.get('samples')}")
+    for subject, splits in sorted(subject_splits.items()):
+        if len(splits) > 1:
+            where = ", ".join(f"{split} (e.g. {key})" for split, key in sorted(splits.items()))
+            yield Problem(INDEX, None, "leak", f"subject {subject!r} is in {len(splits)} splits: {where}")
+    for split, summary in sorted(index.get("splits", {}).items()):
+        found = counts.get(split, {"samples": 0, "subjects": set()})
+        if summary.get("samples") != found["samples"]:
+            yield Problem(INDEX, None, "index", f"split {split!r}: {found['samples']} sample(s) in its shards, "
+                                                f"the index says {summary.get('samples')}")
+        if summary.get("subjects") != len(found["subjects"]):
+            yield Problem(INDEX, None, "index", f"split {split!r}: {len(found['subjects'])} subject(s) in its "
+                                                f"shards, the index says {summary.get('subjects')}")
+
+
+def _meta(members: dict[str, bytes]) -> dict | None:
+    try:
+        meta = json.loads(members["json"].decode("utf-8"))
+    except (KeyError, UnicodeDecodeError, ValueError):
+        return None
+    return meta if isinstance(meta, dict) else None
+
+
+def check_sample(shard: str, split: str, key: str, members: dict[str, bytes]) -> Iterator[Problem]:
+    """The problems of one sample of a shard of `split`."""
+    def problem(kind: str, message: str) -> Problem:
+        return Problem(shard, key, kind, message)
+
+    try:
+        check_key(key)
+    except SampleError as e:
+        yield problem("member", str(e))
+    unknown = sorted(set(members) - set(EXTENSIONS))
+    if unknown:
+        yield problem("member", f"unknown member extension(s) {unknown}, expected some of {EXTENSIONS}")
+    for extension in ("json", "npz"):
+        if extension not in members:
+            yield problem("schema", f"no .{extension} member")
+    audio_members = [ext for ext in AUDIO_EXTENSIONS if ext in members]
+    if len(audio_members) != 1:
+        yield problem("schema", f"audio members {audio_members}, expected exactly one of {AUDIO_EXTENSIONS}")
+    if "json" not in members:
+        return
+    try:
+        meta = json.loads(members["json"].decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as e:
+        yield problem("schema", f"json does not parse ({e})")
+        return
+    if not isinstance(meta, dict):
+        yield problem("schema", "json is not an object")
+        return
+    missing = [name for name in REQUIRED_META if name not in meta]
+    if missing:
+        yield problem("schema", f"json lacks {missing}")
+    if meta.get("key") != key:
+        yield problem("schema", f"json key {meta.get('key')!r} differs from the member key")
+    if meta.get("split") != split:
+        yield problem("schema", f"json split {meta.get('split')!r} in a shard of split {split!r}")
+    if meta.get("sample_rate") != SAMPLE_RATE:
+        yield problem("schema", f"sample_rate {meta.get('sample_rate')!r}, expected {SAMPLE_RATE}")
+    if meta.get("coefficients") not in COEFFICIENT_KINDS:
+        yield problem("schema", f"coefficients {meta.get('coefficients')!r}, expected one of {COEFFICIENT_KINDS}")
+    if (meta.get("qa") or {}).get("verdict") not in QA_VERDICTS:
+        yield problem("schema", f"qa.verdict {(meta.get('qa') or {}).get('verdict')!r}, expected one of {QA_VERDICTS}")
+    elif meta["qa"]["verdict"] == "rejected":
+        yield problem("schema", "a clip rejected in QA is in a shard")
+    fps, frames = meta.get("fps"), meta.get("frames")
+    fps_ok = isinstance(fps, (int, float)) and fps > 0
+    frames_ok = isinstance(frames, int) and frames >= 0
+    if not fps_ok:
+        yield problem("schema", f"fps {fps!r}, expected a positive number")
+    if not frames_ok:
+        yield problem("schema", f"frames {frames!r}, expected a non-negative integer")
+    if fps_ok and frames_ok and isinstance(meta.get("audio_samples"), int):
+        expected = expected_audio_samples(frames, fps, SAMPLE_RATE)
+        if abs(meta["audio_samples"] - expected) > AUDIO_TOLERANCE:
+            yield problem("alignment", f"audio_samples {meta['audio_samples']} for {frames} frames at {fps:g} fps, "
+                                       f"expected {expected} (+-{AUDIO_TOLERANCE})")
+
+    if "npz" in members:
+        try:
+            arrays = decode_npz(members["npz"])
+        except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
+            yield problem("array", f"npz does not load ({e})")
+        else:
+            yield from (problem(kind, message) for kind, message in
+                        check_arrays(arrays, frames if frames_ok else None, fps if fps_ok else None,
+                                     meta.get("coefficients")))
+    if len(audio_members) == 1:
+        extension = audio_members[0]
+        try:
+            audio, rate = decode_audio(members[extension], extension)
+        except (SampleError, EOFError) as e:
+            yield problem("audio", f".{extension} does not decode ({e})")
+        else:
+            if rate != SAMPLE_RATE:
+                yield problem("audio", f".{extension} at {rate} Hz, expected {SAMPLE_RATE}")
+            if len(audio) != meta.get("audio_samples"):
+                yield problem("alignment", f".{extension} holds {len(audio)} samples, json audio_samples "
+                                           f"{meta.get('audio_samples')!r}")
+            if not np.all(np.isfinite(audio)):
+                yield problem("nonfinite", f".{extension} has NaN or Inf samples")
+    if "mp4" in members and frames_ok:
+        yield from (problem("member", m) for m in _check_mp4(members["mp4"], frames))
+
+
+def check_arrays(arrays: dict[str, np.ndarray], frames: int | None, fps: float | None,
+                 coefficients: str | None) -> Iterator[tuple[str, str]]:
+    """(kind, message) for each array that misses docs/data-format.md."""
+    n = frames if frames is not None else len(arrays.get("pose", ()))
+    expected: dict[str, tuple[tuple[int, ...], str]] = {}
+    for name, width in COEFFICIENTS.items():
+        expected[name] = ((n, width), "float32")
+    raw_present = [RAW_PREFIX + name for name in COEFFICIENTS if RAW_PREFIX + name in arrays]
+    if coefficients == "smoothed" or raw_present:
+        for name, width in COEFFICIENTS.items():
+            expected[RAW_PREFIX + name] = ((n, width), "float32")
+    for name, width in IDENTITY_WIDTHS.items():
+        expected[name] = ((width,), "float32")
+    for name, (trailing, dtype) in PER_FRAME_EXTRA.items():
+        expected[name] = ((n, *trailing), dtype)
+    for name, (shape, dtype) in expected.items():
+        if name not in arrays:
+            yield "array", f"npz lacks {name} ({dtype} {shape})"
+            continue
+        value = arrays[name]
+        if value.shape != shape or value.dtype != np.dtype(dtype):
+            yield "array", f"{name} is {value.dtype} {value.shape}, expected {dtype} {shape}"
+            continue
+        finite = np.isfinite(value.reshape(value.shape[0], -1)).all(axis=1) if value.size else np.ones(0, bool)
+        if not finite.all():
+            yield "nonfinite", f"{name} has NaN or Inf (first at row {int(np.flatnonzero(~finite)[0])})"
+    extra = sorted(set(arrays) - set(expected))
+    if extra:
+        yield "array", f"npz has arrays the format does not define: {extra}"
+    time = arrays.get("time")
+    if fps is not None and time is not None and time.shape == (n,) and n:
+        error = np.abs(time - np.arange(n) / fps).max()
+        if error > _TIME_TOLERANCE:
+            yield "array", f"time is off i / fps by up to {error:.3g} s (fps {fps:g})"
+
+
+def _check_mp4(data: bytes, frames: int) -> Iterator[str]:
+    try:
+        with av.open(io.BytesIO(data)) as container:
+            if not container.streams.video:
+                yield "mp4 has no video stream"
+                return
+            stream = container.streams.video[0]
+            if stream.frames and stream.frames != frames:
+                yield f"mp4 has {stream.frames} frames, json frames {frames}"
+    except av.error.FFmpegError as e:
+        yield f"mp4 does not open ({e})"
