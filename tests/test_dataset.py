@@ -494,3 +494,44 @@ def test_shard_order_depends_on_keys_and_seed_only():
     keys = [f"k{i}" for i in range(20)]
     assert shard_order(keys, 0) == shard_order(list(reversed(keys)), 0)
     assert shard_order(keys, 0) != shard_order(keys, 1) and sorted(shard_order(keys, 0)) == sorted(keys)
+
+
+# --- truth shards ----------------------------------------------------------------------------------
+
+def test_truth_shards_of_a_tiny_synth_corpus(tmp_path):
+    from vtfset.dataset.from_truth import write_truth_shards
+    from vtfset.heads.camera import crop_to_pixels, project_orthographic
+    from vtfset.heads.standin import load_standin
+    from vtfset.synth.corpus import CorpusConfig, write_corpus
+    from vtfset.synth.truth import load_truth
+
+    corpus = tmp_path / "corpus"
+    write_corpus(corpus, CorpusConfig(subjects=3, utterances=1, size=(192, 112), seconds=(1.0, 1.0)))
+    shards = write_truth_shards(corpus, tmp_path / "shards", RATIOS, seed=0)
+    assert sorted(s.split for s in shards) == ["test", "train", "val"]
+    assert validate(tmp_path / "shards") == []
+    samples = {s["__key__"]: s for s in iter_samples(tmp_path / "shards")}
+    assert sorted(samples) == ["synth-s001-u01-c00", "synth-s002-u01-c00", "synth-s003-u01-c00"]
+
+    head = load_standin().head
+    for key, sample in samples.items():
+        truth, meta = load_truth(corpus / "truth" / f"{key[:-4]}.npz")
+        assert sample["json"]["coefficients"] == "truth" and sample["json"]["synthetic"] is True
+        assert sample["json"]["subject"] == meta["subject_id"] and sample["json"]["source"] == meta["video"]
+        for name in ("shape", "tex", "exp", "pose", "cam", "light", "detail"):
+            assert np.array_equal(sample["npz"][name], truth[name]), name
+        assert not any(name.startswith("raw_") for name in sample["npz"])
+        assert np.array_equal(sample["npz"]["identity_shape"], truth["shape"][0])
+        # The audio is the video's track on the frames' grid: as long as the frames, and speech-loud.
+        assert len(sample["audio"]) == round(meta["frames"] * SAMPLE_RATE / meta["fps"])
+        assert 0.01 < np.sqrt(np.mean(sample["audio"] ** 2)) < 0.7
+        # The camera projects the head's five landmarks where the crop-space landmarks are.
+        frames = [0, len(truth["pose"]) - 1]
+        vertices = head.vertices(truth["shape"][frames], truth["exp"][frames], truth["pose"][frames])
+        points = head.landmarks5.locate(vertices)
+        projected = crop_to_pixels(project_orthographic(points, truth["cam"][frames])[..., :2], 512) - 0.5
+        assert np.abs(projected - sample["npz"]["landmarks"][frames]).max() < 0.05
+
+    rebuilt = write_truth_shards(corpus, tmp_path / "again", RATIOS, seed=0)
+    assert [s.sha256 for s in rebuilt] == [s.sha256 for s in shards]
+    assert dataset_stats(tmp_path / "shards")["table1"]["In-the-wild"] == "no"

@@ -108,14 +108,19 @@ def write_truth_shards(corpus_dir: str | Path, out_root: str | Path, ratios: dic
     sizes = split_sizes(subjects, assignment)
     fingerprint = hashlib.sha256("".join(sorted(digest for *_, digest in truths.values())).encode()
                                  + repr((sorted(ratios.items()), seed, balance)).encode()).hexdigest()
-    write_index(out_root, shards, {"source": "truth", "corpus": str(corpus_dir), "split_sizes": sizes},
+    write_index(out_root, shards, {"source": "truth", "split_sizes": sizes},
                 fingerprint)
     return shards
 
 
 def _sample(corpus_dir: Path, row, key: str, split: str, arrays: dict[str, np.ndarray], meta: dict,
             digest: str, config: SampleConfig) -> dict[str, bytes]:
-    video_path = corpus_dir / row.path
+    video_path = Path(row.path) if Path(row.path).is_absolute() else corpus_dir / row.path
+    # As the manifest gives it (relative to the corpus), so the bytes do not depend on where the corpus lies.
+    try:
+        source = video_path.resolve().relative_to(corpus_dir.resolve()).as_posix()
+    except ValueError:
+        source = str(row.path)
     n, fps = int(meta["frames"]), float(meta["fps"])
     g0, g1 = sample_range(0, n, fps, SAMPLE_RATE)
     audio, _padded = read_span(video_path, first_frame_time(video_path), g0, g1, SAMPLE_RATE)
@@ -124,7 +129,7 @@ def _sample(corpus_dir: Path, row, key: str, split: str, arrays: dict[str, np.nd
     landmarks = _apply(transform, arrays["landmarks5"].astype(np.float64) - 0.5)
     sample_meta = {
         "key": key, "video_id": row.video_id, "clip_id": key, "subject": row.subject_id, "split": split,
-        "fps": fps, "sample_rate": SAMPLE_RATE, "start_s": 0.0, "end_s": n / fps, "source": row.path,
+        "fps": fps, "sample_rate": SAMPLE_RATE, "start_s": 0.0, "end_s": n / fps, "source": source,
         "pack": {"name": "truth", "head": meta.get("head")},
         "fingerprints": {"truth": digest}, "qa": {"verdict": "unreviewed", "flags": []},
         "coefficients": "truth", "synthetic": True, "license": row.license,

@@ -86,7 +86,7 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
         "Dataset": name or root.resolve().name,
         "Subjects": len(subjects),
         "Sentences": clips,
-        "Hours": round(hours, 2),
+        "Hours": round(hours, 2) if hours >= 1 else round(hours, 4),
         "Mouth movement": most([c["jaw_range_deg"] for c in per_clip], config.moving_degrees),
         "Detailed shape": most([c["detail_std"] for c in per_clip], config.moving_detail),
         "Head pose": most([c["pose_range_deg"] for c in per_clip], config.moving_degrees),
@@ -106,7 +106,7 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
         "fingerprint": index.get("fingerprint", ""),
         "table1": table1,
         "splits": {s: {"subjects": len(v["subjects"]), "clips": v["clips"], "hours": round(v["seconds"] / 3600, 4),
-                       "frames": v["frames"]} for s, v in sorted(splits.items())},
+                       "frames": v["frames"]} for s, v in sorted(splits.items(), key=lambda kv: _split_rank(kv[0]))},
         "qa": {"verdicts": dict(sorted(verdicts.items())), "flags": dict(sorted(flags.items()))},
         "coefficients": {str(k): v for k, v in sorted(coefficients.items(), key=lambda kv: str(kv[0]))},
         "motion": {"jaw_range_deg_median": _median(per_clip, "jaw_range_deg"),
@@ -114,6 +114,11 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
                    "detail_std_median": _median(per_clip, "detail_std")},
         "histograms": histograms,
     }
+
+
+def _split_rank(split: str) -> tuple[int, str]:
+    order = ("train", "val", "test")
+    return (order.index(split) if split in order else len(order), split)
 
 
 def _median(rows: list[dict], field: str) -> float | None:
