@@ -1,0 +1,351 @@
+"""The VividTalker trainer: features, VQ-VAE, the window transformer's mask, training, resume,
+eval, animate, and its errors. Tiny sizes throughout (the whole file runs in well under a minute)."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import av
+import numpy as np
+import pytest
+import torch
+
+from vtfset.trainer import checkpoint
+from vtfset.trainer.animate import animate, read_audio
+from vtfset.trainer.commands import add_commands
+from vtfset.trainer.config import (FeatureConfig, OptimConfig, TransformerConfig, VQConfig, load_config, preset)
+from vtfset.trainer.errors import TrainerError
+from vtfset.trainer.eval import evaluate
+from vtfset.trainer.features import group_windows, log_mel_frames, mel_filterbank
+from vtfset.trainer.synthetic import SyntheticConfig, synthetic_samples
+from vtfset.trainer.train import train
+from vtfset.trainer.vqvae import MotionVQVAE, Quantizer
+from vtfset.trainer.window import FrameTransformer, WindowTransformer, window_mask
+
+W = 12
+
+
+def tiny(ablation: str = "full", epochs: int = 2, **changes):
+    base = preset("tiny", ablation)
+    return dataclasses.replace(
+        base, vqvae=VQConfig(d_model=16, layers=1, heads=2, codebook_size=32, code_dim=8),
+        transformer=TransformerConfig(d_model=16, layers=1, heads=2, dropout=0.1),
+        vqvae_optim=OptimConfig(epochs=epochs, batch_size=16, learning_rate=3e-3),
+        transformer_optim=OptimConfig(epochs=epochs, batch_size=16, learning_rate=3e-3), **changes)
+
+
+@pytest.fixture(scope="module")
+def samples():
+    return synthetic_samples(SyntheticConfig(subjects=4, utterances=2, seconds=(2.0, 2.5), test_subjects=1,
+                                             val_subjects=0))
+
+
+@pytest.fixture(scope="module")
+def run(samples, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run")
+    train(samples, tiny(epochs=4), out, log=lambda line: None)
+    return out
+
+
+# ---- features ----
+
+def test_log_mel_is_aligned_to_frame_times_not_a_rounded_hop():
+    config = FeatureConfig()
+    rate, fps = config.sample_rate, config.fps
+    audio = np.zeros(rate * 20, np.float32)  # 20 s: a rounded hop (533) would drift by 0.6 frames here
+    bursts = [15, 300, 590]
+    for frame in bursts:
+        centre = round(frame / fps * rate)
+        t = np.arange(-160, 160)
+        audio[centre + t] = 0.5 * np.sin(2 * np.pi * 1000 * t / rate) * np.hanning(320)
+    mel = log_mel_frames(audio, 600, config)
+    assert mel.shape == (600, 80) and mel.dtype == np.float32
+    energy = mel.sum(1)
+    for frame in bursts:
+        assert int(np.argmax(energy[frame - 5:frame + 6])) == 5, frame
+    # Past the end of the audio, frames read silence (the log floor).
+    assert np.allclose(log_mel_frames(audio[:rate], 40, config)[35:], np.log(config.log_floor))
+
+
+def test_mel_filterbank_covers_the_band_with_unit_area_filters():
+    config = FeatureConfig()
+    bank = mel_filterbank(config).numpy()
+    assert bank.shape == (80, config.n_fft // 2 + 1) and (bank >= 0).all()
+    step = config.sample_rate / config.n_fft
+    assert np.allclose(bank.sum(1)[10:] * step, 1.0, rtol=0.1)  # the narrow low filters fall between bins
+    assert (bank.sum(0)[2:-10] > 0).all()
+
+
+def test_group_windows_pads_the_last_window():
+    x = np.arange(30, dtype=np.float32).reshape(30, 1)
+    windows = group_windows(x, W)
+    assert windows.shape == (3, W, 1) and windows[2, -1, 0] == 29.0
+    assert group_windows(x, W, pad_value=-1.0)[2, -1, 0] == -1.0
+
+
+# ---- the VQ-VAE ----
+
+def test_quantizer_straight_through_passes_the_gradient_unchanged():
+    torch.manual_seed(0)
+    quantizer = Quantizer(VQConfig(codebook_size=16, code_dim=4))
+    quantizer.eval()  # no data-dependent initialisation: the codebook stays as made
+    z_e = torch.randn(3, W, 4, requires_grad=True)
+    z_q, loss, idx = quantizer(z_e)
+    assert torch.allclose(z_q.detach(), quantizer.codebook[idx].detach(), atol=1e-6)  # forward: the codes
+    upstream = torch.randn_like(z_q)
+    (z_q * upstream).sum().backward()
+    assert torch.allclose(z_e.grad, upstream)  # backward: identity
+    assert quantizer.codebook.grad is None  # the straight-through path gives the codebook nothing
+    loss.backward()
+    assert quantizer.codebook.grad is not None and quantizer.codebook.grad.abs().sum() > 0
+
+
+def test_vqvae_shapes_and_commitment_weight():
+    torch.manual_seed(0)
+    config = VQConfig(d_model=16, layers=1, heads=2, codebook_size=32, code_dim=8, beta=0.25)
+    vq = MotionVQVAE(181, W, config)
+    x = torch.randn(5, W, 181)
+    reconstruction, rec, vq_loss, idx = vq(x)
+    assert reconstruction.shape == x.shape and idx.shape == (5, W)
+    z_e = vq.encode(x)
+    z_q = vq.quantizer.codebook[vq.quantizer.indices(z_e)]
+    assert torch.allclose(vq_loss, 1.25 * torch.mean((z_e - z_q) ** 2), rtol=1e-4)  # codebook + beta commitment
+
+
+def test_ema_codebook_moves_towards_its_assignments_and_resets_dead_codes():
+    torch.manual_seed(0)
+    quantizer = Quantizer(VQConfig(codebook_size=8, code_dim=2, ema=True, ema_decay=0.5))
+    quantizer.train()
+    data = torch.tensor([[5.0, 5.0]]).expand(1, 40, 2) + 0.01 * torch.randn(1, 40, 2)
+    for _ in range(5):
+        quantizer(data)
+    used, perplexity = quantizer.usage_stats()
+    assert 1 <= used <= 8 and 1.0 <= perplexity <= used
+    assert not quantizer.codebook.requires_grad
+    far = torch.full((1, 1, 2), -9.0)
+    quantizer.reset_usage()
+    quantizer.usage[0] = 1
+    assert quantizer.reset_dead_codes(far) == 7
+    assert torch.allclose(quantizer.codebook[1:], torch.full((7, 2), -9.0), atol=0.01)
+
+
+# ---- the window transformer and its mask ----
+
+def _window_model(seed=0):
+    torch.manual_seed(seed)
+    return WindowTransformer(code_dim=8, n_mels=80, window=W,
+                             config=TransformerConfig(d_model=32, layers=3, heads=4, dropout=0.0)).eval()
+
+
+def test_window_mask_forbids_motion_tokens_attending_to_audio_tokens():
+    allowed = window_mask(W)
+    assert allowed.shape == (2 * W, 2 * W)
+    assert not allowed[W:, :W].any()  # motion -> audio: masked
+    assert allowed[:W].all() and allowed[W:, W:].all()  # audio -> all, motion -> motion: full attention
+    model = _window_model()
+    audio, latents = torch.randn(2, W, 80), torch.randn(2, W, 8)
+    predicted, attention = model(audio, latents, return_attention=True)
+    assert predicted.shape == (2, W, 8) and len(attention) == 3
+    for weights in attention:
+        assert weights.shape == (2, 4, 2 * W, 2 * W)
+        assert torch.all(weights[:, :, W:, :W] == 0)
+        assert torch.all(weights[:, :, :W, :W] > 0) and torch.all(weights[:, :, :W, W:] > 0)
+        assert torch.allclose(weights.sum(-1), torch.ones(2, 4, 2 * W))
+
+
+def test_motion_positions_never_see_the_audio_in_any_layer():
+    model = _window_model()
+    captured = []
+    for block in model.blocks:
+        block.register_forward_hook(lambda module, inputs, output: captured.append(output[0]))
+    audio = torch.randn(1, W, 80, requires_grad=True)
+    latents = torch.randn(1, W, 8, requires_grad=True)
+    model(audio, latents)
+    for hidden in captured:  # every layer's motion positions: no gradient path to the audio
+        (grad,) = torch.autograd.grad(hidden[:, W:].sum(), audio, retain_graph=True)
+        assert torch.all(grad == 0)
+    (grad_audio,) = torch.autograd.grad(captured[-1][:, :W].sum(), audio, retain_graph=True)
+    assert grad_audio.abs().sum() > 0  # the audio positions do read the audio
+    captured.clear()
+    first = model(audio.detach(), latents.detach())
+    motion_hidden = [h[:, W:].clone() for h in captured]
+    captured.clear()
+    second = model(audio.detach() + torch.randn_like(audio), latents.detach())
+    for before, hidden in zip(motion_hidden, captured):
+        assert torch.equal(before, hidden[:, W:])
+    assert not torch.allclose(first, second)  # the prediction follows the audio...
+    third = model(audio.detach(), latents.detach() + torch.randn_like(latents))
+    assert not torch.allclose(first, third)  # ...and the current window's motion
+
+
+def test_frame_transformer_is_causal():
+    torch.manual_seed(0)
+    model = FrameTransformer(8, 80, 24, TransformerConfig(d_model=16, layers=2, heads=2, dropout=0.0)).eval()
+    audio, previous = torch.randn(1, 24, 80), torch.randn(1, 24, 8)
+    base = model(audio, previous)
+    later = audio.clone()
+    later[:, 10:] += 1.0
+    changed = model(later, previous)
+    assert torch.allclose(base[:, :10], changed[:, :10], atol=1e-6) and not torch.allclose(base[:, 10:], changed[:, 10:])
+
+
+# ---- training, resume, eval ----
+
+def _log_records(run: Path) -> list[dict]:
+    return [json.loads(line) for line in (run / "train-log.jsonl").read_text().splitlines()]
+
+
+def test_tiny_training_reduces_both_losses(run):
+    records = _log_records(run)
+    vq = [r for r in records if r["stage"] == "vqvae"]
+    tr = [r for r in records if r["stage"] == "transformer"]
+    assert len(vq) == 4 and len(tr) == 4
+    for key in ("pose_rec", "mouth_rec"):
+        assert vq[-1][key] < vq[0][key], key
+    for key in ("pose_coef", "mouth_coef", "mouth_latent"):
+        assert tr[-1][key] < tr[0][key], key
+    assert vq[-1]["mouth_codes_used"] > 1 and vq[-1]["windows_per_s"] > 0 and vq[-1]["peak_memory_mb"] > 0
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
+        *(f"transformer-epoch-{e:04d}.pt" for e in range(1, 5)), *(f"vqvae-epoch-{e:04d}.pt" for e in range(1, 5))]
+
+
+class Killed(Exception):
+    pass
+
+
+@pytest.mark.parametrize("ablation", ["full", "wo-both"])
+def test_interrupted_training_resumes_to_identical_weights(samples, tmp_path, ablation):
+    config = tiny(ablation, epochs=2)
+    whole = train(samples, config, tmp_path / "whole", log=lambda line: None)
+
+    def kill_at(stage, epoch):
+        def hook(s, e, step):
+            if (s, e, step) == (stage, epoch, 1):
+                raise Killed
+        return hook
+
+    broken = tmp_path / "broken"
+    with pytest.raises(Killed):  # mid-epoch in the VQ-VAE stage (nothing checkpointed yet)...
+        train(samples, config, broken, log=lambda line: None, on_step=kill_at("vqvae", 0))
+    with pytest.raises(Killed):  # ...then mid-epoch in the transformer stage, after its first epoch
+        train(samples, config, broken, log=lambda line: None, on_step=kill_at("transformer", 1))
+    lines = []
+    resumed = train(samples, config, broken, log=lines.append)
+    assert any("resuming after epoch 1" in line for line in lines)
+    a = checkpoint.load(whole)["model"]
+    b = checkpoint.load(resumed)["model"]
+    assert a.keys() == b.keys()
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_eval_reports_metrics_and_baselines(run, samples):
+    report = evaluate(run, samples, split="test")
+    assert report["subjects"] == ["synth-s004"] and report["clips"] == 2
+    for name in ("model", "mean_motion", "nearest_neighbour"):
+        row = report[name]
+        for key in ("pose_l2", "mouth_l2", "jaw_l2", "detail_l2", "frechet", "diversity", "audio_jaw_r"):
+            assert np.isfinite(row[key]), (name, key)
+    assert report["mean_motion"]["diversity"] == 0.0 and report["mean_motion"]["audio_jaw_r"] == 0.0
+    assert report["real"]["audio_jaw_r"] > 0.5  # the synthetic jaw follows the audio
+
+
+# ---- animate ----
+
+def _write_mp3(path: Path, seconds: float, rate: int = 44100) -> None:
+    t = np.arange(int(seconds * rate)) / rate
+    left = 0.3 * np.sin(2 * np.pi * 220 * t) * (0.5 + 0.5 * np.sin(2 * np.pi * 4 * t))
+    right = 0.3 * np.sin(2 * np.pi * 330 * t)
+    stereo = np.stack([left, right]).astype(np.float32)
+    with av.open(str(path), "w") as container:
+        stream = container.add_stream("libmp3lame", rate=rate, layout="stereo")
+        step = 1152
+        for start in range(0, stereo.shape[1], step):
+            frame = av.AudioFrame.from_ndarray(np.ascontiguousarray(stereo[:, start:start + step]), format="fltp",
+                                               layout="stereo")
+            frame.sample_rate, frame.pts = rate, start
+            for packet in stream.encode(frame):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+
+
+def test_animate_a_stereo_mp3_writes_a_playable_mp4_with_audio(run, tmp_path):
+    seconds = 1.5
+    mp3 = tmp_path / "speech.mp3"
+    _write_mp3(mp3, seconds)
+    audio = read_audio(mp3, 16000)
+    assert abs(len(audio) / 16000 - seconds) < 0.06  # the mp3 decoder's padding is trimmed
+    video, npz = animate(run, mp3, tmp_path / "out" / "speech.mp4")
+    with np.load(npz) as arrays:
+        frames = len(arrays["pose"])
+        assert arrays["pose"].shape == (frames, 6) and arrays["exp"].shape == (frames, 50)
+        assert arrays["detail"].shape == (frames, 128) and abs(frames - seconds * 30) <= 2
+    with av.open(str(video)) as container:
+        assert container.streams.video[0].codec_context.name == "h264"
+        assert container.streams.audio[0].codec_context.name == "aac"
+        decoded = sum(1 for _ in container.decode(video=0))
+    with av.open(str(video)) as container:
+        samples = sum(f.samples for f in container.decode(audio=0))
+        rate = container.streams.audio[0].rate
+    assert decoded == frames
+    assert abs(samples / rate - seconds) < 0.1
+
+
+# ---- errors and config ----
+
+def test_missing_and_corrupt_checkpoints_give_one_line_errors(run, tmp_path, samples):
+    broken = tmp_path / "broken-run"
+    broken.mkdir()
+    (broken / "run.json").write_text((run / "run.json").read_text())
+    with pytest.raises(TrainerError, match="model.pt: checkpoint missing"):
+        evaluate(broken, samples)
+    (broken / "model.pt").write_bytes(b"not a checkpoint at all")
+    with pytest.raises(TrainerError, match="model.pt: corrupt or unreadable checkpoint") as error:
+        evaluate(broken, samples)
+    assert "\n" not in str(error.value) and isinstance(error.value, ValueError)
+    truncated = tmp_path / "truncated-run"
+    truncated.mkdir()
+    (truncated / "run.json").write_text((run / "run.json").read_text())
+    (truncated / "model.pt").write_bytes((run / "model.pt").read_bytes()[:2000])
+    with pytest.raises(TrainerError, match="corrupt or unreadable"):
+        animate(truncated, tmp_path / "none.wav", tmp_path / "x.mp4")
+    with pytest.raises(TrainerError, match="not a trainer run"):
+        evaluate(tmp_path / "nowhere", samples)
+    # A corrupt epoch checkpoint stops a resume with the same kind of error.
+    resumed = tmp_path / "resume"
+    resumed.mkdir()
+    (resumed / "checkpoints").mkdir()
+    (resumed / "checkpoints" / "vqvae-epoch-0001.pt").write_bytes(b"\x00" * 64)
+    with pytest.raises(TrainerError, match="vqvae-epoch-0001.pt: corrupt"):
+        train(samples, tiny(), resumed, log=lambda line: None)
+
+
+def test_no_shards_is_a_clear_error(tmp_path):
+    parser = argparse.ArgumentParser()
+    add_commands(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["train", "--shards", str(tmp_path), "--config", "tiny", "--out", str(tmp_path / "r")])
+    with pytest.raises(TrainerError, match="no train shards"):
+        args.func(args)
+    args = parser.parse_args(["train", "--shards", str(tmp_path / "nope"), "--out", str(tmp_path / "r2")])
+    with pytest.raises(TrainerError, match="no such shard directory"):
+        args.func(args)
+
+
+def test_configs_presets_ablations_and_toml(tmp_path):
+    assert load_config("paper").vqvae.layers == 12 and load_config("paper").vqvae.heads == 8
+    assert load_config("paper").vqvae.codebook_size == 256 and load_config("paper").vqvae.code_dim == 256
+    assert load_config("tiny-wo-dis").disentangled is False and load_config("tiny-wo-wint").model == "frame"
+    path = tmp_path / "c.toml"
+    path.write_text('base = "paper"\nwindow = 8\n[vqvae]\nema = true\n')
+    config = load_config(path)
+    assert config.window == 8 and config.vqvae.ema and config.vqvae.layers == 12
+    path.write_text("[vqvae]\nlayerz = 3\n")
+    with pytest.raises(TrainerError, match="unknown key 'layerz'"):
+        load_config(path)
+    repo = Path(__file__).resolve().parent.parent / "pipelines"
+    for name in ("train-tiny", "train-paper", "train-tiny-wo-dis", "train-tiny-wo-wint", "train-tiny-wo-both"):
+        load_config(repo / f"{name}.toml")

@@ -1,0 +1,59 @@
+"""The trainer's commands: `train`, `eval`, `animate`. The CLI calls add_commands(subparsers);
+every handler returns an exit code and raises TrainerError (a ValueError) for a user error."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def add_commands(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("train", help="train the VividTalker model (VQ-VAEs, then the window transformer)")
+    p.add_argument("--shards", required=True, help="shard root (its train/ split is read)")
+    p.add_argument("--config", default="tiny", help="tiny, paper, <preset>-wo-dis|-wo-wint|-wo-both, or a .toml file")
+    p.add_argument("--out", required=True, help="run folder (resumed when it holds checkpoints)")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when present, else cpu)")
+    p.set_defaults(func=cmd_train)
+
+    p = subparsers.add_parser("eval", help="evaluate a run on a split, beside the mean-motion and retrieval baselines")
+    p.add_argument("--run", required=True)
+    p.add_argument("--shards", required=True)
+    p.add_argument("--split", default="test")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.set_defaults(func=cmd_eval)
+
+    p = subparsers.add_parser("animate", help="animate the stand-in head from an audio file with a trained run")
+    p.add_argument("--run", required=True)
+    p.add_argument("--audio", required=True, help="any audio file PyAV reads (wav, flac, mp3, m4a; any rate)")
+    p.add_argument("--out", required=True, help="output .mp4 (the coefficients go to the same name .npz)")
+    p.set_defaults(func=cmd_animate)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from vtfset.trainer.config import load_config
+    from vtfset.trainer.train import train
+
+    config = load_config(args.config)
+    started = time.perf_counter()
+    path = train(Path(args.shards), config, Path(args.out), log=lambda line: print(line, flush=True), device=args.device)
+    print(f"trained {config.name} in {time.perf_counter() - started:.0f} s: {path} "
+          f"(log {Path(args.out) / 'train-log.jsonl'}); evaluate with: vtfset eval --run {args.out} --shards {args.shards}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from vtfset.trainer.eval import evaluate, format_report
+
+    report = evaluate(Path(args.run), Path(args.shards), split=args.split)
+    print(json.dumps(report, indent=2, sort_keys=True) if args.json else format_report(report))
+    return 0
+
+
+def cmd_animate(args: argparse.Namespace) -> int:
+    from vtfset.trainer.animate import animate
+
+    video, npz = animate(Path(args.run), Path(args.audio), Path(args.out))
+    print(f"animated {args.audio}: video {video}, coefficients {npz}")
+    return 0

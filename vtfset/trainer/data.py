@@ -1,0 +1,147 @@
+"""From shard samples (SAMPLE.md dicts) to the trainer's per-clip arrays, and the training-set
+normalisation statistics that travel with a model.
+
+Motion is one 184-channel vector per frame, in this order:
+    global rotation 3 | jaw 3 | expression 50 | detail 128
+The pose stream is channels 0:3, the mouth stream 3:184 (jaw + exp + detail = 181). Each group is
+normalised by the training set: per channel the mean is removed, and the group is divided by one
+scale (its RMS deviation over all its channels), so channels keep their relative sizes inside a
+group (an expression component that hardly moves stays small) while groups with different units
+(radians, expression coefficients, detail codes) become comparable.
+"""
+
+from __future__ import annotations
+
+import glob
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vtfset.trainer.config import FeatureConfig
+from vtfset.trainer.errors import TrainerError
+from vtfset.trainer.features import log_mel_frames
+
+GROUPS: dict[str, slice] = {"global": slice(0, 3), "jaw": slice(3, 6), "exp": slice(6, 56), "detail": slice(56, 184)}
+N_MOTION = 184
+POSE_STREAM = slice(0, 3)
+MOUTH_STREAM = slice(3, 184)
+ALL_STREAM = slice(0, 184)
+
+
+@dataclass
+class Clip:
+    key: str
+    subject: str
+    split: str
+    motion: np.ndarray  # N x 184 float32, raw units
+    audio: np.ndarray  # 16 kHz mono float32
+    mel: np.ndarray  # N x n_mels float32, raw log-mel
+
+    @property
+    def frames(self) -> int:
+        return len(self.motion)
+
+
+def motion_from_npz(npz: dict[str, np.ndarray], where: str = "sample") -> np.ndarray:
+    """N x 184 motion from a sample's npz arrays (pose N x 6, exp N x 50, detail N x 128)."""
+    for name, width in (("pose", 6), ("exp", 50), ("detail", 128)):
+        if name not in npz:
+            raise TrainerError(f"{where}: npz lacks {name!r} (expected N x {width})")
+        if npz[name].ndim != 2 or npz[name].shape[1] != width:
+            raise TrainerError(f"{where}: npz {name!r} is {npz[name].shape}, expected N x {width}")
+    n = len(npz["pose"])
+    if len(npz["exp"]) != n or len(npz["detail"]) != n:
+        raise TrainerError(f"{where}: pose, exp and detail differ in frame count")
+    return np.concatenate([npz["pose"], npz["exp"], npz["detail"]], 1).astype(np.float32)
+
+
+def motion_to_arrays(motion: np.ndarray) -> dict[str, np.ndarray]:
+    """The inverse of motion_from_npz: pose N x 6, exp N x 50, detail N x 128."""
+    return {"pose": motion[:, :6].astype(np.float32), "exp": motion[:, 6:56].astype(np.float32),
+            "detail": motion[:, 56:].astype(np.float32)}
+
+
+def clip_from_sample(sample: dict, features: FeatureConfig) -> Clip:
+    key = str(sample.get("__key__", "?"))
+    meta = sample.get("json", {})
+    if int(sample.get("sample_rate", features.sample_rate)) != features.sample_rate:
+        raise TrainerError(f"sample {key}: audio at {sample['sample_rate']} Hz, expected {features.sample_rate}")
+    fps = float(meta.get("fps", features.fps))
+    if abs(fps - features.fps) > 1e-6:
+        raise TrainerError(f"sample {key}: {fps} fps, expected {features.fps}")
+    motion = motion_from_npz(sample["npz"], f"sample {key}")
+    audio = np.asarray(sample["audio"], np.float32).reshape(-1)
+    return Clip(key=key, subject=str(meta.get("subject", key)), split=str(meta.get("split", "train")),
+                motion=motion, audio=audio, mel=log_mel_frames(audio, len(motion), features))
+
+
+def iter_shard_samples(root: str | Path, split: str) -> Iterator[dict]:
+    """The samples of one split of a shard set (root/<split>/*.tar) through the dataset's reader."""
+    root = Path(root)
+    if not root.is_dir():
+        raise TrainerError(f"{root}: no such shard directory")
+    paths = sorted(glob.glob(str(root / split / "*.tar")))
+    if not paths:
+        raise TrainerError(f"{root}: no {split} shards (expected {root / split / (split + '-000000.tar')})")
+    try:
+        from vtfset.dataset.reader import iter_samples
+    except ImportError as e:
+        raise TrainerError(f"the shard reader vtfset.dataset.reader is not available ({e})") from None
+    yield from iter_samples(paths)
+
+
+def load_clips(samples_or_shards: str | Path | Iterable[dict], split: str, features: FeatureConfig) -> list[Clip]:
+    """Clips of a split: from a shard root, or from in-memory samples (those whose json split matches;
+    samples without a split count as train)."""
+    if isinstance(samples_or_shards, (str, Path)):
+        clips = [clip_from_sample(s, features) for s in iter_shard_samples(samples_or_shards, split)]
+        where = f"{samples_or_shards}/{split}"
+    else:
+        clips = [clip_from_sample(s, features) for s in samples_or_shards
+                 if str(s.get("json", {}).get("split", "train")) == split]
+        where = f"the given samples (split {split})"
+    if not clips:
+        raise TrainerError(f"{where}: no clips")
+    return sorted(clips, key=lambda c: c.key)
+
+
+@dataclass
+class Normaliser:
+    """Training-set statistics: motion per-channel mean and per-group scale, log-mel mean and std."""
+
+    motion_mean: np.ndarray  # 184
+    motion_scale: np.ndarray  # 184 (one value repeated over each group)
+    mel_mean: np.ndarray  # n_mels
+    mel_std: np.ndarray  # n_mels
+
+    @classmethod
+    def fit(cls, clips: list[Clip]) -> Normaliser:
+        motion = np.concatenate([c.motion for c in clips]).astype(np.float64)
+        mel = np.concatenate([c.mel for c in clips]).astype(np.float64)
+        mean = motion.mean(0)
+        scale = np.empty(N_MOTION)
+        for group in GROUPS.values():
+            rms = float(np.sqrt(np.mean((motion[:, group] - mean[group]) ** 2)))
+            scale[group] = max(rms, 1e-6)
+        return cls(motion_mean=mean.astype(np.float32), motion_scale=scale.astype(np.float32),
+                   mel_mean=mel.mean(0).astype(np.float32), mel_std=np.maximum(mel.std(0), 1e-3).astype(np.float32))
+
+    def motion(self, raw: np.ndarray) -> np.ndarray:
+        return ((raw - self.motion_mean) / self.motion_scale).astype(np.float32)
+
+    def unmotion(self, normalised: np.ndarray) -> np.ndarray:
+        return (normalised * self.motion_scale + self.motion_mean).astype(np.float32)
+
+    def mel(self, raw: np.ndarray) -> np.ndarray:
+        return ((raw - self.mel_mean) / self.mel_std).astype(np.float32)
+
+    def state_dict(self) -> dict[str, torch.Tensor]:
+        return {name: torch.from_numpy(np.asarray(getattr(self, name))) for name in
+                ("motion_mean", "motion_scale", "mel_mean", "mel_std")}
+
+    @classmethod
+    def from_state_dict(cls, state: dict[str, torch.Tensor]) -> Normaliser:
+        return cls(**{name: state[name].numpy() for name in ("motion_mean", "motion_scale", "mel_mean", "mel_std")})

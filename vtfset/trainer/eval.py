@@ -1,0 +1,98 @@
+"""`vtfset eval`: the run's predictions on a split against the real coefficients, beside two
+baselines that every figure has to beat:
+
+- mean motion: the training set's mean motion at every frame;
+- nearest neighbour: each window of w frames takes the motion of the training window whose
+  (normalised) log-mel features are closest in L2, a model-free audio-to-motion lookup.
+
+    report = evaluate("runs/tiny", "shards/", split="test")
+    report["model"]["mouth_l2"], report["mean_motion"]["mouth_l2"]
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterable
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vtfset.trainer import checkpoint
+from vtfset.trainer.data import Clip, Normaliser, load_clips
+from vtfset.trainer.features import audio_envelope, group_windows, log_mel_frames
+from vtfset.trainer.metrics import all_metrics, audio_jaw_correlation, diversity
+from vtfset.trainer.model import Talker
+
+
+def predict_clip(model: Talker, audio: np.ndarray, n_frames: int) -> np.ndarray:
+    """Raw motion (n_frames x 184) for 16 kHz mono audio."""
+    normaliser = model.normaliser
+    mel = normaliser.mel(log_mel_frames(audio, n_frames, model.config.features))
+    return normaliser.unmotion(model.predict(mel))
+
+
+class NearestNeighbour:
+    """Motion retrieval by audio: training windows indexed by their flattened log-mel features."""
+
+    def __init__(self, clips: list[Clip], normaliser: Normaliser, window: int) -> None:
+        keys, values = [], []
+        for clip in clips:
+            count = clip.frames // window
+            if count:
+                keys.append(normaliser.mel(clip.mel[:count * window]).reshape(count, -1))
+                values.append(clip.motion[:count * window].reshape(count, window, -1))
+        self.keys = torch.from_numpy(np.concatenate(keys))
+        self.values = np.concatenate(values)
+        self.window, self.normaliser = window, normaliser
+
+    def predict(self, mel_raw: np.ndarray) -> np.ndarray:
+        n = len(mel_raw)
+        query = torch.from_numpy(group_windows(self.normaliser.mel(mel_raw), self.window).reshape(-1, self.keys.shape[1]))
+        nearest = torch.cdist(query, self.keys).argmin(1).numpy()
+        return self.values[nearest].reshape(-1, self.values.shape[-1])[:n]
+
+
+def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], split: str = "test",
+             baselines: bool = True) -> dict:
+    """Metrics of the run's model (and the baselines) on a split; the training split feeds the
+    nearest-neighbour baseline."""
+    model = checkpoint.load_model(Path(run))
+    config = model.config
+    samples = samples_or_shards if isinstance(samples_or_shards, (str, Path)) else list(samples_or_shards)
+    clips = load_clips(samples, split, config.features)
+    real = [c.motion for c in clips]
+    envelopes = [audio_envelope(c.audio, c.frames, config.features) for c in clips]
+    fps = config.features.fps
+    report: dict = {"split": split, "clips": len(clips), "frames": int(sum(c.frames for c in clips)),
+                    "subjects": sorted({c.subject for c in clips}), "config": config.name}
+
+    normaliser = model.normaliser
+    scale = normaliser.motion_scale.astype(np.float64)  # the training set's group scales: one yardstick for all
+    started = time.perf_counter()
+    predicted = [normaliser.unmotion(model.predict(normaliser.mel(c.mel))) for c in clips]
+    seconds = time.perf_counter() - started
+    report["model"] = all_metrics(predicted, real, envelopes, fps, scale)
+    report["model"]["seconds"] = seconds
+    report["model"]["realtime_factor"] = report["frames"] / fps / max(seconds, 1e-9)
+    if baselines:
+        mean = [np.broadcast_to(normaliser.motion_mean, c.motion.shape).copy() for c in clips]
+        report["mean_motion"] = all_metrics(mean, real, envelopes, fps, scale)
+        train = load_clips(samples, "train", config.features)
+        retrieval = NearestNeighbour(train, normaliser, config.window)
+        report["nearest_neighbour"] = all_metrics([retrieval.predict(c.mel) for c in clips], real, envelopes, fps, scale)
+    report["real"] = {"diversity": diversity(real, scale)}
+    report["real"]["audio_jaw_r"], report["real"]["audio_jaw_lag_s"] = audio_jaw_correlation(real, envelopes, fps)
+    return report
+
+
+def format_report(report: dict) -> str:
+    columns = ["pose_l2", "mouth_l2", "jaw_l2", "lips_l2", "detail_l2", "frechet", "diversity", "audio_jaw_r"]
+    lines = [f"eval {report['config']} on {report['split']}: {report['clips']} clips, {report['frames']} frames, "
+             f"subjects {', '.join(report['subjects'])}",
+             f"{'':<18}" + "".join(f"{c:>12}" for c in columns)]
+    for name in ("model", "mean_motion", "nearest_neighbour", "real"):
+        if name in report:
+            row = report[name]
+            lines.append(f"{name:<18}" + "".join(f"{row[c]:>12.4f}" if c in row else f"{'':>12}" for c in columns))
+    return "\n".join(lines)

@@ -1,0 +1,96 @@
+"""Log-mel audio features aligned to the video frames by timestamps.
+
+The audio is 16 kHz and the motion 30 fps: 16000 / 30 = 533.3 samples per frame is not an
+integer, so a hop of 533 or 534 samples would drift from the frames (by a frame every ~18 s).
+Instead the spectrogram is computed on a fine, uniform grid (hop 160 samples, 10 ms, centred
+frames: STFT frame j is centred on sample j * hop) and each log-mel bin is linearly interpolated
+at the exact frame times t_i = i / fps. The STFT window (n_fft = 512 samples, 32 ms) is about one
+frame period long, so the interpolated vector describes the sound during that frame.
+
+    mel = log_mel_frames(audio, n_frames, FeatureConfig())     # N x 80
+    windows = group_windows(mel, 12)                            # ceil(N / 12) x 12 x 80
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+from vtfset.trainer.config import FeatureConfig
+
+
+def mel_filterbank(config: FeatureConfig) -> torch.Tensor:
+    """n_mels x (n_fft / 2 + 1) triangular filters, equally spaced on the HTK mel scale, each
+    normalised to unit area (Slaney's normalisation) so the bands' energies are comparable."""
+    def hz_to_mel(hz: np.ndarray) -> np.ndarray:
+        return 2595.0 * np.log10(1.0 + hz / 700.0)
+
+    def mel_to_hz(mel: np.ndarray) -> np.ndarray:
+        return 700.0 * (10.0 ** (mel / 2595.0) - 1.0)
+
+    bins = config.n_fft // 2 + 1
+    frequencies = np.linspace(0.0, config.sample_rate / 2, bins)
+    edges = mel_to_hz(np.linspace(hz_to_mel(np.array(config.f_min)), hz_to_mel(np.array(config.f_max)),
+                                  config.n_mels + 2))
+    lower, centre, upper = edges[:-2, None], edges[1:-1, None], edges[2:, None]
+    rising = (frequencies[None] - lower) / (centre - lower)
+    falling = (upper - frequencies[None]) / (upper - centre)
+    filters = np.maximum(0.0, np.minimum(rising, falling))
+    filters *= (2.0 / (upper - lower))
+    return torch.from_numpy(filters.astype(np.float32))
+
+
+def log_mel(audio: np.ndarray, config: FeatureConfig = FeatureConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """The log-mel spectrogram on the STFT grid: (T x n_mels float32, T frame-centre times in s)."""
+    signal = torch.as_tensor(np.asarray(audio, dtype=np.float32).reshape(-1))
+    if signal.numel() < config.n_fft // 2 + 1:  # reflect padding needs more samples than half a window
+        signal = torch.nn.functional.pad(signal, (0, config.n_fft // 2 + 1 - signal.numel()))
+    spectrum = torch.stft(signal, n_fft=config.n_fft, hop_length=config.hop_length, win_length=config.n_fft,
+                          window=torch.hann_window(config.n_fft), center=True, pad_mode="reflect",
+                          return_complex=True)
+    power = spectrum.abs() ** 2  # bins x T
+    mel = mel_filterbank(config) @ power
+    values = torch.log(torch.clamp(mel, min=config.log_floor)).T.contiguous().numpy()
+    times = np.arange(values.shape[0]) * config.hop_length / config.sample_rate
+    return values, times
+
+
+def log_mel_frames(audio: np.ndarray, n_frames: int, config: FeatureConfig = FeatureConfig()) -> np.ndarray:
+    """N x n_mels: the log-mel spectrogram interpolated at the frame times i / fps, i < n_frames.
+
+    Frames after the end of the audio (a clip's last partial window) read silence, the floor value.
+    """
+    values, times = log_mel(audio, config)
+    frame_times = np.arange(n_frames) / config.fps
+    out = np.empty((n_frames, config.n_mels), np.float32)
+    for band in range(config.n_mels):
+        out[:, band] = np.interp(frame_times, times, values[:, band], right=math.log(config.log_floor))
+    return out
+
+
+def group_windows(per_frame: np.ndarray, window: int, pad_value: float | None = None) -> np.ndarray:
+    """ceil(N / w) x w x C: consecutive windows of w frames; the last one is padded with pad_value
+    (or, when None, by repeating the last frame)."""
+    n = len(per_frame)
+    count = max(1, math.ceil(n / window))
+    padded = count * window - n
+    if padded:
+        fill = (np.full((padded,) + per_frame.shape[1:], pad_value, per_frame.dtype) if pad_value is not None
+                else np.repeat(per_frame[-1:], padded, axis=0))
+        per_frame = np.concatenate([per_frame, fill])
+    return per_frame.reshape((count, window) + per_frame.shape[1:])
+
+
+def audio_envelope(audio: np.ndarray, n_frames: int, config: FeatureConfig = FeatureConfig()) -> np.ndarray:
+    """N: the RMS level of the audio over each frame's span [t_i - 0.5/fps, t_i + 0.5/fps)."""
+    audio = np.asarray(audio, dtype=np.float64).reshape(-1)
+    out = np.zeros(n_frames)
+    half = 0.5 / config.fps
+    for i in range(n_frames):
+        a = max(0, round((i / config.fps - half) * config.sample_rate))
+        b = min(len(audio), round((i / config.fps + half) * config.sample_rate))
+        if b > a:
+            out[i] = math.sqrt(float(np.mean(audio[a:b] ** 2)))
+    return out

@@ -1,0 +1,99 @@
+"""The whole talker: the normalisation statistics, one VQ-VAE and one predictor per motion
+stream, and autoregressive inference from audio.
+
+Streams: `pose` (global rotation, channels 0:3) and `mouth` (jaw, exp, detail: 3:184); with
+disentangled = False (the w/o Dis. ablation) a single `motion` stream over all 184 channels.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import nn
+
+from vtfset.trainer.config import TrainConfig
+from vtfset.trainer.data import ALL_STREAM, MOUTH_STREAM, N_MOTION, POSE_STREAM, Normaliser
+from vtfset.trainer.errors import TrainerError
+from vtfset.trainer.vqvae import MotionVQVAE
+from vtfset.trainer.window import FrameTransformer, WindowTransformer
+
+
+def streams(config: TrainConfig) -> dict[str, slice]:
+    if config.disentangled:
+        return {"pose": POSE_STREAM, "mouth": MOUTH_STREAM}
+    return {"motion": ALL_STREAM}
+
+
+class Talker(nn.Module):
+    def __init__(self, config: TrainConfig, normaliser: Normaliser | None = None) -> None:
+        super().__init__()
+        if config.model == "frame" and config.frame_context % config.window:
+            raise TrainerError(f"config {config.name!r}: frame_context {config.frame_context} must be a multiple "
+                               f"of the window {config.window} (its predictions are decoded window by window)")
+        self.config = config
+        self.streams = streams(config)
+        n_mels = config.features.n_mels
+        self.vqvaes = nn.ModuleDict({name: MotionVQVAE(s.stop - s.start, config.window, config.vqvae)
+                                     for name, s in self.streams.items()})
+        code_dim = config.vqvae.code_dim
+        if config.model == "window":
+            predictors = {name: WindowTransformer(code_dim, n_mels, config.window, config.transformer)
+                          for name in self.streams}
+        else:
+            predictors = {name: FrameTransformer(code_dim, n_mels, config.frame_context, config.transformer)
+                          for name in self.streams}
+        self.predictors = nn.ModuleDict(predictors)
+        # The statistics are buffers, so they are saved and loaded with the weights.
+        self.register_buffer("motion_mean", torch.zeros(N_MOTION))
+        self.register_buffer("motion_scale", torch.ones(N_MOTION))
+        self.register_buffer("mel_mean", torch.zeros(n_mels))
+        self.register_buffer("mel_std", torch.ones(n_mels))
+        if normaliser is not None:
+            for name, value in normaliser.state_dict().items():
+                getattr(self, name).copy_(value)
+
+    @property
+    def normaliser(self) -> Normaliser:
+        return Normaliser.from_state_dict({name: getattr(self, name).detach().cpu() for name in
+                                           ("motion_mean", "motion_scale", "mel_mean", "mel_std")})
+
+    def rest_latents(self, name: str) -> torch.Tensor:
+        """w x code_dim: the quantized latents of a window of zero motion (a face at rest), where
+        inference starts."""
+        s = self.streams[name]
+        rest = ((0.0 - self.motion_mean[s]) / self.motion_scale[s]).expand(1, self.config.window, -1)
+        return self.vqvaes[name].latents(rest)[0]
+
+    @torch.no_grad()
+    def predict(self, mel: np.ndarray) -> np.ndarray:
+        """Normalised motion (N x 184) for normalised log-mel features (N x n_mels), autoregressively
+        from rest. N need not be a multiple of the window: the last window reads silence past the end."""
+        device = self.motion_mean.device
+        n = len(mel)
+        w = self.config.window
+        count = max(1, math.ceil(n / w))
+        silence = (math.log(self.config.features.log_floor) - self.mel_mean) / self.mel_std
+        audio = silence.expand(count * w, -1).clone()
+        audio[:n] = torch.as_tensor(mel, dtype=torch.float32, device=device)
+        out = torch.zeros(count * w, N_MOTION, device=device)
+        for name, s in self.streams.items():
+            vq, predictor = self.vqvaes[name], self.predictors[name]
+            rest = self.rest_latents(name)
+            if self.config.model == "window":
+                previous = rest[None]
+                for k in range(count):
+                    predicted = predictor(audio[None, k * w:(k + 1) * w], previous)
+                    previous = vq.quantizer.quantize(predicted)
+                    out[k * w:(k + 1) * w, s] = vq.decode(previous)[0]
+            else:
+                latents = torch.empty(count * w, rest.shape[1], device=device)
+                context = predictor.context
+                for t in range(count * w):
+                    a = max(0, t + 1 - context)
+                    previous = torch.cat([rest[-1:], latents[:t]])[a:t + 1]
+                    predicted = predictor(audio[None, a:t + 1], previous[None])[0, -1]
+                    latents[t] = vq.quantizer.quantize(predicted[None])[0]
+                out[:, s] = vq.decode(latents.reshape(count, w, -1)).reshape(count * w, -1)
+        return out[:n].cpu().numpy()
