@@ -464,7 +464,7 @@ def test_stats_on_the_tiny_set(dataset, tmp_path):
     stats = dataset_stats(root, name="tiny")
     t = stats["table1"]
     assert (t["Subjects"], t["Sentences"]) == (4, 8)
-    assert t["Hours"] == round(sum(s.frames for s in specs) / FPS / 3600, 2)
+    assert t["Hours"] == round(sum(s.frames for s in specs) / FPS / 3600, 4)
     assert (t["Mouth movement"], t["Detailed shape"], t["Head pose"], t["In-the-wild"]) == ("yes", "yes", "yes", "yes")
     assert stats["splits"]["train"]["clips"] == 4 and stats["splits"]["val"]["subjects"] == 1
     assert sum(stats["histograms"]["clip_seconds"]["counts"]) == 8
