@@ -1,0 +1,248 @@
+"""The render stage's library: metrics on a clip whose truth is known, the files it writes, bad
+input, frame choice, flags, and the decision log."""
+
+from __future__ import annotations
+
+import json
+import os
+import threading
+import warnings
+from dataclasses import replace
+
+import av
+import numpy as np
+import OpenImageIO as oiio
+import pytest
+
+from vtfset.encoder.packs import load_pack
+from vtfset.qa import (ClipFiles, ClipInputError, Decision, DecisionError, DecisionLogWarning, FlagThresholds,
+                       RenderConfig, RenderModel, append_decision, export, load_decisions, render_clip)
+from vtfset.qa.decisions import now
+from vtfset.qa.fixture import FixtureClip, write_fixture_clip
+from vtfset.qa.inputs import load_clip
+from vtfset.qa.metrics import bridged_frames, choose_frames, clip_metrics, crop_view, flags, model_landmarks, project
+from vtfset.qa.panels import PanelRenderer, Subdivision
+from vtfset.qa.render import crop_frames
+
+SIZE = 128
+FAST = RenderConfig(sample_frames=3, worst_frames=2, worst_min_gap_s=0.05, detail_subdivisions=1, sheet_panel_px=64)
+
+
+@pytest.fixture(scope="module")
+def model():
+    return RenderModel.from_pack(load_pack("standin"))
+
+
+@pytest.fixture(scope="module")
+def clip(tmp_path_factory):
+    dirs = write_fixture_clip(tmp_path_factory.mktemp("clip"), FixtureClip(frames=10, size=SIZE))
+    return ClipFiles.from_stage_dirs("fixture-clip", dirs["crop"], dirs["encode"], dirs["smooth"], subject="s1")
+
+
+def copy_clip(clip: ClipFiles, folder, **changes) -> ClipFiles:
+    """The fixture clip's files copied to folder, with arrays of the smoothed file replaced."""
+    import shutil
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for name in ("crop_video", "crop_arrays", "raw", "smoothed", "audio"):
+        paths[name] = folder / f"{name}{getattr(clip, name).suffix}"
+        shutil.copyfile(getattr(clip, name), paths[name])
+    if changes:
+        with np.load(paths["smoothed"]) as z:
+            arrays = {k: z[k] for k in z.files}
+        arrays.update(changes)
+        np.savez(paths["smoothed"], **arrays)
+    return replace(clip, **paths)
+
+
+def test_the_metrics_find_the_head_on_the_face_and_lose_it_when_the_camera_is_off(clip, model):
+    arrays = load_clip(clip)
+    good = clip_metrics(arrays, model.head, SIZE, FlagThresholds())["clip"]
+    assert good["landmark_error"] < 0.02  # the fixture's detections are the model's points plus 0.5 px noise
+    cam = arrays.smoothed["cam"].copy()
+    cam[:, 1] += 0.05  # tx: the head shifted by 0.05 * s / 2 of the crop, about a quarter of a face
+    moved = replace(arrays, smoothed={**arrays.smoothed, "cam": cam})
+    bad = clip_metrics(moved, model.head, SIZE, FlagThresholds())["clip"]
+    assert bad["landmark_error"] > 0.15
+    raised, _, suspicion = flags(bad, FlagThresholds())
+    assert "landmark_error" in raised and suspicion > 1
+
+
+def test_the_overlay_lands_on_the_rendered_head(clip, model):
+    """With alpha 1 the overlay re-renders the fixture's own head over it: the pixels agree."""
+    arrays = load_clip(clip)
+    sm = arrays.smoothed
+    k, crop = next(crop_frames(clip.crop_video, {4}))
+    with PanelRenderer(model, 0) as renderer:
+        vertices = renderer.posed(sm, k)
+        view = crop_view(sm["cam"][k], arrays.crop224_from_crop512, SIZE)
+        same = renderer.overlay(crop, vertices, sm["tex"][k], sm["light"][k], view, 1.0)
+        shifted = crop_view(sm["cam"][k] + np.array([0, 0.06, 0]), arrays.crop224_from_crop512, SIZE)
+        off = renderer.overlay(crop, vertices, sm["tex"][k], sm["light"][k], shifted, 1.0)
+    diff_same = np.abs(same.astype(int) - crop).mean()
+    diff_off = np.abs(off.astype(int) - crop).mean()
+    assert diff_same < 4.0 and diff_off > 3 * diff_same
+
+
+def test_projection_agrees_with_the_renderers_view(clip, model):
+    arrays = load_clip(clip)
+    points = model_landmarks(model.head, arrays.smoothed)
+    ours = project(points, arrays.smoothed["cam"], arrays.crop224_from_crop512)
+    for k in (0, 5):
+        view = crop_view(arrays.smoothed["cam"][k], arrays.crop224_from_crop512, SIZE)
+        np.testing.assert_allclose(view.project(points[k]), ours[k], atol=1e-9)
+
+
+def test_render_clip_writes_panels_sheet_plot_and_record(clip, model, tmp_path):
+    out = tmp_path / "render"
+    record = render_clip(clip, model, FAST, out)
+    assert json.loads(json.dumps(record)) == record  # JSON-able as it is
+    assert record["flags"] == [] and record["suspicion"] < 1
+    assert len(record["even_frames"]) == 3 and len(record["worst_frames"]) == 2
+    assert set(record["files"]) >= {"sheet.png", "trajectory.png", "qa.json"}
+    for name in record["files"]:
+        assert (out / name).is_file(), name
+    panel = oiio.ImageBuf(str(out / record["sampled"][0]["image"]))
+    assert (panel.spec().width, panel.spec().height) == (3 * SIZE, SIZE)
+    pixels = panel.get_pixels(oiio.UINT8)
+    detail = pixels[:, 2 * SIZE:]
+    assert detail[SIZE // 2, SIZE // 2].mean() > 40 and detail[2, 2].max() == 0  # a lit grey head on black
+    sheet = oiio.ImageBuf(str(out / "sheet.png"))
+    assert sheet.spec().width > 2 * 3 * 64
+    assert json.loads((out / "qa.json").read_text()) == record
+    assert record["metrics"]["jitter_raw"] > record["metrics"]["jitter_smoothed"]
+
+
+def test_jpeg_sheet_and_full_video_with_audio(clip, model, tmp_path):
+    config = replace(FAST, image_format="jpeg", full_video=True, frame_images=False, keep_displacement=True)
+    record = render_clip(clip, model, config, tmp_path)
+    assert record["sheet"] == "sheet.jpg" and oiio.ImageInput.open(str(tmp_path / "sheet.jpg")).format_name() == "jpeg"
+    assert any(f.endswith("_displacement.exr") for f in record["files"])
+    with av.open(str(tmp_path / "overlay.mp4")) as container:
+        video, audio = container.streams.video[0], container.streams.audio[0]
+        assert video.codec_context.name == "h264" and (video.width, video.height) == (2 * SIZE, SIZE)
+        assert audio.codec_context.name == "aac" and audio.rate == 16000
+        assert sum(1 for _ in container.decode(video)) == 10
+
+
+def test_nan_coefficients_fail_the_clip_naming_file_and_frame(clip, model, tmp_path):
+    with np.load(clip.smoothed) as z:
+        exp = z["exp"].copy()
+    exp[7, 3] = np.nan
+    bad = copy_clip(clip, tmp_path / "in", exp=exp)
+    with pytest.raises(ClipInputError) as e:
+        render_clip(bad, model, FAST, tmp_path / "out")
+    assert e.value.reason == "non_finite" and str(bad.smoothed) in str(e.value) and "exp" in str(e.value)
+    assert "frame 7" in str(e.value)
+
+
+def test_a_missing_crop_fails_the_clip_naming_it(clip, model, tmp_path):
+    missing = replace(clip, crop_video=tmp_path / "gone" / "crop.mp4")
+    with pytest.raises(ClipInputError) as e:
+        render_clip(missing, model, FAST, tmp_path / "out")
+    assert e.value.reason == "missing_input" and str(missing.crop_video) in str(e.value)
+
+
+def test_arrays_that_disagree_on_frames_fail(clip, model, tmp_path):
+    with np.load(clip.smoothed) as z:
+        short = z["pose"][:-2]
+    with pytest.raises(ClipInputError, match="pose has 8 frames"):
+        load_clip(copy_clip(clip, tmp_path, pose=short))
+
+
+def test_choose_frames_spreads_evenly_and_adds_distinct_worst_frames():
+    badness = np.zeros(60)
+    badness[[20, 21, 22, 45]] = [5, 6, 5, 3]
+    even, worst = choose_frames(badness, 4, 3, min_gap=5)
+    assert even == [0, 20, 39, 59]
+    assert worst == [21, 45, 15] or worst == sorted(worst)
+    assert 21 in worst and 45 in worst and not set(worst) & set(even)
+    assert all(abs(a - b) >= 5 for a in worst for b in worst if a != b)
+
+
+def test_flags_and_suspicion_follow_the_thresholds():
+    thresholds = FlagThresholds()
+    metrics = {"landmark_error": thresholds.landmark_error / 2, "face_size_px": thresholds.face_size_px / 2,
+               "detection_score": None, "jitter": 0.0}
+    raised, ratios, suspicion = flags(metrics, thresholds)
+    assert raised == ["face_size_px"] and ratios["face_size_px"] == 2.0 and suspicion == 2.0
+    assert "detection_score" not in ratios  # a metric that could not be had raises nothing
+
+
+def test_bridged_frames_are_gaps_longer_than_the_detector_stride():
+    detected = np.zeros(31, dtype=bool)
+    detected[[0, 5, 10, 25, 30]] = True  # stride 5; the detector missed at 15 and 20
+    bridged = bridged_frames(detected)
+    assert np.flatnonzero(bridged).tolist() == list(range(11, 25))
+
+
+def test_subdivision_keeps_the_surface_and_quadruples_faces(model):
+    head = model.head
+    sub = Subdivision.of(head, 2)
+    assert len(sub.faces) == 16 * len(head.faces)
+    fine = sub.apply(head.template)
+    np.testing.assert_allclose(fine[:head.n_vertices], head.template)
+    a, b = head.faces[0, 0], head.faces[0, 1]
+    midpoint = (head.template[a] + head.template[b]) / 2
+    assert np.min(np.linalg.norm(fine - midpoint, axis=1)) < 1e-12
+    assert sub.uv.shape == (len(fine), 2) and sub.uv.min() >= 0 and sub.uv.max() <= 1
+
+
+# ---------------------------------------------------------------- decisions
+
+
+def decision(clip: str, verdict: str, note: str = "") -> Decision:
+    return Decision(clip=clip, verdict=verdict, note=note, time=now(), reviewer="test")
+
+
+def test_last_decision_wins_and_export_lists(tmp_path):
+    log = tmp_path / "qa" / "decisions.jsonl"
+    append_decision(log, decision("a", "reject", "jaw lags"))
+    append_decision(log, decision("a", "accept"))
+    append_decision(log, decision("b", "reject", 'a "quoted" <note>'))
+    loaded = load_decisions(log)
+    assert loaded["a"].verdict == "accept" and loaded["b"].note == 'a "quoted" <note>'
+    assert export(loaded, ["a", "b", "c"]) == {"accepted": ["a"], "rejected": ["b"], "unreviewed": ["c"]}
+
+
+def test_a_half_written_last_line_is_skipped_with_a_warning(tmp_path):
+    log = tmp_path / "decisions.jsonl"
+    append_decision(log, decision("a", "reject"))
+    with open(log, "ab") as f:
+        f.write(b'{"clip": "b", "verdict": "acc')  # a crash mid-write
+    with pytest.warns(DecisionLogWarning, match=r"decisions.jsonl:2: .*cut short"):
+        loaded = load_decisions(log)
+    assert list(loaded) == ["a"]
+    append_decision(log, decision("c", "accept"))  # lands on its own line, after the fragment
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DecisionLogWarning)
+        assert sorted(load_decisions(log)) == ["a", "c"]
+
+
+def test_bad_decisions_are_refused(tmp_path):
+    log = tmp_path / "decisions.jsonl"
+    with pytest.raises(DecisionError, match="verdict"):
+        append_decision(log, decision("a", "maybe"))
+    with pytest.raises(DecisionError, match="not a clip"):
+        append_decision(log, decision("zzz", "accept"), known_clips=["a"])
+    assert not log.exists()
+
+
+def test_concurrent_appends_keep_every_line_whole(tmp_path):
+    log = tmp_path / "decisions.jsonl"
+    note = "x" * 3000  # longer than a pipe buffer's atomic size; one O_APPEND write keeps it whole
+
+    def write(worker: int) -> None:
+        for i in range(20):
+            append_decision(log, decision(f"c{worker}-{i}", "accept", note[:2000]))
+
+    threads = [threading.Thread(target=write, args=(w,)) for w in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    lines = log.read_bytes().splitlines()
+    assert len(lines) == 80 and all(json.loads(line)["note"] == note[:2000] for line in lines)
+    assert len(load_decisions(log)) == 80
+    assert os.stat(log).st_size == sum(len(line) + 1 for line in lines)
