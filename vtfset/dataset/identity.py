@@ -23,6 +23,7 @@ import numpy as np
 from .config import IdentityConfig
 
 MAD_TO_STD = 1.4826
+FLAG = "identity_far"  # the QA flag a flagged clip carries into its sample's qa.flags and the stats
 PARTS = ("shape", "tex")
 
 

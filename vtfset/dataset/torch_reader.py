@@ -43,7 +43,10 @@ class ShardDataset(IterableDataset):
     node (torch.distributed rank or RANK/WORLD_SIZE) and by DataLoader worker, so each shard is read
     by exactly one worker of one node per epoch: give a dataset at least nodes x workers shards.
     Decoded clips pass a shuffle buffer, are cut into windows, and the windows pass a second buffer
-    (a clip's windows arrive together). Call set_epoch(e) before each epoch to reshuffle.
+    (a clip's windows arrive together). Call set_epoch(e) before each epoch to reshuffle (with
+    DataLoader(persistent_workers=True) the workers keep the epoch they started with).
+
+    Each item is a dict of tensors as vtfset.dataset.reader.windows describes ("__key__" a str).
     """
 
     def __init__(self, paths: str | Path | Iterable[str | Path], split: str | None = None,
@@ -64,11 +67,15 @@ class ShardDataset(IterableDataset):
 
     def __iter__(self) -> Iterator[dict]:
         rank, world, worker, workers = wds.utils.pytorch_worker_info()
+        if len(self.shards) < world:
+            # A node with no shard would wait forever for its peers at the first collective.
+            raise ValueError(f"{len(self.shards)} shard(s) for {world} nodes: write smaller shards "
+                             "(ShardConfig.target_bytes) or use fewer nodes")
         # One stream of random numbers per (seed, epoch, node, worker): reproducible, and different
         # across workers so that their buffers do not shuffle in step.
         stream = f"{self.config.seed}:{self.epoch}:{rank}/{world}:{worker}/{workers}"
-        stages = [functools.partial(iter, self._shard_list()), wds.split_by_node, wds.split_by_worker, wds.tarfile_to_samples(),
-                  wds.map(_decode)]
+        stages = [functools.partial(iter, self._shard_list()), wds.split_by_node, wds.split_by_worker,
+                  wds.tarfile_to_samples(), wds.map(_decode)]
         if self.config.shuffle_samples > 0:
             stages.append(wds.shuffle(self.config.shuffle_samples, initial=self.config.shuffle_samples,
                                       rng=random.Random(f"samples:{stream}")))
