@@ -535,3 +535,15 @@ def test_truth_shards_of_a_tiny_synth_corpus(tmp_path):
     rebuilt = write_truth_shards(corpus, tmp_path / "again", RATIOS, seed=0)
     assert [s.sha256 for s in rebuilt] == [s.sha256 for s in shards]
     assert dataset_stats(tmp_path / "shards")["table1"]["In-the-wild"] == "no"
+
+
+def test_qa_gate_keeps_rejected_clips_out_and_counts():
+    from vtfset.dataset.shards import admit_clips
+
+    verdicts = {"a": "accepted", "b": "rejected", "c": "unreviewed", "d": "accepted"}
+    assert admit_clips(verdicts, include_unreviewed=True) == (
+        ["a", "c", "d"], {"accepted": 2, "unreviewed": 1, "rejected": 1, "unreviewed_left_out": 0})
+    assert admit_clips(verdicts, include_unreviewed=False)[0] == ["a", "d"]
+    assert admit_clips(verdicts, include_unreviewed=False)[1]["unreviewed_left_out"] == 1
+    with pytest.raises(SampleError, match="'maybe'"):
+        admit_clips({"e": "maybe"})

@@ -4,7 +4,7 @@ statistics and readers (format: docs/data-format.md).
     identity     subject_identity(clips, config) -> subject shape/tex, spread, flagged clips
     split        assign_splits(subjects, ratios, seed) -> {subject: split};  split_sizes(...)
     format       build_sample(meta, audio, coefficients, raw, ...) -> {extension: bytes};  decode_sample
-    shards       ShardWriter, shard_order, write_index, read_index, shard_paths
+    shards       admit_clips (QA gate), write_split, ShardWriter, shard_order, write_index, read_index, shard_paths
     validate     validate(root) -> [Problem]
     stats        dataset_stats(root), to_markdown, dataset_card, write_plots, write_stats
     reader       iter_samples(paths) (plain tarfile), windows(sample), ShardDataset (torch + webdataset)
@@ -16,7 +16,8 @@ from .config import (IdentityConfig, ReaderConfig, SampleConfig, ShardConfig, Sp
 from .format import SampleError, build_sample, check_key, decode_sample
 from .identity import subject_identity
 from .reader import iter_samples, windows
-from .shards import ShardInfo, ShardWriter, read_index, shard_order, shard_paths, write_index
+from .shards import (ShardInfo, ShardWriter, admit_clips, read_index, shard_order, shard_paths, write_index,
+                     write_split)
 from .split import SplitError, SubjectInfo, assign_splits, split_sizes
 from .stats import dataset_card, dataset_stats, to_markdown, write_stats
 from .validate import Problem, validate
@@ -24,7 +25,7 @@ from .validate import Problem, validate
 __all__ = [
     "IdentityConfig", "ReaderConfig", "SampleConfig", "ShardConfig", "SplitConfig", "StatsConfig", "WindowConfig",
     "SampleError", "build_sample", "check_key", "decode_sample", "subject_identity", "iter_samples", "windows",
-    "ShardInfo", "ShardWriter", "read_index", "shard_order", "shard_paths", "write_index", "SplitError",
+    "ShardInfo", "ShardWriter", "admit_clips", "write_split", "read_index", "shard_order", "shard_paths", "write_index", "SplitError",
     "SubjectInfo", "assign_splits", "split_sizes", "dataset_card", "dataset_stats", "to_markdown", "write_stats",
     "Problem", "validate",
 ]

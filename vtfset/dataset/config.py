@@ -45,6 +45,8 @@ class ShardConfig:
     # Clips are laid into shards in an order drawn from their keys and this seed, so that a shard
     # mixes subjects while a rebuild gives the same bytes.
     order_seed: int = 0
+    # QA: rejected clips never enter a shard; clips nobody reviewed enter unless this is False.
+    include_unreviewed: bool = True
 
 
 @dataclass(frozen=True)

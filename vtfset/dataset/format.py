@@ -3,7 +3,7 @@
 A sample is a clip: `<key>.json` (metadata), `<key>.flac` (or `.wav`, 16 kHz mono), `<key>.npz`
 (per-frame arrays) and optionally `<key>.mp4` (the 512 crops). Every encoder here is byte-
 reproducible: the same inputs give the same bytes, on any machine with the same library versions
-(FLAC through FFmpeg's bit-exact mode, npz written entry by entry with a fixed date).
+(FLAC through FFmpeg's bit-exact mode, npz written entry by entry in name order with a fixed date).
 """
 
 from __future__ import annotations
@@ -178,7 +178,9 @@ def decode_audio(data: bytes, extension: str) -> tuple[np.ndarray, int]:
 
 def encode_npz(arrays: Mapping[str, np.ndarray]) -> bytes:
     """An uncompressed npz that np.load reads, with entries in name order and a fixed date, so the
-    same arrays always give the same bytes (np.savez stamps each entry with the current time)."""
+    same arrays always give the same bytes. (np.savez happens to be reproducible too, through
+    zipfile's default entry date, but in keyword order and with zip64 fields; writing the archive
+    here makes every byte a choice of this format.)"""
     buffer = io.BytesIO()
     with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as archive:
         for name in sorted(arrays):

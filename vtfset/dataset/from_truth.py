@@ -26,7 +26,7 @@ from vtfset.synth.truth import load_truth
 
 from .config import SampleConfig, ShardConfig
 from .format import SAMPLE_RATE, build_sample, check_key
-from .shards import ShardInfo, ShardWriter, shard_order, write_index
+from .shards import ShardInfo, write_index, write_split
 from .split import SubjectInfo, assign_splits, split_sizes
 
 CROP_SIZE = 512
@@ -100,11 +100,9 @@ def write_truth_shards(corpus_dir: str | Path, out_root: str | Path, ratios: dic
         split_keys = [k for k, video in keys.items() if assignment[rows[video].subject_id] == split]
         if not split_keys:
             continue
-        with ShardWriter(out_root / split, split, shard_config, paths_relative_to=out_root) as writer:
-            for key in shard_order(split_keys, shard_config.order_seed):
-                video = keys[key]
-                writer.write(key, _sample(corpus_dir, rows[video], key, split, *truths[video], sample_config))
-        shards += writer.shards
+        shards += write_split(out_root, split, split_keys,
+                              lambda key: _sample(corpus_dir, rows[keys[key]], key, split, *truths[keys[key]],
+                                                  sample_config), shard_config)
     sizes = split_sizes(subjects, assignment)
     fingerprint = hashlib.sha256("".join(sorted(digest for *_, digest in truths.values())).encode()
                                  + repr((sorted(ratios.items()), seed, balance)).encode()).hexdigest()

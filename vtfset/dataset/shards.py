@@ -16,7 +16,7 @@ import json
 import os
 import tarfile
 import uuid
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import BinaryIO
@@ -25,7 +25,7 @@ from vtfset import __version__
 from vtfset.workspace import atomic_write_bytes, fsync_dir
 
 from .config import ShardConfig
-from .format import EXTENSIONS, FORMAT_NAME, FORMAT_VERSION, SampleError, check_key
+from .format import EXTENSIONS, FORMAT_NAME, FORMAT_VERSION, QA_VERDICTS, SampleError, check_key
 
 INDEX = "index.json"
 TAR_FORMAT = tarfile.PAX_FORMAT
@@ -46,6 +46,10 @@ class ShardInfo:
     subjects: list[str] = field(default_factory=list)
     seconds: float = 0.0
     frames: int = 0
+
+    @property
+    def name(self) -> str:
+        return Path(self.path).name
 
     def entry(self) -> dict:
         return {"path": self.path, "split": self.split, "samples": self.samples, "bytes": self.bytes,
@@ -195,6 +199,34 @@ class ShardWriter:
         fsync_dir(self.directory)
         self.shards.append(shard)
         self._tar = self._file = self._hashing = self._temporary = self._current = None
+
+
+def admit_clips(verdicts: Mapping[str, str], include_unreviewed: bool = True) -> tuple[list[str], dict[str, int]]:
+    """The clips that may enter shards, from their QA verdicts {clip: accepted|rejected|unreviewed}
+    (the last decision per clip), and the counts: {"accepted", "unreviewed", "rejected",
+    "unreviewed_left_out"}. Rejected clips never enter."""
+    counts = {"accepted": 0, "unreviewed": 0, "rejected": 0, "unreviewed_left_out": 0}
+    admitted = []
+    for clip, verdict in sorted(verdicts.items()):
+        if verdict not in QA_VERDICTS:
+            raise SampleError(f"clip {clip!r}: QA verdict {verdict!r}, expected one of {QA_VERDICTS}")
+        counts[verdict] += 1
+        if verdict == "accepted" or (verdict == "unreviewed" and include_unreviewed):
+            admitted.append(clip)
+        elif verdict == "unreviewed":
+            counts["unreviewed_left_out"] += 1
+    return admitted, counts
+
+
+def write_split(root: str | Path, split: str, keys: Iterable[str], members_of: Callable[[str], dict[str, bytes]],
+                config: ShardConfig = ShardConfig()) -> list[ShardInfo]:
+    """Write one split's shards under root/split: the keys in shard_order, each sample's members
+    built by members_of(key) only when it is written (one sample in memory at a time)."""
+    root = Path(root)
+    with ShardWriter(root / split, split, config, paths_relative_to=root) as writer:
+        for key in shard_order(keys, config.order_seed):
+            writer.write(key, members_of(key))
+    return writer.shards
 
 
 # --- index -----------------------------------------------------------------------------------------

@@ -58,10 +58,14 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
     for entry in index["shards"]:
         with open(root / entry["path"], "rb") as file:
             for key, members in iter_tar_samples(file):
-                meta = json.loads(members["json"])
-                arrays = decode_npz(members["npz"])
-                seconds = meta["frames"] / meta["fps"]
-                figures = clip_motion(arrays)
+                try:
+                    meta = json.loads(members["json"])
+                    arrays = decode_npz(members["npz"])
+                    seconds = meta["frames"] / meta["fps"]
+                    figures = clip_motion(arrays)
+                except (KeyError, ValueError, TypeError, OSError) as e:
+                    raise ValueError(f"{entry['path']}:{key}: not a valid sample ({type(e).__name__}: {e}); "
+                                     f"`vtfset shards validate {root}` lists every problem") from None
                 per_clip.append({"seconds": seconds, **figures})
                 split = splits.setdefault(meta["split"], {"clips": 0, "subjects": set(), "seconds": 0.0,
                                                           "frames": 0})
