@@ -13,3 +13,24 @@ def astronaut_videos(tmp_path_factory):
 
     folder = tmp_path_factory.mktemp("astronaut")
     return [write_video(folder / f"good-{i}.mp4", AstronautVideo(seconds=1.0, seed=i)) for i in range(2)]
+
+
+@pytest.fixture(scope="session")
+def cropped(tmp_path_factory):
+    """Two short videos taken through probe..smooth once with a tiny named encoder; tests copy the
+    workspace."""
+    from encoder_fixtures import make_pack, named_encoder
+    from pipeline_fixtures import RECIPE
+    from vtfset.cli import main
+    from vtfset.manifest import Video, write_manifest_csv
+    from vtfset.synth.astronaut import AstronautVideo, write_video
+
+    root = tmp_path_factory.mktemp("encode")
+    rows = [Video(f"v{i}", str(write_video(root / f"v{i}.mp4", AstronautVideo(seconds=1.5, seed=i))), f"s{i}")
+            for i in range(2)]
+    write_manifest_csv(root / "manifest.csv", rows)
+    pack = make_pack(root / "pack-named", named_encoder(root / "named.onnx"))
+    (root / "recipe.toml").write_text(RECIPE.format(pack=pack))
+    assert main(["run", "--pipeline", str(root / "recipe.toml"), "--manifest", str(root / "manifest.csv"),
+                 "--workdir", str(root / "work")]) == 0
+    return root

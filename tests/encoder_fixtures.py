@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from vtfset.encoder.contract import OUTPUTS, PACKED_WIDTH
+from vtfset.encoder.contract import OUTPUTS, PACKED_ORDER, PACKED_WIDTH
 from vtfset.encoder.packs import write_pack
 from vtfset.heads.standin import ASSET_DIR
 
@@ -51,9 +51,18 @@ def named_encoder(path: Path, nan_after: float | None = None) -> Path:
     return export(TinyEncoder(OUTPUTS, nan_after), list(OUTPUTS), path)
 
 
-def packed_encoder(path: Path) -> Path:
+def packed_encoder(path: Path, order: tuple[str, ...] = PACKED_ORDER) -> Path:
+    """The named encoder's twin in DECA's packed layout: its `flame` head stacks the named heads in
+    `order`, so a correct adapter gives the named encoder's values exactly."""
     torch.manual_seed(0)
-    return export(TinyEncoder({"flame": PACKED_WIDTH, "code": OUTPUTS["detail"]}), ["flame", "code"], path)
+    named = TinyEncoder(OUTPUTS)
+    packed = TinyEncoder({"flame": PACKED_WIDTH, "code": OUTPUTS["detail"]})
+    packed.stem.load_state_dict(named.stem.state_dict())
+    with torch.no_grad():
+        packed.heads["flame"].weight.copy_(torch.cat([named.heads[k].weight for k in order]))
+        packed.heads["flame"].bias.copy_(torch.cat([named.heads[k].bias for k in order]))
+        packed.heads["code"].load_state_dict(named.heads["detail"].state_dict())
+    return export(packed, ["flame", "code"], path)
 
 
 def bad_encoder(path: Path) -> Path:

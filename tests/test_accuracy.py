@@ -3,8 +3,10 @@ across boxes, so that a perfect encoder scores zero and a shifted camera scores 
 
 import numpy as np
 
-from vtfset.accuracy import clip_errors, crop_box, origin_px
-from vtfset.media.crop import transforms
+from vtfset.bench.accuracy import clip_errors
+from vtfset.geometry import camera_to_source_px as origin_px
+from vtfset.geometry import crop_squares_of as crop_box
+from vtfset.geometry import crop_transforms as transforms
 from vtfset.synth.truth import rebox_camera
 
 

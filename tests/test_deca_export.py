@@ -15,13 +15,14 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
+import onnxruntime as ort
 import pytest
 import torch
 
 from test_flame_loader import flame_arrays, write_flame
 from vtfset.cli import EXIT_BAD_INPUT, main
 from vtfset.encoder import deca_export
-from vtfset.encoder.contract import check_model
+from vtfset.encoder.contract import OUTPUTS, PACKED_ORDER, Encoder, check_model
 from vtfset.encoder.deca_arch import CHECKPOINT_KEYS, build_deca
 from vtfset.encoder.deca_export import DecaExportError, export_deca, random_deca_checkpoint
 from vtfset.encoder.packs import load_pack
@@ -70,10 +71,27 @@ def write_checkpoint(tmp_path: Path, default_state_dicts: StateDicts) -> Callabl
 
 
 def test_export_round_trips_within_tolerance(exported: tuple[Path, str]) -> None:
+    """The exported ONNX against the checkpoint's own networks in torch, checked here (not by
+    reading the figure the exporter reports about itself)."""
     out, printed = exported
-    report = json.loads((out / deca_export.REPORT_FILE).read_text())
-    assert set(report["max_abs_difference"]) == {"encoder", "detail_decoder"}
-    assert all(d < 1e-4 for d in report["max_abs_difference"].values()), report
+    checkpoint = torch.load(out.parent.parent / "deca_model.tar", weights_only=True)
+    networks = build_deca()
+    for key, module in networks.items():
+        module.load_state_dict(checkpoint[key])
+    image = torch.rand(2, 3, 224, 224, generator=torch.Generator().manual_seed(5))
+    with torch.no_grad():
+        packed, detail = networks["E_flame"](image).numpy(), networks["E_detail"](image).numpy()
+        code = torch.rand(2, 181, generator=torch.Generator().manual_seed(6))
+        displacement = networks["D_detail"](code).numpy()
+    pack = load_pack(out)
+    got = Encoder.load(pack.path("encoder"), threads=1)(image.numpy())
+    widths = np.cumsum([0] + [OUTPUTS[name] for name in PACKED_ORDER])
+    for name, a, b in zip(PACKED_ORDER, widths[:-1], widths[1:]):
+        assert np.abs(got[name] - packed[:, a:b]).max() < 1e-4, name
+    assert np.abs(got["detail"] - detail).max() < 1e-4
+    session = ort.InferenceSession(str(pack.path("detail_decoder")), providers=["CPUExecutionProvider"])
+    decoded = session.run(None, {session.get_inputs()[0].name: code.numpy()})[0]
+    assert np.abs(decoded - displacement).max() < 1e-4
     assert "max abs difference" in printed and str(out) in printed
 
 

@@ -6,40 +6,13 @@ import shutil
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from encoder_fixtures import bad_encoder, make_pack, named_encoder, packed_encoder
+from pipeline_fixtures import RECIPE
 from vtfset.cli import main
-from vtfset.encoder.contract import OUTPUTS
-from vtfset.manifest import Video, write_manifest_csv
-from vtfset.synth.astronaut import AstronautVideo, write_video
+from vtfset.encoder.contract import OUTPUTS, PACKED_ORDER, Encoder
+from vtfset.stages import finished, output_path, stage_names
 from vtfset.workspace import Workspace
-
-RECIPE = """
-name = "encode-test"
-[track]
-min_face_px = 64.0
-min_clip_s = 1.0
-[crop]
-preset = "ultrafast"
-[encode]
-pack = "{pack}"
-batch_size = 16
-"""
-
-
-@pytest.fixture(scope="module")
-def cropped(tmp_path_factory):
-    """Two short videos taken through probe..crop once; tests copy the workspace."""
-    root = tmp_path_factory.mktemp("encode")
-    rows = [Video(f"v{i}", str(write_video(root / f"v{i}.mp4", AstronautVideo(seconds=1.5, seed=i))), f"s{i}")
-            for i in range(2)]
-    write_manifest_csv(root / "manifest.csv", rows)
-    pack = make_pack(root / "pack-named", named_encoder(root / "named.onnx"))
-    (root / "recipe.toml").write_text(RECIPE.format(pack=pack))
-    assert main(["run", "--pipeline", str(root / "recipe.toml"), "--manifest", str(root / "manifest.csv"),
-                 "--workdir", str(root / "work")]) == 0
-    return root
 
 
 def run_with(root: Path, tmp: Path, pack: Path) -> tuple[int, Workspace]:
@@ -52,34 +25,56 @@ def run_with(root: Path, tmp: Path, pack: Path) -> tuple[int, Workspace]:
 
 
 def clips(ws: Workspace) -> list[str]:
-    return list(ws.done_items("crop"))
+    return sorted(finished(ws.root, "crop"))
+
+
+def path(ws: Workspace, stage: str, clip: str, role: str) -> Path:
+    return output_path(ws.root, stage, clip, role)
 
 
 def test_coefficients_follow_the_contract(cropped):
     ws = Workspace(cropped / "work")
-    assert clips(ws) and list(ws.done_items("encode")) == clips(ws)
+    assert clips(ws) and sorted(finished(ws.root, "encode")) == clips(ws)
     for clip in clips(ws):
         n = ws.record("crop", clip)["result"]["frames"]
-        with np.load(ws.item_dir("encode", clip) / "coefficients.npz") as z:
+        with np.load(path(ws, "encode", clip, "coefficients")) as z:
             for name, width in OUTPUTS.items():
                 assert z[name].shape == (n, width) and z[name].dtype == np.float32
             # The 224 transform is the crop transform followed by the 512 -> 224 scaling.
-            with np.load(ws.item_dir("crop", clip) / "crop.npz") as c:
+            with np.load(path(ws, "crop", clip, "arrays")) as c:
                 src = np.concatenate([c["box"][:, :2], np.ones((n, 1))], 1)
-                via_crop = np.einsum("ij,nj->ni", z["crop224_from_crop512"], np.einsum("nij,nj->ni", c["transform"], src))
+                via_crop = np.einsum("ij,nj->ni", z["crop224_from_crop"], np.einsum("nij,nj->ni", c["transform"], src))
             direct = np.einsum("nij,nj->ni", z["crop224_from_source"], src)
             assert np.allclose(direct, via_crop)
-            centre = z["crop224_from_crop512"] @ [255.5, 255.5, 1]
+            centre = z["crop224_from_crop"] @ [255.5, 255.5, 1]
             assert np.allclose(centre[:2], 111.5)  # the crop's centre is the 224 image's centre
 
 
-def test_packed_layout_gives_the_same_named_arrays(cropped, tmp_path):
+def _outputs(model: Path, images: np.ndarray) -> dict[str, np.ndarray]:
+    return Encoder.load(model, threads=1)(images)
+
+
+def test_packed_layout_is_sliced_into_the_named_arrays_by_value(tmp_path):
+    images = np.random.default_rng(0).random((3, 3, 224, 224), dtype=np.float32)
+    named = _outputs(named_encoder(tmp_path / "named.onnx"), images)
+    packed = _outputs(packed_encoder(tmp_path / "packed.onnx"), images)
+    for name in OUTPUTS:
+        assert np.allclose(packed[name], named[name], atol=1e-5), name
+    # The comparison can fail: a model whose packed groups come in another order gives other values.
+    order = list(PACKED_ORDER)
+    order[1], order[2] = order[2], order[1]  # tex and exp, both 50 wide
+    swapped = _outputs(packed_encoder(tmp_path / "swapped.onnx", tuple(order)), images)
+    assert not np.allclose(swapped["exp"], named["exp"], atol=1e-5)
+
+
+def test_a_new_pack_reruns_encode_not_crop(cropped, tmp_path):
     pack = make_pack(tmp_path / "pack", packed_encoder(tmp_path / "packed.onnx"))
     code, ws = run_with(cropped, tmp_path, pack)
     assert code == 0
     clip = clips(ws)[0]
-    with np.load(ws.item_dir("encode", clip) / "coefficients.npz") as z:
-        assert {k: z[k].shape[1] for k in OUTPUTS} == OUTPUTS
+    with np.load(path(ws, "encode", clip, "coefficients")) as z, \
+            np.load(path(Workspace(cropped / "work"), "encode", clip, "coefficients")) as ref:
+        assert all(np.allclose(z[k], ref[k], atol=1e-4) for k in OUTPUTS)  # the same model, packed
     assert ws.record("encode", clip)["run"] != Workspace(cropped / "work").record("encode", clip)["run"], \
         "a new pack must rerun encode"
     assert ws.record("crop", clip) == Workspace(cropped / "work").record("crop", clip), "crop must not rerun"
@@ -96,7 +91,7 @@ def test_model_missing_the_contract_is_refused_before_any_clip(cropped, tmp_path
     err = capsys.readouterr().err
     assert code == 2
     assert "output 'exp': shape [2, 10], expected ['N', 50]" in err and "output 'detail': missing" in err
-    assert not (work / "encode").exists() or not list(Workspace(work).done_items("encode"))
+    assert not (work / "encode").exists() or not any((work / "encode").glob("*/record.json"))
     assert clips(Workspace(work)) == clips(Workspace(cropped / "work")), "earlier work is kept"
 
 
@@ -112,7 +107,7 @@ def test_damaged_pack_is_refused(cropped, tmp_path, capsys):
 def test_non_finite_output_fails_the_clip_with_its_frame(cropped, tmp_path):
     pack = make_pack(tmp_path / "pack", named_encoder(tmp_path / "nan.onnx", nan_after=0.0))
     code, ws = run_with(cropped, tmp_path, pack)
-    assert code == 0
+    assert code == 1  # some items failed
     failure = ws.failure("encode", clips(ws)[0])
     assert failure["reason"] == "non_finite" and "at frame 0" in failure["message"]
 
@@ -123,11 +118,11 @@ def test_crop_video_that_ends_early_fails_that_clip_only(cropped, tmp_path):
     shutil.rmtree(work / "encode")
     ws = Workspace(work)
     first, second = clips(ws)[:2]
-    video = ws.item_dir("crop", first) / "crop.mp4"
+    video = path(ws, "crop", first, "video")
     video.write_bytes(video.read_bytes()[: video.stat().st_size // 3])
     recipe = tmp_path / "recipe.toml"
     recipe.write_text(RECIPE.format(pack=cropped / "pack-named"))
-    assert main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work)]) == 0
+    assert main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work)]) == 1
     assert ws.failure("encode", first)["reason"] in ("crop_ended_early", "undecodable")
     assert ws.record("encode", second) is not None
 
@@ -149,27 +144,9 @@ def test_models_check_reports_good_and_bad_models(tmp_path, capsys):
 def test_status_reports_the_encode_stage(cropped, capsys):
     assert main(["status", str(cropped / "work"), "--json"]) == 0
     stages = json.loads(capsys.readouterr().out)["stages"]
-    assert list(stages) == ["probe", "track", "crop", "encode", "smooth"]
+    assert list(stages) == stage_names()
+    assert stages["encode"]["outputs"]["coefficients"]["kind"] == "npz"
     assert stages["smooth"]["done"] == stages["encode"]["done"] == stages["crop"]["done"] > 0
-
-
-def test_smooth_runs_on_the_encoded_clips_and_reruns_alone(cropped, tmp_path):
-    ws = Workspace(cropped / "work")
-    clip = clips(ws)[0]
-    record = ws.record("smooth", clip)["result"]
-    assert record["lag_frames"] == 1.0 and set(record["jitter"]) == {"global", "jaw", "exp", "detail", "cam", "light"}
-    with np.load(ws.item_dir("smooth", clip) / "smoothed.npz") as z:
-        assert z["pose"].shape == (record["frames"], 6) and np.ptp(z["shape"], axis=0).max() == 0
-
-    work = tmp_path / "work"
-    shutil.copytree(cropped / "work", work)
-    recipe = tmp_path / "recipe.toml"
-    recipe.write_text(RECIPE.format(pack=cropped / "pack-named") + "[smooth]\ncentred = true\n")
-    assert main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work)]) == 0
-    again = Workspace(work)
-    rerun = {e["stage"] for e in again.events() if e["event"] == "start" and e["run"] == again.record("smooth", clip)["run"]}
-    assert rerun == {"smooth"}
-    assert abs(again.record("smooth", clip)["result"]["lag_frames"]) < 1e-9
 
 
 def test_int8_variant_is_calibrated_on_crops_and_selectable(cropped, tmp_path):
@@ -184,8 +161,8 @@ def test_int8_variant_is_calibrated_on_crops_and_selectable(cropped, tmp_path):
     ws, ref = Workspace(work), Workspace(cropped / "work")
     clip = clips(ws)[0]
     assert ws.record("encode", clip)["result"]["precision"] == "int8"
-    with np.load(ws.item_dir("encode", clip) / "coefficients.npz") as q, \
-            np.load(ref.item_dir("encode", clip) / "coefficients.npz") as f:
+    with np.load(path(ws, "encode", clip, "coefficients")) as q, \
+            np.load(path(ref, "encode", clip, "coefficients")) as f:
         for name in OUTPUTS:
             scale = np.abs(f[name]).max() + 1e-6
             assert np.abs(q[name] - f[name]).max() < 0.1 * scale, name  # close to fp32, not equal

@@ -14,6 +14,7 @@ from vtfset.manifest import Video, write_manifest_csv
 from vtfset.media.audio import read_wav, sample_range
 from vtfset.media.decode import frames_at_rate, video_origin
 from vtfset.synth.astronaut import AstronautVideo, chirp_phase, mux_audio, write_video
+from vtfset.stages import output_path
 from vtfset.workspace import Workspace
 
 RECIPE = """
@@ -70,7 +71,7 @@ def corpus(tmp_path_factory):
     (root / "recipe.toml").write_text(RECIPE)
     work = root / "work"
     assert main(["run", "--pipeline", str(root / "recipe.toml"), "--manifest", str(root / "manifest.csv"),
-                 "--workdir", str(work), "--until", "crop"]) == 0
+                 "--workdir", str(work), "--until", "crop", "--allow-failures"]) == 0
     return Workspace(work), {r.video_id: r for r in rows}
 
 
@@ -84,16 +85,15 @@ def test_every_good_video_gives_clips_with_all_outputs(corpus):
         clips = clips_of(ws, vid)
         assert clips, f"{vid}: no clip"
         for clip in clips:
-            folder = ws.item_dir("crop", clip["id"])
             n = clip["stop_frame"] - clip["start_frame"]
-            with av.open(str(folder / "crop.mp4")) as c:
+            with av.open(str(output_path(ws.root, "crop", clip["id"], "video"))) as c:
                 s = c.streams.video[0]
                 assert (s.width, s.height, s.average_rate) == (512, 512, 30)
                 assert sum(1 for _ in c.decode(s)) == n
-            with np.load(folder / "crop.npz") as z:
+            with np.load(output_path(ws.root, "crop", clip["id"], "arrays")) as z:
                 assert z["transform"].shape == (n, 3, 3) and z["landmarks"].shape == (n, 5, 2)
                 assert np.array_equal(z["frame_index"], np.arange(clip["start_frame"], clip["stop_frame"]))
-            samples, rate = read_wav(folder / "audio.wav")
+            samples, rate = read_wav(output_path(ws.root, "crop", clip["id"], "audio"))
             g0, g1 = sample_range(clip["start_frame"], clip["stop_frame"], 30.0, 16000)
             assert rate == 16000 and len(samples) == g1 - g0 == round(clip["stop_frame"] * 16000 / 30) - round(
                 clip["start_frame"] * 16000 / 30)
@@ -132,8 +132,8 @@ def test_no_clip_spans_a_cut(corpus):
     assert {t["shot"] for t in track["tracks"]} == {0, 1}
 
 
-def _crop_frame(folder: Path, index: int) -> np.ndarray:
-    with av.open(str(folder / "crop.mp4")) as c:
+def _crop_frame(video: Path, index: int) -> np.ndarray:
+    with av.open(str(video)) as c:
         for i, frame in enumerate(c.decode(video=0)):
             if i == index:
                 return frame.to_ndarray(format="rgb24")
@@ -145,10 +145,10 @@ def test_face_is_centred_in_the_crop_at_the_expected_size(corpus, vid):
     ws, _ = corpus
     detector = RetinaFace()
     for clip in clips_of(ws, vid):
-        folder = ws.item_dir("crop", clip["id"])
+        video = output_path(ws.root, "crop", clip["id"], "video")
         n = clip["stop_frame"] - clip["start_frame"]
         for index in (0, n // 2, n - 1):
-            faces = detector.detect(_crop_frame(folder, index))
+            faces = detector.detect(_crop_frame(video, index))
             assert faces, f"{clip['id']} frame {index}: no face in the crop"
             box = faces[0].box
             side = faces[0].side
@@ -162,7 +162,7 @@ def test_face_is_centred_in_the_crop_at_the_expected_size(corpus, vid):
 def test_crop_path_is_smooth(corpus):
     ws, _ = corpus
     for clip in clips_of(ws, "fps25") + clips_of(ws, "vfr"):
-        with np.load(ws.item_dir("crop", clip["id"]) / "crop.npz") as z:
+        with np.load(output_path(ws.root, "crop", clip["id"], "arrays")) as z:
             m = z["transform"]
         scale = m[:, 0, 0]
         centre = -m[:, :2, 2] / scale[:, None]  # the source point that maps to the crop origin
@@ -176,7 +176,7 @@ def test_crop_path_is_smooth(corpus):
 def test_chirp_stays_aligned_with_the_frames(corpus, vid):
     ws, _ = corpus
     for clip in clips_of(ws, vid):
-        samples, rate = read_wav(ws.item_dir("crop", clip["id"]) / "audio.wav")
+        samples, rate = read_wav(output_path(ws.root, "crop", clip["id"], "audio"))
         start = ws.record("crop", clip["id"])["result"]["start_s"]
         lags = np.arange(-160, 161)  # +-10 ms
         t = start + np.arange(len(samples)) / rate

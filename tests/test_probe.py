@@ -7,7 +7,8 @@ import av
 import numpy as np
 
 from vtfset.cli import main
-from vtfset.media.probe import probe_file
+from vtfset.stages import finished
+from vtfset.stages.probe import probe_file
 from vtfset.synth.astronaut import mux_audio
 from vtfset.workspace import Workspace
 
@@ -66,9 +67,9 @@ def test_bad_files_fail_with_reasons_and_good_ones_finish(tmp_path, astronaut_vi
     work = tmp_path / "work"
 
     assert main(["run", "--pipeline", DEMO_RECIPE, "--manifest", str(manifest), "--workdir", str(work),
-                 "--until", "probe"]) == 0
+                 "--until", "probe"]) == 1  # items failed
     ws = Workspace(work)
-    assert list(ws.done_items("probe")) == ["good"]
+    assert sorted(finished(work, "probe")) == ["good"]
     reasons = {v: ws.failure("probe", v)["reason"] for v, _ in rows[1:]}
     assert reasons == {"empty": "empty_file", "text": "not_a_video", "trunc": "not_a_video",
                        "audio": "no_video_stream"}

@@ -26,7 +26,7 @@ def started(ws: Workspace, run: str) -> Counter:
 def tree(root: Path) -> dict[str, bytes]:
     """Every output file below the stage folders, except records (which carry times and run ids)."""
     out = {}
-    for stage in ("first", "second", "third"):
+    for stage in ("first", "second", "third", "subject", "dataset"):
         for p in sorted((root / stage).rglob("*")):
             if p.is_file() and p.name != "record.json":
                 out[str(p.relative_to(root))] = p.read_bytes()
@@ -36,7 +36,8 @@ def tree(root: Path) -> dict[str, bytes]:
 def test_fresh_results_are_reused(tmp_path):
     videos = toystages.make_videos(tmp_path / "in", 3)
     first = toystages.run(tmp_path / "w", videos, workers=1)
-    assert {s: c["done"] for s, c in first["stages"].items()} == {"first": 3, "second": 3, "third": 6}
+    assert {s: c["done"] for s, c in first["stages"].items()} == {"first": 3, "second": 3, "third": 6,
+                                                                  "subject": 3, "dataset": 1}
     again = toystages.run(tmp_path / "w", videos, workers=1)
     assert started(Workspace(tmp_path / "w"), again["run"]) == Counter()
 
@@ -49,12 +50,12 @@ def test_config_change_reruns_that_stage_and_later_only(tmp_path):
 
     smoother = dataclasses.replace(base, smooth=SmoothConfig(weights=[0.25, 0.25, 0.25, 0.25]))
     r = toystages.run(ws.root, videos, smoother, workers=1)
-    assert started(ws, r["run"]) == Counter({"third": 6})
+    assert started(ws, r["run"]) == Counter({"third": 6, "subject": 3, "dataset": 1})
     assert "weights=[0.25, 0.25, 0.25, 0.25]" in (ws.item_dir("third", "v00-c1") / "third.txt").read_text()
 
     faster = dataclasses.replace(smoother, media=MediaConfig(fps=25.0))
     r = toystages.run(ws.root, videos, faster, workers=1)
-    assert started(ws, r["run"]) == Counter({"second": 3, "third": 6})
+    assert started(ws, r["run"]) == Counter({"second": 3, "third": 6, "subject": 3, "dataset": 1})
     assert "fps=25.0" in (ws.item_dir("third", "v02-c0") / "third.txt").read_text()
 
 
@@ -66,7 +67,9 @@ def test_edited_input_file_reruns_its_item_only(tmp_path):
     Path(videos[1].path).write_bytes(b"ok, re-downloaded")
     r = toystages.run(ws.root, videos, workers=1)
     items = {(e["stage"], e["item"]) for e in ws.events() if e["run"] == r["run"] and e["event"] == "start"}
-    assert items == {("first", "v01"), ("second", "v01"), ("third", "v01-c0"), ("third", "v01-c1")}
+    # ... and only the groups that item is in: its subject and the whole dataset.
+    assert items == {("first", "v01"), ("second", "v01"), ("third", "v01-c0"), ("third", "v01-c1"),
+                     ("subject", "s1"), ("dataset", "dataset")}
 
 
 def test_failing_item_is_recorded_and_the_rest_finish(tmp_path):
@@ -138,7 +141,7 @@ def test_sigkill_mid_stage_resumes_without_redoing_finished_items(tmp_path):
     restarted = {(e["stage"], e["item"]) for e in ws.events() if e["run"] == second_run and e["event"] == "start"}
     assert not restarted & done_before, "a finished item ran again"
     done_all = Counter((e["stage"], e["item"]) for e in ws.events() if e["event"] == "done")
-    assert max(done_all.values()) == 1 and len(done_all) == n + n + 2 * n
+    assert max(done_all.values()) == 1 and len(done_all) == n + n + 2 * n + 3 + 1
 
     reference = _run_in_subprocess(clean, tmp_path / "in", n, delay=0.0)
     reference.communicate(timeout=120)
@@ -165,7 +168,7 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_finishes(tmp_path, workers):
     out, err = resumed.communicate(timeout=120)
     assert resumed.returncode == 0, err.decode()
     summary = json.loads(out)["stages"]
-    assert [summary[s]["done"] for s in ("first", "second", "third")] == [n, n, 2 * n]
+    assert [summary[s]["done"] for s in ("first", "second", "third", "subject", "dataset")] == [n, n, 2 * n, 3, 1]
     done = Counter((e["stage"], e["item"]) for e in ws.events() if e["event"] == "done")
     assert max(done.values()) == 1
 

@@ -1,12 +1,18 @@
 """The paper's weighted window: rotations averaged as rotations, no window across a clip's edge,
 causal by default, zero-lag when centred, identity as a per-clip constant."""
 
+import shutil
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from pipeline_fixtures import RECIPE
+from vtfset.cli import main
 from vtfset.config import SmoothConfig
-from vtfset.smoothing import identity, jitter, lag_frames, smooth, smooth_rotations, smooth_vectors, window
+from vtfset.stages import finished, output_path
+from vtfset.workspace import Workspace
+from vtfset.smoothing import clip_identity, jitter, lag_frames, smooth, smooth_rotations, smooth_vectors, window
 
 PAPER = window([-3, -2, -1, 0], [0.1, 0.2, 0.3, 0.4], centred=False)
 
@@ -105,21 +111,41 @@ def test_smoothing_reduces_jitter_in_every_group():
 
 def test_groups_not_listed_are_left_raw():
     clip = make_clip()
-    smoothed, figures = smooth(clip, SmoothConfig(groups=["jaw"]))
+    # The jaw gets the paper's window (not the recipe's pass-through), so smoothing it shows.
+    smoothed, figures = smooth(clip, SmoothConfig(groups=["jaw"], weights_jaw=[0.1, 0.2, 0.3, 0.4]))
     assert np.array_equal(smoothed["exp"], clip["exp"]) and figures["exp"]["ratio"] == 1.0
     assert np.array_equal(smoothed["pose"][:, :3], clip["pose"][:, :3])
-    assert not np.array_equal(smoothed["pose"][:, 3:], clip["pose"][:, 3:])
+    assert np.abs(smoothed["pose"][:, 3:] - clip["pose"][:, 3:]).max() > 5e-3  # noise std 0.01 removed
+    assert figures["jaw"]["ratio"] < 0.7
 
 
-def test_savgol_alternative_runs_with_zero_lag():
-    clip = make_clip()
-    _, figures = smooth(clip, SmoothConfig(method="savgol"))
+def measured_lag(raw: np.ndarray, smoothed: np.ndarray) -> float:
+    """Frames by which `smoothed` trails `raw`: the shift of raw (linear interpolation, 0.01-frame
+    steps) that matches it best, on the clip's interior."""
+    t = np.arange(len(raw), dtype=np.float64)
+    inner = slice(8, len(raw) - 8)
+    shifts = np.arange(-3, 3, 0.01)
+    errors = [np.square(np.interp(t - d, t, raw)[inner] - smoothed[inner]).mean() for d in shifts]
+    return float(shifts[int(np.argmin(errors))])
+
+
+def test_savgol_alternative_smooths_with_zero_lag_and_the_paper_window_lags_one_frame():
+    n = 120
+    t = np.arange(n)
+    exp = (np.sin(2 * np.pi * t / 40)[:, None] * np.ones((1, 50))).astype(np.float64)
+    clip = make_clip(n) | {"exp": exp}
+    savgol, figures = smooth(clip, SmoothConfig(method="savgol"))
+    paper, _ = smooth(clip, SmoothConfig())
+    assert abs(measured_lag(exp[:, 0], savgol["exp"][:, 0])) < 0.05
+    assert measured_lag(exp[:, 0], paper["exp"][:, 0]) == pytest.approx(1.0, abs=0.1)
+    noisy = make_clip(n)
+    _, figures = smooth(noisy, SmoothConfig(method="savgol"))
     assert all(f["ratio"] < 1 for f in figures.values())
 
 
 def test_identity_is_the_clip_median_with_its_spread():
     clip = make_clip()
-    values, spread = identity(clip)
+    values, spread = clip_identity(clip)
     assert np.allclose(values["shape"], np.median(clip["shape"], axis=0))
     assert 0.02 < spread["shape"] < 0.05  # noise std 0.05 -> MAD about 0.034
 
@@ -132,3 +158,22 @@ def test_each_group_can_have_its_own_weights():
     assert figures["exp"]["lag_frames"] == 0.0
     assert figures["global"]["lag_frames"] == pytest.approx(1.0)
     assert figures["jaw"]["lag_frames"] == 0.0  # the recipe leaves the jaw raw
+
+
+def test_smooth_runs_on_the_encoded_clips_and_reruns_alone(cropped, tmp_path):
+    ws = Workspace(cropped / "work")
+    clip = sorted(finished(ws.root, "smooth"))[0]
+    record = ws.record("smooth", clip)["result"]
+    assert record["lag_frames"] == 1.0 and set(record["jitter"]) == {"global", "jaw", "exp", "detail", "cam", "light"}
+    with np.load(output_path(ws.root, "smooth", clip, "coefficients")) as z:
+        assert z["pose"].shape == (record["frames"], 6) and np.ptp(z["shape"], axis=0).max() == 0
+
+    work = tmp_path / "work"
+    shutil.copytree(cropped / "work", work)
+    recipe = tmp_path / "recipe.toml"
+    recipe.write_text(RECIPE.format(pack=cropped / "pack-named") + "[smooth]\ncentred = true\n")
+    assert main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work)]) == 0
+    again = Workspace(work)
+    rerun = {e["stage"] for e in again.events() if e["event"] == "start" and e["run"] == again.record("smooth", clip)["run"]}
+    assert rerun == {"smooth"}
+    assert abs(again.record("smooth", clip)["result"]["lag_frames"]) < 1e-9

@@ -8,14 +8,8 @@ import pytest
 
 from vtfset.heads import HeadModel
 from vtfset.heads.layout import JAW_ROTATION, N_EXPRESSION, N_POSE, N_SHAPE, Joint
-from vtfset.heads.standin import (
-    EXPRESSION_NAMES,
-    STANDIN_ASSET,
-    Part,
-    StandinConfig,
-    generate_standin,
-    load_standin,
-)
+from vtfset.heads.standin import EXPRESSION_NAMES, STANDIN_ASSET, Part, load_standin
+from vtfset.heads.standin_build import StandinConfig, generate_standin
 from vtfset.heads.standin_detail import (
     DETAIL_DECODER_ASSET,
     DISPLACEMENT_LIMIT,

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from vtfset.config import PipelineConfig
 from vtfset.manifest import Video
-from vtfset.runner import Interrupted, ItemError, LocalExecutor, Stage, run_pipeline
+from vtfset.runner import (File, Interrupted, ItemError, LocalExecutor, PerClip, PerGroup, Stage, run_stages)
 from vtfset.workspace import Workspace
 
 
@@ -23,7 +23,7 @@ def _pause() -> None:
     time.sleep(float(os.environ.get("TOY_DELAY", "0")))
 
 
-def first(item, inputs, config, out: Path) -> dict:
+def first(item, inputs, config, out: Path, budget) -> dict:
     _pause()
     if Path(item.video.path).read_bytes().startswith(b"BAD"):
         raise ItemError("bad_input", f"{item.video.path}: toy input marked bad")
@@ -31,24 +31,47 @@ def first(item, inputs, config, out: Path) -> dict:
     return {"clips": [{"id": f"{item.id}-c{i}", "n": i} for i in range(2)]}
 
 
-def second(item, inputs, config, out: Path) -> dict:
+def second(item, inputs, config, out: Path, budget) -> dict:
     _pause()
-    prev = (inputs["first"].dir / "first.txt").read_text()
+    prev = inputs["first"].path("text").read_text()
     (out / "second.txt").write_text(prev + f"fps={config.media.fps}\n")
     return {"fps": config.media.fps}
 
 
-def third(item, inputs, config, out: Path) -> dict:
+def third(item, inputs, config, out: Path, budget) -> dict:
     _pause()
-    prev = (inputs["second"].dir / "second.txt").read_text()
+    prev = inputs["second"].path("text").read_text()
     (out / "third.txt").write_text(prev + f"{item.id} n={item.data['n']} weights={config.smooth.weights}\n")
     return {"n": item.data["n"]}
 
 
+def per_subject(item, inputs, config, out: Path, budget) -> dict:
+    """A group stage: one item per subject over the finished `third` clips."""
+    texts = {clip: result.path("text").read_text() for clip, result in inputs["third"].items()}
+    (out / "subject.txt").write_text("".join(texts[c] for c in sorted(texts)))
+    return {"clips": sorted(texts), "videos": sorted(inputs["second"])}
+
+
+def whole(item, inputs, config, out: Path, budget) -> dict:
+    """A whole-dataset stage over the subjects."""
+    counts = {subject: len(result.result["clips"]) for subject, result in inputs["subject"].items()}
+    (out / "dataset.json").write_text(json.dumps(counts, sort_keys=True))
+    return {"subjects": counts}
+
+
+def text(name: str) -> dict:
+    return {"text": File(name, "text/plain")}
+
+
 STAGES = [
-    Stage("first", "1", first, config=("probe",)),
-    Stage("second", "1", second, config=("media",), after=("first",)),
-    Stage("third", "1", third, config=("smooth",), after=("second",), items_from="first", items_key="clips"),
+    Stage("first", "1", first, config=("probe",), outputs=text("first.txt")),
+    Stage("second", "1", second, config=("media",), after=("first",), outputs=text("second.txt")),
+    Stage("third", "1", third, config=("smooth",), after=("second",), items=PerClip("first", "clips"),
+          outputs=text("third.txt")),
+    Stage("subject", "1", per_subject, after=("third", "second"), items=PerGroup("third", by="subject"),
+          outputs=text("subject.txt")),
+    Stage("dataset", "1", whole, after=("subject",), items=PerGroup("subject", by="dataset"),
+          outputs={"counts": File("dataset.json", "json")}),
 ]
 
 
@@ -63,10 +86,11 @@ def make_videos(folder: Path, n: int, bad: tuple[int, ...] = ()) -> list[Video]:
     return videos
 
 
-def run(workdir: Path, videos: list[Video], config: PipelineConfig | None = None, workers: int = 2) -> dict:
+def run(workdir: Path, videos: list[Video], config: PipelineConfig | None = None, workers: int = 2,
+        stages: list[Stage] | None = None) -> dict:
     ws = Workspace(workdir)
     with ws.lock(), LocalExecutor(workers) as ex:
-        return run_pipeline(STAGES, config or PipelineConfig(), videos, ws, ex, stream=sys.stderr)
+        return run_stages(stages or STAGES, config or PipelineConfig(), videos, ws, ex, stream=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -1,23 +1,32 @@
-"""The `vtfset` command line (the commands of DESIGN.md that exist so far)."""
+"""The `vtfset` command line.
+
+Exit codes: 0 done; 1 some items failed (their reasons are printed; `--allow-failures` makes that 0);
+2 bad input or a refused run (the message names the file, key or row); 130 interrupted.
+"""
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
 from . import __version__
-from .config import ConfigError, PipelineConfig, load_config, parse_config
-from .manifest import ManifestError, Video, load_manifest
-from .pipeline import STAGES, stage_names
+from .config import ConfigError, load_config
+from .manifest import ManifestError, load_manifest
 from .recipes import recipe_path
-from .runner import Interrupted, LocalExecutor, StageRefused, pipeline_status, run_pipeline
-from .workspace import Workspace, WorkspaceBusy, atomic_write_bytes, atomic_write_json, read_json
+from .runner import Interrupted, RunRefused, StageRefused, cores, pipeline_status
+from .runner.session import load_workspace, run_recipe
+from .stages import RECIPE, finished_outputs, stage_names
+from .bench import KINDS as BENCH_KINDS
+from .workspace import Workspace, WorkspaceError
 
+EXIT_FAILED_ITEMS = 1
 EXIT_BAD_INPUT = 2
 EXIT_INTERRUPTED = 130
+MAX_WORKERS_PER_CORE = 4  # more processes than this only thrash; --workers above it is refused
 
 
 class CliError(Exception):
@@ -28,60 +37,67 @@ def _say(text: str = "") -> None:
     print(text, flush=True)
 
 
-def _save_snapshot(ws: Workspace, config: PipelineConfig, pipeline: Path, manifest: Path, videos: list[Video]) -> None:
-    atomic_write_json(ws.snapshot_path, {
-        "vtfset_version": __version__, "pipeline_file": str(pipeline), "manifest_file": str(manifest),
-        "config": config.to_dict(), "updated": time.time(),
-    })
-    atomic_write_bytes(ws.manifest_path, "".join(json.dumps(v.to_dict(), sort_keys=True) + "\n" for v in videos).encode())
-
-
-def _load_snapshot(root: str) -> tuple[Workspace, PipelineConfig, list[Video]]:
-    ws = Workspace(root)
-    snap = read_json(ws.snapshot_path)
-    if snap is None:
-        raise CliError(f"{ws.root}: not a vtfset workspace (no readable workspace.json); create one with `vtfset run`")
-    config = parse_config(snap["config"], str(ws.snapshot_path))
-    videos = [Video(**json.loads(line)) for line in ws.manifest_path.read_text().splitlines() if line.strip()]
-    return ws, config, videos
-
-
 def _print_summary(ws: Workspace, stages: dict) -> None:
     _say(f"{'stage':<10}{'done':>7}{'failed':>8}{'pending':>9}{'blocked':>9}  outputs")
     for name, c in stages.items():
         if "refused" in c:
             _say(f"{name:<10}  refused: {c['refused']}")
             continue
+        if c.get("not_run"):
+            _say(f"{name:<10}  not run (another stage was refused)")
+            continue
         _say(f"{name:<10}{c['done']:>7}{c['failed']:>8}{c['pending']:>9}{c['blocked']:>9}  {ws.stage_dir(name)}")
         for reason, n in c["failure_reasons"]:
             _say(f"{'':<10}  {n} failed: {reason}  (details: {ws.stage_dir(name) / '_failed'})")
 
 
-def execute(pipeline: Path, manifest: Path, workdir: Path, workers: int | None, until: str | None) -> dict:
+def _check_workers(workers: int | None) -> None:
+    if workers is None:
+        return
+    limit = MAX_WORKERS_PER_CORE * cores()
+    if not 0 <= workers <= limit:
+        raise CliError(f"--workers {workers}: expected 0 (one per core) to {limit} "
+                       f"({MAX_WORKERS_PER_CORE} x the {cores()} cores this process may use)")
+
+
+def execute(pipeline: Path, manifest: Path, workdir: Path, workers: int | None, until: str | None,
+            claim: bool = True) -> dict:
     config = load_config(pipeline)
     videos = load_manifest(manifest)  # refuses before the workspace is touched
     if until is not None and until not in stage_names():
         raise CliError(f"--until {until!r}: unknown stage, expected one of {', '.join(stage_names())}")
+    _check_workers(workers)
+    if claim:
+        Workspace(workdir).check_claimable()
     ws = Workspace(workdir)
-    with ws.lock():
-        _save_snapshot(ws, config, pipeline, manifest, videos)
-        with LocalExecutor(workers if workers is not None else config.runner.workers) as executor:
-            _say(f"vtfset {__version__}: {len(videos)} video(s) from {manifest}, recipe {config.name!r} "
-                 f"({pipeline}), {executor.workers} worker(s), workspace {ws.root}")
-            summary = run_pipeline(STAGES, config, videos, ws, executor, until=until)
+    try:
+        summary = run_recipe(RECIPE, config, videos, workdir, workers, until=until,
+                             sources={"pipeline_file": str(pipeline), "manifest_file": str(manifest)},
+                             announce=lambda text: _say(f"vtfset {__version__}: {text} (from {manifest}, {pipeline})"))
+    except RunRefused as e:
+        _print_summary(ws, e.summary["stages"])
+        raise
     _print_summary(ws, summary["stages"])
     return summary
 
 
+def _failed(summary: dict) -> int:
+    return sum(c.get("failed", 0) for c in summary["stages"].values())
+
+
 def cmd_run(args: argparse.Namespace) -> int:
-    execute(Path(args.pipeline), Path(args.manifest), Path(args.workdir), args.workers, args.until)
+    summary = execute(Path(args.pipeline), Path(args.manifest), Path(args.workdir), args.workers, args.until)
     _say(f"status: vtfset status {args.workdir}")
+    failed = _failed(summary)
+    if failed and not args.allow_failures:
+        _say(f"{failed} item(s) failed (exit code {EXIT_FAILED_ITEMS}; --allow-failures when failures are expected)")
+        return EXIT_FAILED_ITEMS
     return 0
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    ws, config, videos = _load_snapshot(args.workdir)
-    stages = pipeline_status(STAGES, config, videos, ws)
+    ws, config, videos, snapshot = load_workspace(args.workdir)
+    stages = pipeline_status(RECIPE, config, videos, ws, until=snapshot.get("until"))
     if args.json:
         print(json.dumps({"workspace": str(ws.root), "recipe": config.name, "videos": len(videos),
                           "stages": stages}, indent=2))
@@ -95,6 +111,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     from .synth.corpus import CorpusConfig, write_corpus
 
     workdir = Path(args.workdir)
+    _check_workers(args.workers)
+    Workspace(workdir).check_claimable()  # before the demo's input is written into it
     manifest = workdir / "input" / "manifest.csv"
     if manifest.is_file():
         _say(f"demo input: reusing {manifest.parent}")
@@ -102,7 +120,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         _say(f"demo input: writing a synthetic corpus (stand-in heads talking) to {manifest.parent}")
         write_corpus(manifest.parent, CorpusConfig(subjects=3, utterances=2, seconds=(2.5, 3.5)),
                      progress=lambda vid, seconds: _say(f"  {vid}: {seconds:.1f} s"))
-    execute(recipe_path("demo"), manifest, workdir, args.workers, None)
+    execute(recipe_path("demo"), manifest, workdir, args.workers, None, claim=False)
     _say(f"demo done. outputs: {workdir.resolve()}   status: vtfset status {workdir} --json")
     return 0
 
@@ -174,7 +192,7 @@ def cmd_models_quantize(args: argparse.Namespace) -> int:
     from .encoder.packs import resolve
     from .encoder.quantize import quantize_pack
 
-    target = quantize_pack(resolve(args.pack), Path(args.crops), args.frames)
+    target = quantize_pack(resolve(args.pack), finished_outputs(args.crops, "crop", "video"), args.frames)
     _say(f"int8 encoder: {target} (listed in {target.parent / 'pack.toml'} as encoder_int8); "
          "select it with encode.precision = \"int8\"")
     return 0
@@ -199,6 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="where items run (only the local process pool is built; Ray is not yet)")
     r.add_argument("--workers", type=int, default=None, help="worker processes (default: the recipe's, 0 = cores)")
     r.add_argument("--until", default=None, help=f"last stage to run ({', '.join(stage_names())})")
+    r.add_argument("--allow-failures", action="store_true",
+                   help="exit 0 even when some items failed (in-the-wild corpora always have some)")
     r.set_defaults(fn=cmd_run)
 
     s = sub.add_parser("status", help="per-stage counts of done, failed, pending and blocked items")
@@ -246,8 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     mq.set_defaults(fn=cmd_models_quantize)
 
     b = sub.add_parser("bench", help="speed and memory benchmarks (figures in docs/benchmarks.md)")
-    b.add_argument("kind", choices=["media", "encoder", "accuracy"],
-                   help="what to measure (the pipeline bench is not built yet)")
+    b.add_argument("kind", choices=list(BENCH_KINDS), help="what to measure")
     b.add_argument("--json", action="store_true")
     b.add_argument("--workdir", default="vtfset-bench", help="where the generated inputs are kept")
     b.add_argument("--repeats", type=int, default=3)
@@ -267,12 +286,16 @@ def main(argv: list[str] | None = None) -> int:
     except StageRefused as e:
         print(f"error: {e}\nfinished work is kept; fix the cause and run again", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except (ConfigError, CliError, WorkspaceBusy, FileNotFoundError) as e:
+    except (ConfigError, CliError, WorkspaceError, FileNotFoundError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except Interrupted:
+    except (Interrupted, KeyboardInterrupt):
         print("interrupted: finished items are kept; run the same command again to resume", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        # The reader went away (`vtfset status W --json | head`): nothing left to say to it.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

@@ -8,6 +8,7 @@ silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -20,9 +21,13 @@ class ConfigError(ValueError):
 
 
 def _opt(default: Any, help: str, *, min: float | None = None, max: float | None = None,
-         choices: tuple | None = None) -> Any:
-    """A config field with its default, a one-line description and the range it must lie in."""
-    meta = {"help": help, "min": min, "max": max, "choices": choices}
+         choices: tuple | None = None, speed: bool = False) -> Any:
+    """A config field with its default, a one-line description and the range it must lie in.
+
+    `speed`: the key changes how fast results are made, never the results (threads, batch sizes),
+    so it is left out of fingerprints and changing it reruns nothing.
+    """
+    meta = {"help": help, "min": min, "max": max, "choices": choices, "speed": speed}
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -30,7 +35,8 @@ def _opt(default: Any, help: str, *, min: float | None = None, max: float | None
 
 @dataclass(frozen=True)
 class RunnerConfig:
-    workers: int = _opt(0, "worker processes of the local executor; 0 = one per CPU core", min=0, max=1024)
+    workers: int = _opt(0, "worker processes of the local executor; 0 = one per CPU core", min=0, max=1024,
+                        speed=True)
     retries: int = _opt(0, "extra attempts for an item that fails with an unexpected error", min=0, max=10)
 
 
@@ -102,18 +108,18 @@ class CropConfig:
 @dataclass(frozen=True)
 class EncodeConfig:
     pack: str = _opt("standin", "model pack: 'standin' (bundled) or a path to a pack folder")
-    batch_size: int = _opt(32, "frames per encoder batch", min=1, max=4096)
+    batch_size: int = _opt(32, "frames per encoder batch", min=1, max=4096, speed=True)
     precision: str = _opt("fp32", "fp32, or int8 for the pack's quantised encoder (`vtfset models quantize`)",
                           choices=("fp32", "int8"))
     threads: int = _opt(0, "onnxruntime threads per worker; 0 = the cores divided among the workers",
-                        min=0, max=256)
+                        min=0, max=256, speed=True)
 
 
 @dataclass(frozen=True)
 class SmoothConfig:
     """The paper smooths each frame t with a weighted average of frames t-3..t."""
 
-    offsets: list = _opt([-3, -2, -1, 0], "frame offsets of the window relative to t")
+    offsets: list = _opt([-3, -2, -1, 0], "frame offsets of the window relative to t (integers)")
     weights: list = _opt([0.1, 0.2, 0.3, 0.4], "weight of each offset (normalised over the frames a clip has)")
     # Per-group weights over the same offsets; empty = `weights`.
     weights_global: list = _opt([], "weights for the global rotation (empty: smooth.weights)")
@@ -136,6 +142,15 @@ class SmoothConfig:
         return getattr(self, f"weights_{group}") or self.weights
 
     def _check(self, where: str) -> None:
+        if any(not isinstance(o, int) for o in self.offsets):
+            raise ConfigError(f"{where}offsets: got {self.offsets}, expected integer frame offsets")
+        if len(set(self.offsets)) != len(self.offsets):
+            raise ConfigError(f"{where}offsets: got {self.offsets}, expected each offset once")
+        if self.savgol_length % 2 == 0:
+            raise ConfigError(f"{where}savgol_length: got {self.savgol_length}, expected an odd length")
+        if self.savgol_order >= self.savgol_length:
+            raise ConfigError(f"{where}savgol_order: got {self.savgol_order}, expected below savgol_length "
+                              f"({self.savgol_length})")
         for key in ("weights", "weights_global", "weights_jaw", "weights_exp", "weights_detail", "weights_cam",
                     "weights_light"):
             weights = getattr(self, key)
@@ -144,7 +159,7 @@ class SmoothConfig:
             if len(self.offsets) != len(weights) or not self.offsets:
                 raise ConfigError(f"{where}{key}: got {len(weights)} weights for {len(self.offsets)} offsets, "
                                   "expected one weight per offset")
-            if any(w < 0 for w in weights) or sum(weights) <= 0:
+            if any(w < 0 for w in weights) or not 0 < sum(weights) < math.inf:
                 raise ConfigError(f"{where}{key}: got {weights}, expected non-negative weights with a positive sum")
 
 
@@ -159,13 +174,6 @@ class PipelineConfig:
     crop: CropConfig = field(default_factory=CropConfig)
     encode: EncodeConfig = field(default_factory=EncodeConfig)
     smooth: SmoothConfig = field(default_factory=SmoothConfig)
-
-    def get(self, dotted: str) -> Any:
-        """The value at a dotted key such as 'probe.scan_packets' (a whole section for 'probe')."""
-        value: Any = self
-        for part in dotted.split("."):
-            value = getattr(value, part)
-        return value
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -194,6 +202,9 @@ def _check_value(value: Any, tp: Any, f: dataclasses.Field, where: str) -> Any:
         ok = isinstance(value, tp)
     if not ok:
         raise ConfigError(f"{where}: got {value!r} ({type(value).__name__}), expected {expected}")
+    numbers = value if tp is list and not f.metadata.get("choices") else [value] if tp is float else []
+    if any(not math.isfinite(v) for v in numbers):
+        raise ConfigError(f"{where}: got {value!r}, expected finite numbers (no nan or inf)")
     lo, hi, choices = f.metadata.get("min"), f.metadata.get("max"), f.metadata.get("choices")
     if lo is not None and value < lo or hi is not None and value > hi:
         raise ConfigError(f"{where}: got {value!r}, expected a value in [{lo}, {hi}]")
@@ -234,6 +245,8 @@ def load_config(path: str | Path) -> PipelineConfig:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
         raise ConfigError(f"{path}: cannot read the recipe ({e.strerror})") from None
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not a text recipe (byte {e.start} is not UTF-8); expected a TOML file") from None
     try:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
@@ -264,6 +277,7 @@ def markdown_reference() -> str:
             allowed = "one of " + ", ".join(map(repr, meta["choices"]))
         else:
             allowed = ""
-        lines.append(f"| `{key}` | `{default!r}` | {allowed} | {meta.get('help', '')} |")
+        speed = " (speed only: changing it reruns nothing)" if meta.get("speed") else ""
+        lines.append(f"| `{key}` | `{default!r}` | {allowed} | {meta.get('help', '')}{speed} |")
     return "\n".join(lines)
 

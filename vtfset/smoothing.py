@@ -1,4 +1,4 @@
-"""The smooth stage: raw per-frame coefficients jitter; the recipe replaces each frame t by a weighted
+"""Smoothing: raw per-frame coefficients jitter; the recipe replaces each frame t by a weighted
 average over a sliding window (the paper: frames t-3..t), per parameter group.
 
 - Vector groups (exp, detail, cam, light) are averaged component-wise.
@@ -17,15 +17,10 @@ introduces (minus its weighted mean offset, in frames; the record's `lag_frames`
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation
 
-from .runner import ConfigView, Item, ItemError, Output
-
-VERSION = "1"
 VECTOR_GROUPS = ("exp", "detail", "cam", "light")
 ROTATION_GROUPS = {"global": slice(0, 3), "jaw": slice(3, 6)}  # within `pose`
 GROUPS = tuple(ROTATION_GROUPS) + VECTOR_GROUPS
@@ -61,14 +56,6 @@ def _window_weights(n: int, offsets: np.ndarray, weights: np.ndarray) -> np.ndar
 def smooth_vectors(x: np.ndarray, offsets: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Weighted sliding average of N x D values, clipped at the clip's edges."""
     return (_window_weights(len(x), offsets, weights) @ x.astype(np.float64)).astype(x.dtype)
-
-
-def mean_rotation(rotvecs: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """Weighted mean of axis-angle rotations (K x 3) by Markley's quaternion average."""
-    q = Rotation.from_rotvec(rotvecs).as_quat()
-    m = np.einsum("k,ki,kj->ij", weights, q, q)
-    _, vectors = np.linalg.eigh(m)
-    return Rotation.from_quat(vectors[:, -1]).as_rotvec()
 
 
 def smooth_rotations(rotvecs: np.ndarray, offsets: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -135,7 +122,7 @@ def smooth(coefficients: dict[str, np.ndarray], cfg) -> tuple[dict[str, np.ndarr
     return out, figures
 
 
-def identity(coefficients: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict]:
+def clip_identity(coefficients: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray], dict]:
     """The clip's identity (median over frames) and its spread (median absolute deviation)."""
     values, spread = {}, {}
     for key in IDENTITY:
@@ -144,20 +131,3 @@ def identity(coefficients: dict[str, np.ndarray]) -> tuple[dict[str, np.ndarray]
         values[key] = median.astype(np.float32)
         spread[key] = float(np.median(np.abs(x - median), axis=0).mean())
     return values, spread
-
-
-def run(item: Item, inputs: dict[str, Output], config: ConfigView, out: Path) -> dict:
-    encoded, cfg = inputs["encode"], config.smooth
-    with np.load(encoded.dir / "coefficients.npz") as z:
-        coefficients = {k: z[k] for k in z.files}
-    n = len(coefficients["pose"])
-    if n == 0:
-        raise ItemError("empty_clip", f"{encoded.dir / 'coefficients.npz'}: no frames")
-    smoothed, figures = smooth(coefficients, cfg)
-    ident, spread = identity(coefficients)
-    for key, value in ident.items():
-        smoothed[key] = np.repeat(value[None], n, axis=0)
-    np.savez(out / "smoothed.npz", **smoothed, identity_shape=ident["shape"], identity_tex=ident["tex"])
-    lag = max(f["lag_frames"] for f in figures.values())
-    return {"frames": n, "method": cfg.method, "lag_frames": lag, "lag_ms": 1000 * lag / encoded.result["fps"],
-            "jitter": figures, "identity_spread": spread}

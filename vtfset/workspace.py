@@ -4,10 +4,10 @@
       workspace.json            the recipe and manifest this workspace was last run with
       manifest.jsonl            the validated manifest rows (absolute paths)
       events.jsonl              append-only log: one line per item start, done or failure
-      .lock                     held by the one runner working on W
+      (W itself is flock()ed by the one runner working on it)
       <stage>/<item>/           a finished item: its outputs and record.json (written last)
       <stage>/_failed/<item>.json   the latest failure of an item that has no finished output
-      <stage>/.tmp/             work in progress; wiped when a run starts
+      <stage>/.tmp/             work in progress; wiped when a run reaches that stage
 
 An item folder only ever appears by renaming a complete, fsynced temporary folder into place, so a
 folder that exists is finished work and a killed run leaves nothing half-written behind.
@@ -24,56 +24,27 @@ import uuid
 from pathlib import Path
 from typing import Any, Iterator
 
+from .atomic import atomic_write_bytes, atomic_write_json, fsync_dir, fsync_tree, read_json
+
 RECORD = "record.json"
 FAILED = "_failed"
 TMP = ".tmp"
 
 
-class WorkspaceBusy(RuntimeError):
+RECORD_KEYS = {"stage": str, "item": str, "fingerprint": str, "result": dict}
+FAILURE_KEYS = {"stage": str, "item": str, "fingerprint": str, "reason": str}
+
+
+class WorkspaceError(RuntimeError):
+    """A workspace that cannot be used as it is; the message names the file."""
+
+
+class WorkspaceBusy(WorkspaceError):
     pass
 
 
-def fsync_tree(path: Path) -> None:
-    """fsync every file below path and every folder, so a rename publishes durable data."""
-    for dirpath, _dirs, files in os.walk(path):
-        for name in files:
-            fd = os.open(os.path.join(dirpath, name), os.O_RDONLY)
-            try:
-                os.fsync(fd)
-            finally:
-                os.close(fd)
-        fsync_dir(Path(dirpath))
-
-
-def fsync_dir(path: Path) -> None:
-    fd = os.open(path, os.O_RDONLY | os.O_DIRECTORY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    fsync_dir(path.parent)
-
-
-def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n").encode())
-
-
-def read_json(path: Path) -> Any | None:
-    """The JSON at path, or None when it is absent or unreadable (treated as not done)."""
-    try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
-        return None
+def _well_formed(obj: Any, keys: dict[str, type]) -> bool:
+    return isinstance(obj, dict) and all(isinstance(obj.get(k), t) for k, t in keys.items())
 
 
 class Workspace:
@@ -108,15 +79,15 @@ class Workspace:
     def tmp_dir(self, stage: str) -> Path:
         return self.root / stage / TMP
 
-    def exists(self) -> bool:
-        return self.snapshot_path.is_file()
-
     # -- records ---------------------------------------------------------------------------------
     def record(self, stage: str, item: str) -> dict | None:
-        return read_json(self.record_path(stage, item))
+        """The item's record, or None when it is absent or damaged (the item then reruns)."""
+        record = read_json(self.record_path(stage, item))
+        return record if _well_formed(record, RECORD_KEYS) and isinstance(record["result"], dict) else None
 
     def failure(self, stage: str, item: str) -> dict | None:
-        return read_json(self.failure_path(stage, item))
+        failure = read_json(self.failure_path(stage, item))
+        return failure if _well_formed(failure, FAILURE_KEYS) else None
 
     def done_items(self, stage: str) -> Iterator[str]:
         d = self.stage_dir(stage)
@@ -162,27 +133,69 @@ class Workspace:
 
     # -- whole-workspace operations ---------------------------------------------------------------
     def lock(self) -> "WorkspaceLock":
-        return WorkspaceLock(self.root / ".lock")
+        return WorkspaceLock(self.root)
+
+    # -- the snapshot: what this workspace was last run with ----------------------------------------
+    def is_workspace(self) -> bool:
+        return self.snapshot_path.is_file()
+
+    def check_claimable(self) -> None:
+        """Refuse a folder that holds someone else's files: runs publish and delete inside W."""
+        if self.root.exists() and not self.root.is_dir():
+            raise WorkspaceError(f"{self.root}: exists and is not a folder")
+        if self.root.is_dir() and not self.is_workspace() and any(self.root.iterdir()):
+            raise WorkspaceError(f"{self.root}: this folder is not empty and is not a vtfset workspace "
+                                 "(no workspace.json); give an empty or new folder as --workdir")
+
+    def save_snapshot(self, snapshot: dict, videos: list[dict]) -> None:
+        atomic_write_json(self.snapshot_path, snapshot)
+        atomic_write_bytes(self.manifest_path,
+                           "".join(json.dumps(v, sort_keys=True) + "\n" for v in videos).encode())
+
+    def load_snapshot(self) -> tuple[dict, list[dict]]:
+        """The snapshot and the manifest rows; WorkspaceError when either is missing or damaged."""
+        snapshot = read_json(self.snapshot_path)
+        if not isinstance(snapshot, dict) or not isinstance(snapshot.get("config"), dict):
+            raise WorkspaceError(f"{self.root}: not a vtfset workspace (no readable workspace.json); "
+                                 "create one with `vtfset run`")
+        rows = []
+        try:
+            lines = self.manifest_path.read_text(encoding="utf-8").splitlines()
+        except (OSError, UnicodeDecodeError):
+            raise WorkspaceError(f"damaged workspace: {self.manifest_path} is missing or unreadable") from None
+        for n, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except ValueError:
+                row = None
+            if not isinstance(row, dict):
+                raise WorkspaceError(f"damaged workspace: {self.manifest_path}:{n}: not a JSON object")
+            rows.append(row)
+        return snapshot, rows
 
     def clear_tmp(self, stage: str) -> None:
         shutil.rmtree(self.tmp_dir(stage), ignore_errors=True)
 
 
 class WorkspaceLock:
-    """An exclusive flock on W/.lock; the kernel drops it when the holder dies, even by SIGKILL."""
+    """An exclusive flock on the workspace folder itself: no file to delete around it, and the kernel
+    drops it when the holder dies, even by SIGKILL."""
 
-    def __init__(self, path: Path):
-        self.path = path
+    def __init__(self, root: Path):
+        self.root = root
         self.fd: int | None = None
 
     def __enter__(self) -> "WorkspaceLock":
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
+        self.root.mkdir(parents=True, exist_ok=True)
+        self.fd = os.open(self.root, os.O_RDONLY | os.O_DIRECTORY)
         try:
             fcntl.flock(self.fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(self.fd)
-            raise WorkspaceBusy(f"{self.path.parent}: another vtfset run is using this workspace") from None
+            self.fd = None
+            raise WorkspaceBusy(f"{self.root}: another vtfset run is using this workspace") from None
         return self
 
     def __exit__(self, *exc: Any) -> None:

@@ -1,4 +1,4 @@
-"""The DECA-compatible encoder contract (DESIGN.md), the check that a model meets it, and the
+"""The DECA-compatible encoder contract (docs/encoder.md), the check that a model meets it, and the
 onnxruntime wrapper the encode stage runs.
 
 Input `image`: float32 N x 3 x 224 x 224, RGB in [0, 1], dynamic N. Named outputs `shape` 100,

@@ -9,6 +9,9 @@
     [files.detail_decoder]      # (jaw 3, exp 50, detail 128) -> UV displacement (ONNX)
     [files.head]                # the head model: the stand-in asset (.npz) or FLAME's generic_model.pkl
     [files.encoder_int8]        # optional: the encoder quantised to int8 (`vtfset models quantize`)
+    [framing]                   # how faces were cropped for the encoder's training (DECA's when absent)
+    box_scale = 1.25
+    centre_shift = 0.12
 
 Checksums are verified before a pack is used, and a pack's identity (kind, name, version, hashes)
 goes into the provenance of everything made with it.
@@ -17,6 +20,7 @@ goes into the provenance of everything made with it.
 from __future__ import annotations
 
 import hashlib
+import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +29,8 @@ KINDS = ("standin", "deca")
 ROLES = ("encoder", "encoder_int8", "detail_decoder", "head")
 REQUIRED_ROLES = ("encoder", "detail_decoder", "head")
 BUNDLED = {"standin": Path(__file__).resolve().parent.parent / "assets"}
+# DECA's bbox mode: its released encoder was trained on faces framed this way.
+DECA_FRAMING = {"box_scale": 1.25, "centre_shift": 0.12}
 
 
 class PackError(ValueError):
@@ -46,6 +52,7 @@ class ModelPack:
     name: str
     version: str
     files: dict[str, tuple[Path, str]]  # role -> (absolute path, sha256)
+    framing: dict[str, float]  # box_scale, centre_shift of the crops the encoder was trained on
 
     def path(self, role: str) -> Path:
         if role not in self.files:
@@ -96,14 +103,28 @@ def load_pack(ref: str | Path, verify: bool = True, need: tuple[str, ...] = REQU
     missing = [r for r in need if r not in files]
     if missing:
         raise PackError(f"{manifest}: missing files.{', files.'.join(missing)}")
-    return ModelPack(root, kind, str(table.get("name", root.name)), str(table.get("version", "")), files)
+    return ModelPack(root, kind, str(table.get("name", root.name)), str(table.get("version", "")), files,
+                     _framing(table.get("framing", {}), manifest))
 
 
-def write_pack(root: Path, kind: str, name: str, version: str, files: dict[str, str]) -> Path:
+def _framing(table: object, manifest: Path) -> dict[str, float]:
+    if not isinstance(table, dict) or set(table) - set(DECA_FRAMING):
+        raise PackError(f"{manifest}: framing: expected a table with {', '.join(DECA_FRAMING)}")
+    framing = dict(DECA_FRAMING)
+    for key, value in table.items():
+        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+            raise PackError(f"{manifest}: framing.{key}: got {value!r}, expected a finite number")
+        framing[key] = float(value)
+    return framing
+
+
+def write_pack(root: Path, kind: str, name: str, version: str, files: dict[str, str],
+               framing: dict[str, float] | None = None) -> Path:
     """Write pack.toml for files (role -> path relative to root) already in the folder."""
     if kind not in KINDS:
         raise PackError(f"kind {kind!r}: expected one of {', '.join(KINDS)}")
     lines = [f'kind = "{kind}"', f'name = "{name}"', f'version = "{version}"', ""]
+    lines += ["[framing]"] + [f"{k} = {v!r}" for k, v in (framing or DECA_FRAMING).items()] + [""]
     for role in ROLES:
         if role in files:
             digest = sha256_of(root / files[role])

@@ -18,10 +18,9 @@ import onnx
 from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
-from ..workspace import Workspace
 from .contract import INPUT_NAME, Encoder
 from .packs import ROLES, load_pack, write_pack
-from .stage import frames_224
+from .frames import frames_224
 
 INT8_ROLE = "encoder_int8"
 
@@ -29,11 +28,9 @@ INT8_ROLE = "encoder_int8"
 class CropFrames(CalibrationDataReader):
     """Batches of 224 crops from a workspace's crop stage, up to `limit` frames, spread over clips."""
 
-    def __init__(self, workspace: Path, limit: int, batch: int = 8):
-        ws = Workspace(workspace)
-        videos = [ws.item_dir("crop", c) / "crop.mp4" for c in ws.done_items("crop")]
+    def __init__(self, videos: list[Path], limit: int, batch: int = 8):
         if not videos:
-            raise ValueError(f"{workspace}: no finished crops to calibrate on (run the pipeline --until crop)")
+            raise ValueError("no finished crops to calibrate on (run the pipeline --until crop)")
         self._batches = self._read(videos, max(1, limit // len(videos)), limit, batch)
 
     @staticmethod
@@ -79,15 +76,16 @@ def output_heads(model_path: Path) -> list[str]:
     return sorted(keep)
 
 
-def quantize_pack(pack_dir: Path, workspace: Path, frames: int = 256) -> Path:
-    """Write `encoder_int8.onnx` into the pack and list it in pack.toml; returns its path."""
+def quantize_pack(pack_dir: Path, crop_videos: list[Path], frames: int = 256) -> Path:
+    """Write `encoder_int8.onnx` into the pack, calibrated on frames of the given crop videos, and
+    list it in pack.toml; returns its path."""
     pack = load_pack(pack_dir)
     with tempfile.TemporaryDirectory() as tmp:
         prepared = Path(tmp) / "prepared.onnx"
         # Shape inference and graph folding first, as onnxruntime recommends before quantising.
         quant_pre_process(str(pack.path("encoder")), str(prepared))
         out = Path(tmp) / "int8.onnx"
-        quantize_static(str(prepared), str(out), CropFrames(workspace, frames), quant_format=QuantFormat.QDQ,
+        quantize_static(str(prepared), str(out), CropFrames(crop_videos, frames), quant_format=QuantFormat.QDQ,
                         per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                         nodes_to_exclude=output_heads(prepared))
         Encoder.load(out)  # still meets the contract
@@ -95,5 +93,6 @@ def quantize_pack(pack_dir: Path, workspace: Path, frames: int = 256) -> Path:
         shutil.move(out, target)
     files = {role: str(path.relative_to(pack.root)) for role, (path, _) in pack.files.items()}
     files[INT8_ROLE] = target.name
-    write_pack(pack.root, pack.kind, pack.name, pack.version, {r: files[r] for r in ROLES if r in files})
+    write_pack(pack.root, pack.kind, pack.name, pack.version, {r: files[r] for r in ROLES if r in files},
+               pack.framing)
     return target

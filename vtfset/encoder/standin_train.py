@@ -38,6 +38,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vtfset.encoder.contract import INPUT_SIZE, OUTPUTS, Encoder, check_model
+from vtfset.config import CropConfig
 from vtfset.encoder.packs import BUNDLED, load_pack, write_pack
 from vtfset.heads.layout import N_EXPRESSION, N_SHAPE
 from vtfset.heads.standin import N_ALBEDO, Part, load_standin
@@ -54,9 +55,9 @@ N_NAMED_EXPRESSIONS = 20  # the stand-in's first 20 expression components are na
 # The measured relation of RetinaFace's box to the 68 landmarks' box (module docstring), metres.
 FACE_BOX_RAISE_M = 0.0198
 FACE_BOX_SIDE_RATIO = 1.12
-# DECA's bbox mode, as the crop stage applies it.
-CROP_SCALE = 1.25
-CROP_SHIFT = 0.12
+# The encoder learns faces framed as the crop stage frames them by default (DECA's bbox mode); the
+# pack records it, and the encode stage refuses a recipe that frames differently.
+FRAMING = {"box_scale": CropConfig().box_scale, "centre_shift": CropConfig().centre_shift}
 
 
 @dataclass(frozen=True)
@@ -125,8 +126,8 @@ def deca_crop_camera(landmarks68: np.ndarray, rng: np.random.Generator, config: 
     """DECA's camera (s, tx, ty) of the crop the crop stage would take around these landmarks, jittered."""
     lo, hi = landmarks68[:, :2].min(0), landmarks68[:, :2].max(0)
     face_side = FACE_BOX_SIDE_RATIO * float(np.mean(hi - lo))
-    centre = (lo + hi) / 2 + [0.0, FACE_BOX_RAISE_M - CROP_SHIFT * face_side]  # model y is up
-    side = CROP_SCALE * face_side * (1 + rng.uniform(-1, 1) * config.crop_scale_jitter)
+    centre = (lo + hi) / 2 + [0.0, FACE_BOX_RAISE_M - FRAMING['centre_shift'] * face_side]  # model y is up
+    side = FRAMING['box_scale'] * face_side * (1 + rng.uniform(-1, 1) * config.crop_scale_jitter)
     centre = centre + rng.uniform(-1, 1, 2) * config.crop_shift_jitter * side
     # x_crop = s (X + tx) spans [-1, 1] over the side: s = 2 / side, and the centre maps to 0.
     return np.array([2 / side, -centre[0], -centre[1]])
@@ -387,7 +388,7 @@ def train_standin(config: StandinTrainConfig = StandinTrainConfig(), out: Path |
         # An int8 encoder quantised from the old weights would no longer match the new encoder.
         log(f"the pack's int8 encoder was quantised from the previous weights: it is left out of pack.toml; "
             f"run `vtfset models quantize {root} --crops WORKSPACE` to make a new one")
-    write_pack(root, kind="standin", name="standin", version="1", files=PACK_FILES)
+    write_pack(root, kind="standin", name="standin", version="1", files=PACK_FILES, framing=FRAMING)
     log(f"training: {config.epochs} epochs in {trained - rendered:.0f} s; wrote {path} "
         f"({path.stat().st_size / 1e6:.1f} MB) and {root / 'pack.toml'}")
     return TrainResult(path, rendered - started, trained - rendered, history)

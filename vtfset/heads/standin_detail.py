@@ -24,7 +24,8 @@ import numpy as np
 
 from vtfset.heads.layout import N_EXPRESSION
 from vtfset.heads.model import HeadModel
-from vtfset.heads.standin import ASSET_DIR, EXPRESSION_NAMES, Shell, StandinConfig
+from vtfset.heads.standin import ASSET_DIR, EXPRESSION_NAMES
+from vtfset.heads.standin_build import Shell, StandinConfig
 
 DETAIL_DECODER_ASSET = ASSET_DIR / "standin_detail_v1.onnx"
 N_JAW = 3

@@ -1,9 +1,11 @@
-"""Running stages: items, fingerprints, records, executors. Stages themselves live elsewhere."""
+"""Running stages: items, fingerprints, records, executors. Stages themselves live in vtfset/stages/."""
 
-from .local import Interrupted, LocalExecutor, default_workers
-from .pipeline import pipeline_status, run_pipeline, stages_until
-from .local import threads_per_worker
-from .stage import ConfigView, Item, ItemError, Output, Stage, StageRefused
+from .local import Interrupted, LocalExecutor, cores, default_workers
+from .plan import Planner
+from .run import RunRefused, done_items, pipeline_status, run_stages, stages_until
+from .stage import (DATASET, Budget, ConfigView, File, Item, ItemError, Listed, PerClip, PerGroup, PerVideo,
+                    Resources, Result, Stage, StageRefused)
 
-__all__ = ["ConfigView", "Interrupted", "Item", "ItemError", "LocalExecutor", "Output", "Stage",
-           "StageRefused", "default_workers", "threads_per_worker", "pipeline_status", "run_pipeline", "stages_until"]
+__all__ = ["DATASET", "Budget", "ConfigView", "File", "Interrupted", "Item", "ItemError", "Listed", "LocalExecutor",
+           "PerClip", "PerGroup", "PerVideo", "Planner", "Resources", "Result", "RunRefused", "Stage", "StageRefused",
+           "cores", "default_workers", "done_items", "pipeline_status", "run_stages", "stages_until"]

@@ -10,8 +10,9 @@ import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..workspace import RECORD, Workspace, atomic_write_json
-from .stage import ConfigView, Item, ItemError, Output, Stage
+from ..atomic import atomic_write_json
+from ..workspace import RECORD, Workspace
+from .stage import Budget, ConfigView, Item, ItemError, Stage
 
 
 @dataclass(frozen=True)
@@ -19,7 +20,7 @@ class Task:
     workspace: str
     stage: Stage
     item: Item
-    inputs: dict[str, Output]
+    inputs: dict  # upstream name -> Result, or {upstream item id: Result} for a group item
     config: ConfigView
     fingerprint: str
     run_id: str
@@ -36,7 +37,8 @@ class Outcome:
     message: str = ""
 
 
-def run_task(task: Task) -> Outcome:
+def run_task(task: Task, budget: Budget) -> Outcome:
+    """Run one item with the threads (and GPU) its executor gives it."""
     ws = Workspace(task.workspace)
     stage, item = task.stage, task.item
     attempts = 1 + task.retries
@@ -46,7 +48,7 @@ def run_task(task: Task) -> Outcome:
         tmp = ws.tmp_dir(stage.name) / f"{item.id}-{uuid.uuid4().hex[:8]}"
         tmp.mkdir(parents=True)
         try:
-            result = stage.run(item, task.inputs, task.config, tmp)
+            result = stage.run(item, task.inputs, task.config, tmp, budget)
         except ItemError as e:
             # Recognised bad input fails the same way every time: no retry.
             return _fail(ws, task, t0, attempt, e.reason, type(e).__name__, str(e), tmp)
@@ -56,9 +58,13 @@ def run_task(task: Task) -> Outcome:
                 continue
             return _fail(ws, task, t0, attempt, type(e).__name__, type(e).__name__, str(e), tmp,
                          tb=traceback.format_exc(limit=8))
+        problem = _undeclared(stage, tmp)
+        if problem:
+            return _fail(ws, task, t0, attempt, "output_contract", "OutputContract", problem, tmp)
         seconds = time.time() - t0
         record = {
-            "stage": stage.name, "version": stage.version, "item": item.id, "video_id": item.video.video_id,
+            "stage": stage.name, "version": stage.version, "item": item.id, "video_id": item.video.video_id if item.video else None,
+            "members": list(item.data.get("members", [])) if item.is_group else None,
             "fingerprint": task.fingerprint, "run": task.run_id, "attempt": attempt,
             "started": t0, "seconds": round(seconds, 4),
             "files": sorted(str(p.relative_to(tmp)) for p in tmp.rglob("*") if p.is_file()),
@@ -71,6 +77,17 @@ def run_task(task: Task) -> Outcome:
     raise AssertionError("unreachable")
 
 
+def _undeclared(stage: Stage, tmp: Path) -> str:
+    """Why the folder breaks the stage's declared outputs, or '' (a stage bug, caught before publish)."""
+    declared = {f.name for f in stage.outputs.values()}
+    missing = [f.name for f in stage.outputs.values() if f.required and not (tmp / f.name).exists()]
+    extra = sorted(p.name for p in tmp.iterdir() if p.name not in declared)
+    if missing or extra:
+        return (f"stage {stage.name} broke its declared outputs: missing {missing or 'none'}, "
+                f"undeclared {extra or 'none'}")
+    return ""
+
+
 def _remove(path: Path) -> None:
     shutil.rmtree(path, ignore_errors=True)
 
@@ -80,8 +97,9 @@ def _fail(ws: Workspace, task: Task, t0: float, attempt: int, reason: str, error
     _remove(tmp)
     seconds = time.time() - t0
     atomic_write_json(ws.failure_path(task.stage.name, task.item.id), {
-        "stage": task.stage.name, "item": task.item.id, "video_id": task.item.video.video_id,
-        "path": task.item.video.path, "fingerprint": task.fingerprint, "run": task.run_id,
+        "stage": task.stage.name, "item": task.item.id,
+        "video_id": task.item.video.video_id if task.item.video else None,
+        "path": task.item.video.path if task.item.video else None, "fingerprint": task.fingerprint, "run": task.run_id,
         "attempt": attempt, "reason": reason, "error_type": error_type, "message": message,
         "traceback": tb, "time": time.time(),
     })

@@ -1,5 +1,9 @@
 """Fingerprints decide what is stale: a result is reused only while the stage's version, the config
-sections it reads, its input and its upstream results are all unchanged."""
+keys it reads, its input and its upstream results are all unchanged.
+
+Config keys marked `speed` (threads, batch sizes, workers: they change how fast a result is made,
+not the result) are left out, so tuning them reruns nothing.
+"""
 
 from __future__ import annotations
 
@@ -24,16 +28,22 @@ def source_identity(video: Video) -> dict:
     return ident
 
 
-def item_fingerprint(stage: Stage, item: Item, config, upstream: dict[str, str], prepared: dict) -> str:
+def result_config(section) -> dict:
+    """The keys of a config section that can change a stage's results."""
+    return {f.name: getattr(section, f.name) for f in dataclasses.fields(section) if not f.metadata.get("speed")}
+
+
+def item_fingerprint(stage: Stage, item: Item, config, upstream: dict, prepared: dict) -> str:
     payload = {
         "stage": stage.name,
         "version": stage.version,
         "prepared": prepared,
-        "config": {s: dataclasses.asdict(getattr(config, s)) for s in stage.config},
+        "config": {s: result_config(getattr(config, s)) for s in stage.config},
         "item": item.id,
-        "source": source_identity(item.video),
         "data": item.data,
         "upstream": upstream,
     }
+    if item.video is not None:
+        payload["source"] = source_identity(item.video)
     blob = json.dumps(payload, sort_keys=True, default=str).encode()
     return hashlib.sha256(blob).hexdigest()[:20]

@@ -10,23 +10,14 @@ from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wai
 from typing import Callable, Iterable
 
 from .execute import Outcome, Task, run_task
+from .stage import Budget
 
 
 class Interrupted(Exception):
     """Ctrl-C: the run stopped; finished items are kept and a rerun resumes from them."""
 
 
-THREADS_ENV = "VTFSET_THREADS_PER_WORKER"
-
-
-def threads_per_worker() -> int:
-    """How many threads a stage's own thread pools (onnxruntime, OpenCV) may use in this process:
-    the executor divides the cores among its workers so they are used without oversubscription."""
-    return max(1, int(os.environ.get(THREADS_ENV, "0")) or default_workers())
-
-
-def _worker_init(threads: int) -> None:
-    os.environ[THREADS_ENV] = str(threads)
+def _worker_init() -> None:
     # The parent handles Ctrl-C for everyone; a worker must not die mid-publish on the same SIGINT.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     # If the runner is killed (even by SIGKILL) its workers go too, so no orphan keeps writing into a
@@ -38,8 +29,13 @@ def _worker_init(threads: int) -> None:
         pass
 
 
-def default_workers() -> int:
+def cores() -> int:
+    """The CPU cores this process may run on (its affinity, which containers and taskset narrow)."""
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def default_workers() -> int:
+    return cores()
 
 
 class LocalExecutor:
@@ -54,6 +50,13 @@ class LocalExecutor:
         self.workers = workers or default_workers()
         self._pool: ProcessPoolExecutor | None = None
 
+    def budget(self, task: Task) -> Budget:
+        """The cores divided among the workers, so the stages' own thread pools (onnxruntime,
+        OpenCV, FFmpeg) use them without oversubscription; never more than the stage can use well
+        unless it is alone."""
+        share = max(1, cores() // self.workers)
+        return Budget(threads=share if self.workers == 1 else min(share, max(1, task.stage.resources.threads)))
+
     def __enter__(self) -> "LocalExecutor":
         return self
 
@@ -67,20 +70,19 @@ class LocalExecutor:
         if self.workers == 1:
             for task in tasks:
                 try:
-                    on_outcome(run_task(task))
+                    on_outcome(run_task(task, self.budget(task)))
                 except KeyboardInterrupt:
                     raise Interrupted() from None
             return
         if self._pool is None:
-            threads = max(1, default_workers() // self.workers)
             self._pool = ProcessPoolExecutor(self.workers, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_worker_init, initargs=(threads,))
+                                             initializer=_worker_init)
         pending: set[Future] = set()
         queue = iter(tasks)
         try:
             # Keep at most 2 tasks per worker queued, so Ctrl-C has little to cancel.
             for task in queue:
-                pending.add(self._pool.submit(run_task, task))
+                pending.add(self._pool.submit(run_task, task, self.budget(task)))
                 if len(pending) >= 2 * self.workers:
                     break
             while pending:
@@ -89,7 +91,7 @@ class LocalExecutor:
                     on_outcome(fut.result())
                     nxt = next(queue, None)
                     if nxt is not None:
-                        pending.add(self._pool.submit(run_task, nxt))
+                        pending.add(self._pool.submit(run_task, nxt, self.budget(nxt)))
         except KeyboardInterrupt:
             self._stop(pending, on_outcome)
             raise Interrupted() from None

@@ -2,19 +2,33 @@
 
 A stage is a plain function
 
-    run(item: Item, inputs: dict[str, Output], config: ConfigView, out: Path) -> dict
+    run(item: Item, inputs: dict[str, Result | dict[str, Result]], config: ConfigView, out: Path,
+        budget: Budget) -> dict
 
-that writes its files into `out` (a fresh temporary folder) and returns a JSON-able result, which
-becomes the item's record. It raises ItemError for bad input it recognises; any other exception is
-recorded as an unexpected failure of that item. Scheduling, caching, records and retries are the
-runner's business, never the stage's.
+that writes the files it declares into `out` (a fresh temporary folder) and returns a JSON-able
+result, which becomes the item's record. It raises ItemError for bad input it recognises; any
+other exception is recorded as an unexpected failure of that item. Scheduling, caching, records and
+retries are the runner's business, never the stage's.
+
+What an item is, the stage declares with `items`:
+
+    PerVideo()                         one item per manifest video
+    PerClip("track", "clips")          the sub-items a per-video stage lists in its record
+    PerGroup("smooth", by="subject")   a group of finished items of an upstream stage: one per
+                                       subject, or one for the whole dataset (by="dataset")
+    Listed("split", "splits")          the groups another stage lists in its record, each entry
+                                       {"id": ..., "members": [item ids]}
+
+A per-item stage gets one Result per upstream stage. A group stage gets, per upstream stage, a dict
+{upstream item id: Result} of every upstream item its members reach (a shard of the train split
+reading `identity` gets one Result per subject in that split).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Union
 
 from ..manifest import Video
 
@@ -27,21 +41,91 @@ class ItemError(Exception):
         self.reason = reason
 
 
+class StageRefused(Exception):
+    """The stage cannot run at all with this config; no item of it is attempted."""
+
+
 @dataclass(frozen=True)
 class Item:
-    """One unit of work: a video, or a part of one (a clip) that an upstream stage listed."""
+    """One unit of work: a video, a clip an upstream stage listed, or a group of such items."""
 
     id: str
-    video: Video
-    data: dict = field(default_factory=dict)  # what the upstream stage said about this sub-item
+    video: Video | None  # None for a group
+    data: dict = field(default_factory=dict)  # what the listing stage said about this item
+    members: tuple["Item", ...] = ()  # a group's videos or clips, sorted by id
+
+    @property
+    def is_group(self) -> bool:
+        return self.video is None
 
 
 @dataclass(frozen=True)
-class Output:
-    """A finished upstream item: its folder and its record's result."""
+class File:
+    """One file a stage writes into each item's folder. Downstream code asks for it by role."""
+
+    name: str
+    kind: str  # what it holds: "video/mp4", "audio/wav", "npz", "image/png", "tar", "json", ...
+    required: bool = True  # an optional file (a full overlay video) may be absent from finished work
+
+
+@dataclass(frozen=True)
+class Result:
+    """A finished upstream item: its folder, its record's result and the files its stage declared."""
 
     dir: Path
     result: dict
+    files: dict[str, File] = field(default_factory=dict)
+
+    def path(self, role: str) -> Path:
+        if role not in self.files:
+            raise KeyError(f"{self.dir}: its stage declares no {role!r} output "
+                           f"(it declares {', '.join(sorted(self.files)) or 'none'})")
+        return self.dir / self.files[role].name
+
+
+@dataclass(frozen=True)
+class Resources:
+    """What one item of a stage needs; executors schedule by it (Ray asks for it per task)."""
+
+    threads: int = 1  # CPU threads the item can use well
+    memory_mb: int = 1024  # peak resident memory of one item, roughly
+    gpu: bool = False  # the item runs faster on a GPU when one is offered
+
+
+@dataclass(frozen=True)
+class Budget:
+    """What the executor gives one task: the threads its own pools may use, and whether it has a GPU."""
+
+    threads: int = 1
+    gpu: bool = False
+
+
+# -- what an item is ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PerVideo:
+    pass
+
+
+@dataclass(frozen=True)
+class PerClip:
+    lister: str  # the per-video stage whose record lists the clips
+    key: str = "clips"  # the list in its result, entries {"id": ..., ...}
+
+
+@dataclass(frozen=True)
+class PerGroup:
+    over: str  # the stage whose finished items are grouped
+    by: str | Callable[[Item], str] = "dataset"  # "subject", "dataset", or item -> group id
+
+
+@dataclass(frozen=True)
+class Listed:
+    lister: str  # an aggregate stage whose record lists groups
+    key: str  # the list in its result, entries {"id": ..., "members": [item ids]}
+
+
+ItemKind = Union[PerVideo, PerClip, PerGroup, Listed]
+DATASET = "dataset"  # the id of the one item of a whole-dataset stage
 
 
 class ConfigView:
@@ -66,20 +150,24 @@ class ConfigView:
         self._config, self._sections = state["c"], state["s"]
 
 
+StageRun = Callable[[Item, dict, ConfigView, Path, Budget], dict]
+
+
 @dataclass(frozen=True)
 class Stage:
     name: str
     version: str  # bump when the stage's output for the same input changes
-    run: Callable[[Item, dict[str, Output], ConfigView, Path], dict]
+    run: StageRun
     config: tuple[str, ...] = ()  # config sections the stage reads (part of its fingerprint)
     after: tuple[str, ...] = ()  # upstream stages whose outputs it reads
-    items_from: str | None = None  # None: one item per manifest video; else the stage listing sub-items
-    items_key: str = "items"  # the list in items_from's result that names the sub-items ({"id": ...})
-    # Called once before the stage's items are planned. It refuses the whole stage by raising
+    items: ItemKind = PerVideo()
+    outputs: dict[str, File] = field(default_factory=dict)  # role -> file, every file it writes
+    resources: Resources = Resources()
+    # Called once before any item of any stage is planned. It refuses the whole stage by raising
     # StageRefused (a model that misses its contract, a damaged model pack), and what it returns —
     # e.g. the checksums of the models the stage will load — is part of every item's fingerprint.
     prepare: Callable[[ConfigView], dict] | None = None
 
-
-class StageRefused(Exception):
-    """The stage cannot run at all with this config; no item of it is attempted."""
+    @property
+    def is_aggregate(self) -> bool:
+        return isinstance(self.items, (PerGroup, Listed))

@@ -19,8 +19,6 @@ import cv2
 import numpy as np
 from skimage import data
 
-from ..manifest import Video, write_manifest_csv
-
 FACE_CENTRE_XY = (225.0, 117.0)  # the astronaut's face box centre in the 512x512 photograph
 FACE_SIDE = 108.0  # its mean box side there (RetinaFace)
 TIME_BASE = Fraction(1, 90000)  # fine enough for any frame rate and for variable-rate timestamps
@@ -139,17 +137,3 @@ def mux_audio(out: av.container.OutputContainer, stream: av.audio.stream.AudioSt
             out.mux(packet)
     for packet in stream.encode():
         out.mux(packet)
-
-
-def write_demo_input(folder: str | Path, videos: int = 3, seconds: float = 4.0) -> Path:
-    """A few astronaut videos and their manifest.csv; returns the manifest's path."""
-    folder = Path(folder)
-    rows = []
-    for i in range(videos):
-        vid = f"astronaut-{i + 1:02d}"
-        path = write_video(folder / f"{vid}.mp4", AstronautVideo(seconds=seconds, seed=i, tone_hz=180.0 + 40 * i))
-        rows.append(Video(video_id=vid, path=str(path), subject_id=f"demo-subject-{i + 1}",
-                          license="scikit-image sample data (public domain, NASA)"))
-    manifest = folder / "manifest.csv"
-    write_manifest_csv(manifest, rows)
-    return manifest

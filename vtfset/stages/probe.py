@@ -15,7 +15,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from ..runner import ConfigView, Item, ItemError, Output
+from ..runner import Budget, ConfigView, Item, ItemError, Result, Stage
 
 VERSION = "1"
 
@@ -93,5 +93,8 @@ def probe_file(path: str | Path, scan_packets: bool = True, decode_check: bool =
     return facts
 
 
-def run(item: Item, inputs: dict[str, Output], config: ConfigView, out: Path) -> dict:
+def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
     return probe_file(item.video.path, config.probe.scan_packets, config.probe.decode_check)
+
+
+STAGE = Stage(name="probe", version=VERSION, run=run, config=("probe",))

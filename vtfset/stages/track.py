@@ -20,19 +20,22 @@ from pathlib import Path
 import numpy as np
 
 from ..face.retinaface import RetinaFace
-from ..face.segment import NO_FACE, NOT_DOMINANT, SegmentRules, count_drops, split_run, usable_runs
 from ..face.tracker import Track, Tracker
-from ..runner import ConfigView, Item, ItemError, Output, threads_per_worker
-from .decode import DecodeError, frames_at_rate, to_rgb, upright_size, video_origin
-from .shots import ShotDetector
+from ..geometry import face_side
+from ..media.clips import NO_FACE, NOT_DOMINANT, SegmentRules, count_drops, split_run, usable_runs
+from ..media.decode import DecodeError, frames_at_rate, to_rgb, upright_size, video_origin
+from ..media.shots import ShotDetector
+from ..runner import Budget, ConfigView, File, Item, ItemError, PerClip, Resources, Result, Stage
 
 VERSION = "1"
+OUTPUTS = {"tracks": File("tracks.npz", "npz")}
+CLIPS = PerClip("track", "clips")  # the item kind of every per-clip stage: the clips this stage lists
 
 
 @lru_cache(maxsize=2)
-def detector(score: float, nms_iou: float) -> RetinaFace:
+def detector(score: float, nms_iou: float, threads: int) -> RetinaFace:
     """One onnxruntime session per worker process, reused for every video it tracks."""
-    return RetinaFace(score, nms_iou, threads=threads_per_worker())
+    return RetinaFace(score, nms_iou, threads=threads)
 
 
 def _span(item: Item, fps: float) -> tuple[int, int | None]:
@@ -52,14 +55,14 @@ def _keep(tracks: list[Track], mode: str) -> tuple[list[Track], list[Track]]:
     return kept, [t for t in tracks if best[t.shot] is not t]
 
 
-def run(item: Item, inputs: dict[str, Output], config: ConfigView, out: Path) -> dict:
+def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
     probe, cfg, fps = inputs["probe"].result, config.track, config.media.fps
     path = item.video.path
     if not probe["audio"] and cfg.require_audio:
         raise ItemError("no_audio", f"{path}: no audio stream (set track.require_audio = false to keep it)")
     origin = video_origin(path)
     first, stop = _span(item, fps)
-    faces_detector = detector(cfg.detect_score, cfg.nms_iou)
+    faces_detector = detector(cfg.detect_score, cfg.nms_iou, budget.threads)
     shots = ShotDetector(cfg.shot_threshold, max(1, round(cfg.min_shot_s * fps)))
     tracker = Tracker(cfg.link_iou, cfg.link_landmarks, max(cfg.detect_stride, round(cfg.max_gap_s * fps)))
     cuts, n, shot_start, size = [], 0, first, None
@@ -110,7 +113,7 @@ def run(item: Item, inputs: dict[str, Output], config: ConfigView, out: Path) ->
     clips, arrays, summaries, clip_drops = [], {}, [], Counter()
     for ti, t in enumerate(kept):
         d = t.dense()
-        sides = ((d["boxes"][:, 2] - d["boxes"][:, 0]) + (d["boxes"][:, 3] - d["boxes"][:, 1])) / 2
+        sides = face_side(d["boxes"])
         reason, runs = usable_runs(sides, d["scores"], rules)
         labels[t.first - first:t.last + 1 - first] = reason
         for a, b in runs:
@@ -124,7 +127,7 @@ def run(item: Item, inputs: dict[str, Output], config: ConfigView, out: Path) ->
             arrays[f"t{ti}_{key}"] = value
         summaries.append({"track": ti, "shot": t.shot, "first_frame": t.first, "last_frame": t.last,
                           "detections": len(t.frames), "mean_side_px": round(float(sides.mean()), 2)})
-    np.savez_compressed(out / "tracks.npz", **arrays)
+    np.savez_compressed(out / OUTPUTS["tracks"].name, **arrays)
     frame_drops = count_drops(n, [(c["start_frame"] - first, c["stop_frame"] - first) for c in clips], labels)
     short_tracks = sum(1 for s in range(len(kept)) if not any(c["track"] == s for c in clips))
     return {
@@ -136,3 +139,7 @@ def run(item: Item, inputs: dict[str, Output], config: ConfigView, out: Path) ->
             "clips": dict(clip_drops),
         },
     }
+
+
+STAGE = Stage(name="track", version=VERSION, run=run, config=("media", "track"), after=("probe",),
+              outputs=OUTPUTS, resources=Resources(threads=2, memory_mb=1024))

@@ -16,35 +16,20 @@ changed rerun. The figures measure the stand-in encoder on stand-in heads, nothi
 from __future__ import annotations
 
 import dataclasses
-import os
 import shutil
 from pathlib import Path
 
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from .config import EncodeConfig, PipelineConfig, SmoothConfig
-from .manifest import load_manifest
-from .pipeline import STAGES
-from .recipes import load_recipe
-from .runner import LocalExecutor, run_pipeline
-from .synth.truth import load_truth, rebox_camera
-from .workspace import Workspace
-
-
-def crop_box(source_to_crop: np.ndarray, crop_size: int) -> np.ndarray:
-    """The crop's square in continuous source pixels (x0, y0, side), per frame, from the 3x3
-    source-to-crop transforms (OpenCV's pixel-centre convention)."""
-    s = source_to_crop[:, 0, 0]
-    x0 = (-0.5 - source_to_crop[:, 0, 2]) / s + 0.5
-    y0 = (-0.5 - source_to_crop[:, 1, 2]) / s + 0.5
-    return np.stack([x0, y0, crop_size / s], 1)
-
-
-def origin_px(cam: np.ndarray, box: np.ndarray) -> np.ndarray:
-    """Where a camera puts the model's origin, in source pixels (DECA: x = s tx, y = -s ty)."""
-    s, tx, ty = cam.T
-    return np.stack([box[:, 0] + (s * tx + 1) * box[:, 2] / 2, box[:, 1] + (-s * ty + 1) * box[:, 2] / 2], 1)
+from ..config import EncodeConfig, PipelineConfig, SmoothConfig
+from ..geometry import camera_to_source_px, crop_squares_of
+from ..manifest import load_manifest
+from ..recipes import load_recipe
+from ..runner import cores
+from ..stages import finished, finished_outputs
+from ..synth.truth import load_truth, rebox_camera
+from .common import machine, run_workspace
 
 
 def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -56,56 +41,63 @@ def clip_errors(arrays: dict[str, np.ndarray], truth: dict[str, np.ndarray], fra
     """Per-frame errors of one clip's coefficients against the truth frames they stand for."""
     t = {k: v[frame_index].astype(np.float64) for k, v in truth.items() if k in ("pose", "exp", "cam", "box")}
     pose = arrays["pose"].astype(np.float64)
-    cam = rebox_camera(arrays["cam"], crop_box(source_to_crop, crop_size), t["box"])
+    cam = rebox_camera(arrays["cam"], crop_squares_of(source_to_crop, crop_size), t["box"])
     return {
         "global_deg": angle_deg(pose[:, :3], t["pose"][:, :3]),
         "jaw_deg": angle_deg(pose[:, 3:], t["pose"][:, 3:]),
         "exp_mae": np.abs(arrays["exp"] - t["exp"]).mean(axis=1),
-        "cam_origin_px": np.linalg.norm(origin_px(cam, t["box"]) - origin_px(t["cam"], t["box"]), axis=1),
+        "cam_origin_px": np.linalg.norm(camera_to_source_px(cam, t["box"]) - camera_to_source_px(t["cam"], t["box"]),
+                                        axis=1),
         "cam_scale_rel": np.abs(cam[:, 0] / t["cam"][:, 0] - 1),
     }
 
 
-def workspace_errors(ws: Workspace, corpus: Path, stage: str) -> dict[str, dict[str, float]]:
+def workspace_errors(workdir: Path, corpus: Path, stage: str) -> dict[str, dict[str, float]]:
     """Median and 90th percentile of every error over all frames of all clips, after `stage`."""
     errors: dict[str, list[np.ndarray]] = {}
-    key = "coefficients.npz" if stage == "encode" else "smoothed.npz"
-    for clip in ws.done_items(stage):
-        video = ws.record(stage, clip)["video_id"]
+    tracks, crops = finished(workdir, "track"), finished(workdir, "crop")
+    for clip, result in sorted(finished(workdir, stage).items()):
+        crop = crops[clip]
+        video = _video_of(tracks, clip)
         truth, _ = load_truth(corpus / "truth" / f"{video}.npz")
-        track = ws.record("track", video)["result"]
-        with np.load(ws.item_dir("crop", clip) / "crop.npz") as c, np.load(ws.item_dir(stage, clip) / key) as z:
+        track = tracks[video].result
+        with np.load(crop.path("arrays")) as c, np.load(result.path("coefficients")) as z:
             # Grid frame k is the source frame on screen at origin + k / fps: the truth frame of that time.
             times = track["origin_s"] + c["frame_index"] / track["fps"]
             index = np.clip(np.searchsorted(truth["time"], times + 1e-6) - 1, 0, len(truth["time"]) - 1)
-            per_frame = clip_errors(dict(z), truth, index, c["transform"], ws.record("crop", clip)["result"]["size"])
+            per_frame = clip_errors(dict(z), truth, index, c["transform"], crop.result["size"])
         for name, values in per_frame.items():
             errors.setdefault(name, []).append(values)
     return {name: {"median": float(np.median(np.concatenate(v))), "p90": float(np.percentile(np.concatenate(v), 90))}
             for name, v in errors.items()}
 
 
+def _video_of(tracks: dict, clip: str) -> str:
+    for video, result in tracks.items():
+        if any(c["id"] == clip for c in result.result["clips"]):
+            return video
+    raise KeyError(f"clip {clip}: no finished track lists it")
+
+
 def bench_accuracy(folder: Path) -> dict:
-    from .bench import machine
-    from .encoder.packs import PackError, load_pack
-    from .encoder.quantize import quantize_pack
-    from .synth.corpus import CorpusConfig, write_corpus
+    from ..encoder.packs import PackError, load_pack
+    from ..encoder.quantize import quantize_pack
+    from ..synth.corpus import CorpusConfig, write_corpus
 
     corpus = folder / "corpus"
     if not (corpus / "manifest.csv").is_file():
         write_corpus(corpus, CorpusConfig(subjects=3, utterances=2, seconds=(3.0, 4.0), seed=11))
     videos = load_manifest(corpus / "manifest.csv")
-    ws = Workspace(folder / "work")
+    work = folder / "work"
     base = load_recipe("demo")
     results: dict[str, dict] = {}
 
     def run(config: PipelineConfig, smoothed: str, raw: str | None = None) -> None:
         """Run the pipeline (only stages whose config changed rerun) and score it; `raw` scores encode."""
-        with ws.lock(), LocalExecutor(len(os.sched_getaffinity(0))) as ex, open(os.devnull, "w") as quiet:
-            run_pipeline(STAGES, config, videos, ws, ex, stream=quiet)
+        run_workspace(config, videos, work, cores())
         if raw is not None:
-            results[raw] = workspace_errors(ws, corpus, "encode")
-        results[f"smoothed: {smoothed}"] = workspace_errors(ws, corpus, "smooth")
+            results[raw] = workspace_errors(work, corpus, "encode")
+        results[f"smoothed: {smoothed}"] = workspace_errors(work, corpus, "smooth")
 
     run(base, "paper window t-3..t", raw="raw (encode)")
     run(dataclasses.replace(base, smooth=dataclasses.replace(base.smooth, centred=True)), "centred window t-3..t+3")
@@ -116,12 +108,26 @@ def bench_accuracy(folder: Path) -> dict:
         copy = folder / "pack-int8"
         shutil.rmtree(copy, ignore_errors=True)
         shutil.copytree(load_pack(base.encode.pack).root, copy)
-        pack = load_pack(quantize_pack(copy, ws.root).parent)
+        pack = load_pack(quantize_pack(copy, finished_outputs(work, "crop", "video")).parent)
     run(dataclasses.replace(base, encode=EncodeConfig(pack=str(pack.root), precision="int8")),
         "paper window, int8", raw="raw (encode, int8)")
-    frames = sum(ws.record("crop", c)["result"]["frames"] for c in ws.done_items("crop"))
-    return {"machine": machine(), "corpus": str(corpus), "clips": len(list(ws.done_items("crop"))),
+    crops = finished(work, "crop")
+    frames = sum(c.result["frames"] for c in crops.values())
+    return {"machine": machine(), "corpus": str(corpus), "clips": len(crops),
             "frames": frames, "results": results,
             "int8_added_global_deg": results["raw (encode, int8)"]["global_deg"]["median"]
             - results["raw (encode)"]["global_deg"]["median"]}
+
+
+def accuracy_text(result: dict) -> str:
+    lines = [f"machine: {result['machine']}; {result['clips']} clips, {result['frames']} frames of {result['corpus']}",
+             f"{'':32}{'global deg':>16}{'jaw deg':>16}{'exp MAE':>16}{'origin px':>16}{'scale err':>16}",
+             f"{'':32}" + "{:>16}".format("median / p90") * 5]
+    for name, r in result["results"].items():
+        cells = "".join(f"{r[k]['median']:>8.3f}/{r[k]['p90']:<7.3f}" for k in
+                        ("global_deg", "jaw_deg", "exp_mae", "cam_origin_px", "cam_scale_rel"))
+        lines.append(f"{name:<32}{cells}")
+    lines.append(f"int8 adds {result['int8_added_global_deg']:+.3f} degrees of median global rotation error")
+    return "\n".join(lines)
+
 

@@ -1,0 +1,119 @@
+"""The stage API's promises beyond the basic runner: group items, declared outputs, speed-only keys
+and the executor's thread budget."""
+
+import dataclasses
+import json
+from collections import Counter
+
+import toystages
+from vtfset.config import EncodeConfig, PipelineConfig
+from vtfset.runner import Budget, File, PerClip, PerGroup, Resources, Stage
+from vtfset.workspace import Workspace
+
+
+def started(ws: Workspace, run: str) -> Counter:
+    return Counter(e["stage"] for e in ws.events() if e["run"] == run and e["event"] == "start")
+
+
+def test_group_stages_get_their_members_and_upstream_groups(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 4)  # subjects s0 (v00, v03), s1, s2
+    ws = Workspace(tmp_path / "w")
+    toystages.run(ws.root, videos, workers=1)
+    s0 = ws.record("subject", "s0")
+    assert s0["result"] == {"clips": ["v00-c0", "v00-c1", "v03-c0", "v03-c1"], "videos": ["v00", "v03"]}
+    assert s0["members"] == ["v00-c0", "v00-c1", "v03-c0", "v03-c1"] and s0["video_id"] is None
+    assert json.loads((ws.item_dir("dataset", "dataset") / "dataset.json").read_text()) == {"s0": 4, "s1": 2, "s2": 2}
+
+
+def test_a_failed_member_leaves_its_group_and_the_group_reruns_when_it_returns(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 4, bad=(3,))
+    ws = Workspace(tmp_path / "w")
+    toystages.run(ws.root, videos, workers=1)
+    assert ws.record("subject", "s0")["result"]["clips"] == ["v00-c0", "v00-c1"]
+    (tmp_path / "in" / "v03.bin").write_bytes(b"fixed")
+    r = toystages.run(ws.root, videos, workers=1)
+    assert started(ws, r["run"]) == Counter({"first": 1, "second": 1, "third": 2, "subject": 1, "dataset": 1})
+    assert len(ws.record("subject", "s0")["result"]["clips"]) == 4
+
+
+def speedy(item, inputs, config, out, budget: Budget) -> dict:
+    (out / "budget.json").write_text(json.dumps({"threads": budget.threads, "precision": config.encode.precision}))
+    return {"threads": budget.threads}
+
+
+SPEEDY = [toystages.STAGES[0],
+          Stage("speedy", "1", speedy, config=("encode",), after=("first",),
+                outputs={"budget": File("budget.json", "json")}, resources=Resources(threads=1))]
+
+
+def test_speed_keys_rerun_nothing_and_result_keys_rerun(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 2)
+    ws = Workspace(tmp_path / "w")
+    base = PipelineConfig()
+    toystages.run(ws.root, videos, base, workers=1, stages=SPEEDY)
+    faster = dataclasses.replace(base, encode=EncodeConfig(batch_size=7, threads=3))
+    r = toystages.run(ws.root, videos, faster, workers=1, stages=SPEEDY)
+    assert started(ws, r["run"]) == Counter()
+    int8 = dataclasses.replace(base, encode=EncodeConfig(precision="int8"))
+    r = toystages.run(ws.root, videos, int8, workers=1, stages=SPEEDY)
+    assert started(ws, r["run"]) == Counter({"speedy": 2})
+
+
+def test_the_executor_hands_each_task_its_thread_budget(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 2)
+    ws = Workspace(tmp_path / "w")
+    toystages.run(ws.root, videos, workers=2, stages=SPEEDY)
+    # Two workers share this process's cores; a stage that declares one thread gets at most one.
+    assert {ws.record("speedy", v.video_id)["result"]["threads"] for v in videos} == {1}
+
+
+def test_a_done_item_whose_declared_file_vanished_reruns(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 2)
+    ws = Workspace(tmp_path / "w")
+    toystages.run(ws.root, videos, workers=1)
+    (ws.item_dir("second", "v01") / "second.txt").unlink()
+    r = toystages.run(ws.root, videos, workers=1)
+    assert started(ws, r["run"])["second"] == 1
+    assert (ws.item_dir("second", "v01") / "second.txt").is_file()
+
+
+def test_a_damaged_record_reruns_its_item(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 2)
+    ws = Workspace(tmp_path / "w")
+    toystages.run(ws.root, videos, workers=1)
+    ws.record_path("first", "v00").write_text('{"stage": "first", "item": "v00", "fingerprint": 3, "result": []}')
+    r = toystages.run(ws.root, videos, workers=1)
+    assert started(ws, r["run"])["first"] == 1
+
+
+def sloppy(item, inputs, config, out, budget) -> dict:
+    (out / "declared.txt").write_text("ok")
+    (out / "stray.txt").write_text("not declared")
+    return {}
+
+
+def test_a_stage_writing_undeclared_files_fails_its_item(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 1)
+    ws = Workspace(tmp_path / "w")
+    stages = [Stage("sloppy", "1", sloppy, outputs={"text": File("declared.txt", "text/plain")})]
+    r = toystages.run(ws.root, videos, workers=1, stages=stages)
+    assert r["stages"]["sloppy"]["failure_reasons"] == [["output_contract", 1]]
+    assert "stray.txt" in ws.failure("sloppy", "v00")["message"]
+
+
+def test_a_new_stage_of_each_kind_is_one_declaration(tmp_path):
+    """Per clip, per subject and whole dataset, appended to a recipe: nothing else changes."""
+    def count(item, inputs, config, out, budget):
+        upstream = inputs["third"]
+        n = len(upstream) if isinstance(upstream, dict) else 1
+        (out / "n.txt").write_text(str(n))
+        return {"n": n}
+
+    extra = [Stage(f"count_{name}", "1", count, after=("third",), items=kind, outputs={"n": File("n.txt", "text/plain")})
+             for name, kind in (("clip", PerClip("first", "clips")), ("subject", PerGroup("third", "subject")),
+                                ("all", PerGroup("third", "dataset")))]
+    videos = toystages.make_videos(tmp_path / "in", 3)
+    ws = Workspace(tmp_path / "w")
+    r = toystages.run(ws.root, videos, workers=1, stages=toystages.STAGES + extra)
+    assert [r["stages"][s.name]["done"] for s in extra] == [6, 3, 1]
+    assert ws.record("count_all", "dataset")["result"] == {"n": 6}

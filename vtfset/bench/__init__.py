@@ -1,0 +1,32 @@
+"""`vtfset bench ...`: speed, memory and accuracy figures, measured as ratios within one run.
+
+This machine is shared and noisy, so every figure is the median of several repeats, and the parts
+are timed in the same run as the whole they make up. docs/benchmarks.md reports the results.
+One module per bench; common.py holds what they share.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+KINDS = ("media", "encoder", "accuracy")
+
+
+def main(kind: str, as_json: bool, folder: Path, repeats: int) -> int:
+    if kind == "accuracy":
+        from .accuracy import accuracy_text, bench_accuracy
+
+        result, text = bench_accuracy(folder), accuracy_text
+    elif kind == "encoder":
+        from .encoder import bench_encoder, encoder_text
+
+        result, text = bench_encoder(folder, repeats), encoder_text
+    else:
+        from .media import bench_media, media_text
+
+        result, text = bench_media(folder, repeats), media_text
+    print(json.dumps(result, indent=2) if as_json else text(result))
+    if not as_json:
+        print(f"inputs and workspaces: {folder}")
+    return 0

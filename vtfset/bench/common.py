@@ -1,0 +1,92 @@
+"""What every benchmark shares: the machine it ran on, medians of repeated timings, generated inputs,
+and running the recipe's stages into a scratch workspace the way `vtfset run` does."""
+
+from __future__ import annotations
+
+import os
+import platform
+import statistics
+import time
+from pathlib import Path
+
+import av
+
+from ..config import PipelineConfig
+from ..manifest import Video
+from ..runner import cores
+from ..runner.session import run_recipe
+from ..stages import RECIPE
+from ..synth.astronaut import AstronautVideo, write_video
+from ..workspace import Workspace
+
+
+def machine() -> str:
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{cpu}, {cores()} cores, Python {platform.python_version()}"
+
+
+def median_rate(repeats: int, body) -> float:
+    """Median frames/s of `body(frames)` over repeats."""
+    rates = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        n = body()
+        rates.append(n / (time.perf_counter() - t0))
+    return statistics.median(rates)
+
+
+def long_copy(short: Path, out: Path, times: int) -> Path:
+    """The short video repeated `times` times by remuxing its packets (no re-encode, so it is fast)."""
+    if out.is_file():
+        return out
+    tmp = out.with_suffix(".tmp.mp4")
+    with av.open(str(short)) as src:
+        # A little more than the longest stream, so the copies' timestamps never overlap.
+        duration = src.duration / av.time_base + 0.1
+        with av.open(str(tmp), "w") as dst:
+            streams = {s.index: dst.add_stream_from_template(s) for s in src.streams if s.type in ("video", "audio")}
+            for k in range(times):
+                src.seek(0)
+                for packet in src.demux(*[src.streams[i] for i in streams]):
+                    if packet.dts is None:
+                        continue
+                    shift = int(round(k * duration / packet.time_base))
+                    packet.pts, packet.dts = packet.pts + shift, packet.dts + shift
+                    packet.stream = streams[packet.stream.index]
+                    dst.mux(packet)
+    os.replace(tmp, out)
+    return out
+
+
+def bench_video(folder: Path, seconds: int) -> Path:
+    path = folder / f"talk-{seconds}s-1280x720.mp4"
+    if seconds > 60:
+        return long_copy(bench_video(folder, 60), path, seconds // 60)
+    if not path.is_file():
+        write_video(path, AstronautVideo(seconds=seconds, size=(1280, 720), seed=7))
+    return path
+
+
+def run_workspace(config: PipelineConfig, videos: list[Video], workdir: Path, workers: int,
+                  until: str | None = None) -> float:
+    """Run the recipe's stages (up to `until`) into `workdir`, quietly; returns the wall seconds."""
+    with open(os.devnull, "w") as quiet:
+        t0 = time.perf_counter()
+        run_recipe(RECIPE, config, videos, workdir, workers, until=until, stream=quiet)
+        return time.perf_counter() - t0
+
+
+def run_media(video: Path, workdir: Path, workers: int, copies: int = 1) -> dict:
+    """Probe, track and crop `copies` videos (the same file under different ids) with `workers`."""
+    videos = [Video(f"bench-{i}", str(video), f"bench-{i}") for i in range(copies)]
+    seconds = run_workspace(PipelineConfig(), videos, workdir, workers, until="crop")
+    ws = Workspace(workdir)
+    frames = sum(ws.record("track", v.video_id)["result"]["frames"] for v in videos)
+    return {"frames": frames, "seconds": seconds}

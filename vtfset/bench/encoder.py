@@ -1,0 +1,133 @@
+"""`vtfset bench encoder`: the bare ONNX session at its best batch (the limit), the encode stage end to
+end, and a naive one-frame-at-a-time loop, for the stand-in encoder and a DECA-sized model (random
+weights), in fp32 and int8."""
+
+from __future__ import annotations
+
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ..config import EncodeConfig, PipelineConfig
+from ..encoder.contract import INPUT_SIZE, Encoder
+from ..encoder.frames import frames_224
+from ..manifest import Video
+from ..runner import Budget, ConfigView, Item, Result, cores
+from ..stages import encode, finished, finished_outputs
+from ..synth.astronaut import AstronautVideo, write_video
+from .common import machine, median_rate, run_media
+
+
+def _encoder_pack(folder: Path, name: str, encoder: Path) -> Path:
+    """A pack named `name` around an encoder, borrowing the stand-in's detail decoder and head."""
+    from ..encoder.packs import write_pack
+    from ..heads.standin import ASSET_DIR
+
+    pack = folder / f"pack-{name}"
+    shutil.rmtree(pack, ignore_errors=True)
+    pack.mkdir(parents=True)
+    for src, dst in ((encoder, "encoder.onnx"), (ASSET_DIR / "standin_detail_v1.onnx", "detail.onnx"),
+                     (ASSET_DIR / "standin_head_v1.npz", "head.npz")):
+        (pack / dst).symlink_to(src.resolve())  # a DECA-sized encoder is 200 MB: link, do not copy
+    write_pack(pack, "standin", name, "bench", {"encoder": "encoder.onnx", "detail_decoder": "detail.onnx",
+                                               "head": "head.npz"})
+    return pack
+
+
+def _encode_figures(name: str, model: Path, crop: Result, folder: Path, repeats: int,
+                    batches=(1, 4, 8, 16, 32)) -> dict:
+    threads = cores()
+    encoder = Encoder.load(model, threads=threads)
+    limit = {}
+    for b in batches:
+        x = np.random.default_rng(0).random((b, 3, INPUT_SIZE, INPUT_SIZE), dtype=np.float32)
+        encoder(x)  # warm-up
+        steps = max(1, 64 // b)
+
+        def bare() -> int:
+            for _ in range(steps):
+                encoder(x)
+            return steps * b
+
+        limit[b] = median_rate(repeats, bare)
+    best = max(limit, key=limit.get)
+
+    pack = _encoder_pack(folder, name, model)
+    config = ConfigView(PipelineConfig(encode=EncodeConfig(pack=str(pack), batch_size=best, threads=threads)),
+                        encode.STAGE.config)
+    inputs = {"crop": crop}
+
+    def stage() -> int:
+        out = folder / "encode-out"
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir()
+        item = Item("bench", Video("bench", "", "bench"))
+        return encode.STAGE.run(item, inputs, config, out, Budget(threads=threads))["frames"]
+
+    stage()  # warm-up: the session is created once per worker in real runs too
+
+    def naive() -> int:
+        n = 0
+        for image in frames_224(crop.path("video")):
+            encoder(image[None].astype(np.float32) / 255.0)
+            n += 1
+        return n
+
+    stage_fps, naive_fps = median_rate(repeats, stage), median_rate(repeats, naive)
+    return {"limit_fps_by_batch": {str(k): round(v, 1) for k, v in limit.items()}, "best_batch": best,
+            "limit_fps": round(limit[best], 1), "stage_fps": round(stage_fps, 1), "naive_fps": round(naive_fps, 1),
+            "stage_over_limit": round(stage_fps / limit[best], 3), "threads": threads}
+
+
+def bench_encoder(folder: Path, repeats: int = 3) -> dict:
+    """Bare session at its best batch (the limit), the encode stage end to end, and a naive
+    one-frame-at-a-time loop, for the stand-in encoder and a DECA-sized model (random weights)."""
+    from ..encoder.deca_export import export_random_deca_encoder
+    from ..encoder.packs import PackError, load_pack
+    from ..encoder.quantize import quantize_pack
+
+    folder.mkdir(parents=True, exist_ok=True)
+    video = folder / "talk-4s-1280x720.mp4"
+    if not video.is_file():
+        write_video(video, AstronautVideo(seconds=4.0, size=(1280, 720), seed=3))
+    work = folder / "encoder-crops"
+    if not work.exists():
+        run_media(video, work, 1)
+    crops = finished(work, "crop")
+    crop = crops[min(crops)]
+
+    models: dict[str, Path] = {}
+    try:
+        models["standin"] = load_pack("standin").path("encoder")
+    except PackError as e:
+        print(f"bench encoder: no stand-in encoder ({e})", file=sys.stderr)
+    deca = folder / "deca_sized_random.onnx"
+    if not deca.is_file():
+        export_random_deca_encoder(deca)
+    models["deca_sized"] = deca
+    result = {"machine": machine(), "clip_frames": crop.result["frames"], "repeats": repeats, "models": {}}
+    for name, model in models.items():
+        fp32 = _encode_figures(f"{name}-fp32", model, crop, folder, repeats)
+        int8_path = quantize_pack(_encoder_pack(folder, f"{name}-quantise", model),
+                                  finished_outputs(work, "crop", "video"), frames=64)
+        int8 = _encode_figures(f"{name}-int8", int8_path, crop, folder, repeats,
+                               batches=(fp32["best_batch"],))
+        result["models"][name] = {"fp32": fp32, "int8": int8,
+                                  "int8_speedup": round(int8["limit_fps"] / fp32["limit_fps"], 2)}
+    result["targets"] = {"stage_over_limit": ">= 0.85", "int8_speedup": ">= 2"}
+    return result
+
+
+def encoder_text(result: dict) -> str:
+    lines = [f"machine: {result['machine']}, clip of {result['clip_frames']} frames, median of {result['repeats']}"]
+    for name, r in result["models"].items():
+        for precision in ("fp32", "int8"):
+            f = r[precision]
+            lines.append(f"{name} {precision}: limit {f['limit_fps']} frames/s (batch {f['best_batch']}), stage "
+                         f"{f['stage_fps']} ({f['stage_over_limit']:.2f} of the limit), naive {f['naive_fps']}")
+        lines.append(f"{name}: int8 / fp32 limit = {r['int8_speedup']}x")
+    return "\n".join(lines)
+
+

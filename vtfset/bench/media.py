@@ -1,0 +1,117 @@
+"""`vtfset bench media`: the media stages (probe, track, crop) end to end, their parts, and their
+peak memory on a 60 s and a long video (memory must be bounded by the item, not the video)."""
+
+from __future__ import annotations
+
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+
+from ..config import PipelineConfig
+from ..face.retinaface import RetinaFace
+from ..media.decode import frames_at_rate, to_rgb, video_origin
+from ..media.warp import warp as warp_frame
+from ..runner import cores
+from .common import bench_video, machine, median_rate, run_media
+
+
+def _parts(video: Path, repeats: int) -> dict:
+    cfg = PipelineConfig()
+    origin = video_origin(video)
+    stop = 300  # 10 s of frames is enough for per-part rates
+
+    def decode() -> int:
+        n = 0
+        for gf in frames_at_rate(video, 30.0, origin, 0, stop):
+            to_rgb(gf.frame)
+            n += 1
+        return n
+
+    small = [to_rgb(gf.frame, cfg.track.detect_max_side)[0] for gf in frames_at_rate(video, 30.0, origin, 0, 20)]
+    full = [to_rgb(gf.frame)[0] for gf in frames_at_rate(video, 30.0, origin, 0, 20)]
+    detector = RetinaFace(cfg.track.detect_score, cfg.track.nms_iou, threads=cores())
+
+    def detect() -> int:
+        for img in small:
+            detector.detect(img)
+        return len(small) * cfg.track.detect_stride  # each detection serves `stride` frames
+
+    m = np.array([[0.9, 0, -300], [0, 0.9, -50], [0, 0, 1]], np.float64)
+
+    def warp() -> int:
+        for _ in range(5):
+            for img in full:
+                warp_frame(img, m, cfg.media.crop_size, cfg.crop.interpolation)
+        return 5 * len(full)
+
+    crops = [cv2.warpAffine(img, m, (512, 512)) for img in full]
+
+    def encode() -> int:
+        with av.open(os.devnull, "w", format="mp4") as out:
+            s = out.add_stream("libx264", rate=30)
+            s.width = s.height = 512
+            s.pix_fmt = "yuv420p"
+            s.options = {"crf": str(cfg.crop.crf), "preset": cfg.crop.preset}
+            for _ in range(3):
+                for img in crops:
+                    for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
+                        out.mux(p)
+            for p in s.encode():
+                out.mux(p)
+        return 3 * len(crops)
+
+    return {name: round(median_rate(repeats, fn), 1) for name, fn in
+            (("decode", decode), ("detect", detect), ("warp", warp), ("encode", encode))}
+
+
+def _peak_memory_mb(video: Path, workdir: Path) -> float:
+    """Peak RSS of a fresh process running probe, track and crop in-process on one video."""
+    code = ("import sys; from pathlib import Path; from vtfset.bench import _run_stages; "
+            "run_media(Path(sys.argv[1]), Path(sys.argv[2]), 1); import resource; "
+            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    out = subprocess.run([sys.executable, "-c", code, str(video), str(workdir)], check=True, capture_output=True,
+                         text=True)
+    return int(out.stdout.strip().splitlines()[-1]) / 1024
+
+
+def bench_media(folder: Path, repeats: int = 3, long_seconds: int = 600) -> dict:
+    folder.mkdir(parents=True, exist_ok=True)
+    short, long = bench_video(folder, 60), bench_video(folder, long_seconds)
+    e2e, e2e_one = [], []
+    workers = cores()
+    for r in range(repeats):
+        # A corpus has many videos: one per worker shows what the machine does when all cores work.
+        res = run_media(short, folder / f"work-{r}", workers, copies=workers)
+        e2e.append(res["frames"] / res["seconds"])
+        res = run_media(short, folder / f"work1-{r}", 1)
+        e2e_one.append(res["frames"] / res["seconds"])
+    parts = _parts(short, repeats)
+    mem_short = _peak_memory_mb(short, folder / "mem-short")
+    mem_long = _peak_memory_mb(long, folder / "mem-long")
+    return {
+        "machine": machine(), "input": "60 s 1280x720 30 fps H.264 talking face (astronaut)", "repeats": repeats,
+        "track_crop_fps": round(statistics.median(e2e), 1), "workers": workers, "videos_in_parallel": workers,
+        "track_crop_fps_one_process": round(statistics.median(e2e_one), 1),
+        "parts_fps": parts,
+        "peak_memory_mb": {"60s": round(mem_short, 1), f"{long_seconds}s": round(mem_long, 1),
+                           "ratio": round(mem_long / mem_short, 3)},
+        "targets": {"track_crop_fps": ">= 60", "peak_memory_ratio": "<= 1.2"},
+    }
+
+
+def media_text(result: dict) -> str:
+    mem = result["peak_memory_mb"]
+    return "\n".join([
+        f"machine: {result['machine']}",
+        f"track+crop end to end: {result['track_crop_fps']} frames/s with {result['workers']} workers on "
+        f"{result['workers']} videos, {result['track_crop_fps_one_process']} frames/s for one video in one "
+        "process (target >= 60)",
+        "parts (frames/s): " + ", ".join(f"{k} {v}" for k, v in result["parts_fps"].items()),
+        f"peak memory: {mem} (target ratio <= 1.2)",
+    ])

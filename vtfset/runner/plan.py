@@ -1,0 +1,194 @@
+"""Planning: which items a stage has, what each reads, and whether it is done, failed, pending or
+blocked.
+
+For each stage the planner lists its items, resolves the upstream results each item reads, computes
+its fingerprint and sorts it: done (a record with the current fingerprint and every declared file
+present), failed (a failure record with it), blocked (an upstream result is missing) or pending.
+Only failed and pending items run; a rerun after a crash, a kill or a config change therefore redoes
+exactly the work that is missing or stale.
+"""
+
+from __future__ import annotations
+
+from collections import defaultdict
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..manifest import Video
+from ..workspace import Workspace
+from .fingerprint import item_fingerprint
+from .stage import DATASET, ConfigView, Item, Listed, PerClip, PerGroup, PerVideo, Result, Stage
+
+DONE, FAILED, PENDING, BLOCKED = "done", "failed", "pending", "blocked"
+
+
+@dataclass
+class PlannedItem:
+    item: Item
+    fingerprint: str
+    state: str
+    inputs: dict[str, Any] = field(default_factory=dict)  # upstream name -> Result, or {id: Result} for groups
+    blocked_by: str = ""
+
+
+@dataclass
+class StagePlan:
+    stage: Stage
+    items: list[PlannedItem]
+
+    def count(self, state: str) -> int:
+        return sum(p.state == state for p in self.items)
+
+    def fresh(self) -> dict[str, str]:
+        return {p.item.id: p.fingerprint for p in self.items if p.state == DONE}
+
+
+class Planner:
+    """Plans stages in recipe order, remembering what each planned stage has fresh, so that the
+    next stage's items and inputs can be resolved against it."""
+
+    def __init__(self, stages: list[Stage], config: Any, videos: list[Video], ws: Workspace):
+        self.by_name = {s.name: s for s in stages}
+        self.config, self.videos, self.ws = config, videos, ws
+        self.fresh: dict[str, dict[str, str]] = {}  # stage -> {item id: fingerprint} of done items
+        self.planned: dict[str, dict[str, Item]] = {}  # stage -> {item id: item}
+        self.group_of: dict[str, dict[str, str]] = {}  # a Listed stage -> {member id: group id}
+
+    # -- items -----------------------------------------------------------------------------------
+    def items(self, stage: Stage) -> list[Item]:
+        kind = stage.items
+        if isinstance(kind, PerVideo):
+            return [Item(v.video_id, v) for v in self.videos]
+        if isinstance(kind, PerClip):
+            return self._clips(kind)
+        if isinstance(kind, PerGroup):
+            return self._groups(stage.name, kind)
+        if isinstance(kind, Listed):
+            return self._listed(stage.name, kind)
+        raise TypeError(f"stage {stage.name}: unknown item kind {kind!r}")
+
+    def _clips(self, kind: PerClip) -> list[Item]:
+        items = []
+        for v in self.videos:
+            if v.video_id not in self.fresh.get(kind.lister, {}):
+                continue  # the lister's own record says why (failed or blocked there)
+            record = self.ws.record(kind.lister, v.video_id)
+            for entry in record["result"].get(kind.key, []):
+                items.append(Item(entry["id"], v, entry))
+        return items
+
+    def _groups(self, name: str, kind: PerGroup) -> list[Item]:
+        over = self.planned.get(kind.over, {})
+        groups: dict[str, list[Item]] = defaultdict(list)
+        for item_id in sorted(self.fresh.get(kind.over, {})):
+            member = over[item_id]
+            groups[self._group_id(kind, member)].append(member)
+        return [Item(gid, None, {"members": [m.id for m in members]}, tuple(members))
+                for gid, members in sorted(groups.items())]
+
+    @staticmethod
+    def _group_id(kind: PerGroup, member: Item) -> str:
+        if kind.by == DATASET:
+            return DATASET
+        if kind.by == "subject":
+            if member.video is None:
+                raise TypeError("a per-subject group needs video or clip members")
+            return member.video.subject_id
+        return kind.by(member)
+
+    def _listed(self, name: str, kind: Listed) -> list[Item]:
+        leaves = self._leaves()
+        items, group_of = [], {}
+        for group_id in sorted(self.fresh.get(kind.lister, {})):
+            record = self.ws.record(kind.lister, group_id)
+            for entry in record["result"].get(kind.key, []):
+                members = tuple(leaves[m] for m in sorted(entry.get("members", [])) if m in leaves)
+                for m in members:
+                    group_of[m.id] = entry["id"]
+                data = {k: v for k, v in entry.items() if k != "members"} | {"members": [m.id for m in members]}
+                items.append(Item(entry["id"], None, data, members))
+        self.group_of[name] = group_of
+        return sorted(items, key=lambda i: i.id)
+
+    def _leaves(self) -> dict[str, Item]:
+        """Every video and clip item planned so far: what a listed group can name as members."""
+        leaves: dict[str, Item] = {}
+        for items in self.planned.values():
+            for item in items.values():
+                if not item.is_group:
+                    leaves.setdefault(item.id, item)
+        return leaves
+
+    # -- inputs ----------------------------------------------------------------------------------
+    def upstream_keys(self, upstream: Stage, item: Item, kind_of_item) -> set[str | None]:
+        """The ids of `upstream`'s items that `item` reads."""
+        if kind_of_item == upstream.items:
+            return {item.id}
+        if item.is_group:
+            keys: set[str | None] = set()
+            for member in item.members:
+                keys |= self.upstream_keys(upstream, member, None)
+            return keys
+        kind = upstream.items
+        if isinstance(kind, PerVideo):
+            return {item.video.video_id}
+        if isinstance(kind, PerClip):
+            return {item.id}
+        if isinstance(kind, PerGroup):
+            return {self._group_id(kind, item)}
+        return {self.group_of.get(upstream.name, {}).get(item.id)}
+
+    def result(self, stage_name: str, item_id: str) -> Result:
+        stage = self.by_name[stage_name]
+        return Result(self.ws.item_dir(stage_name, item_id), self.ws.record(stage_name, item_id)["result"],
+                      stage.outputs)
+
+    # -- planning --------------------------------------------------------------------------------
+    def plan(self, stage: Stage, prepared: dict) -> StagePlan:
+        planned = []
+        for item in self.items(stage):
+            upstream_fps: dict[str, Any] = {}
+            inputs: dict[str, Any] = {}
+            blocked_by = ""
+            for name in stage.after:
+                up = self.by_name[name]
+                keys = self.upstream_keys(up, item, stage.items)
+                fresh = self.fresh.get(name, {})
+                if None in keys or any(k not in fresh for k in keys):
+                    blocked_by = name
+                    break
+                if item.is_group:
+                    upstream_fps[name] = {k: fresh[k] for k in sorted(keys)}
+                    inputs[name] = {k: self.result(name, k) for k in sorted(keys)}
+                else:
+                    (key,) = keys
+                    upstream_fps[name] = fresh[key]
+                    inputs[name] = self.result(name, key)
+            if blocked_by:
+                planned.append(PlannedItem(item, "", BLOCKED, blocked_by=blocked_by))
+                continue
+            fp = item_fingerprint(stage, item, self.config, upstream_fps, prepared)
+            planned.append(PlannedItem(item, fp, self._state(stage, item, fp), inputs))
+        return StagePlan(stage, planned)
+
+    def _state(self, stage: Stage, item: Item, fp: str) -> str:
+        record = self.ws.record(stage.name, item.id)
+        if record is not None and record.get("fingerprint") == fp and self._files_present(stage, item):
+            return DONE
+        failure = self.ws.failure(stage.name, item.id)
+        if failure is not None and failure.get("fingerprint") == fp:
+            return FAILED
+        return PENDING
+
+    def _files_present(self, stage: Stage, item: Item) -> bool:
+        folder = self.ws.item_dir(stage.name, item.id)
+        return all((folder / f.name).is_file() for f in stage.outputs.values() if f.required)
+
+    def settle(self, plan: StagePlan) -> None:
+        """Remember what `plan`'s stage has fresh, for the stages after it."""
+        self.fresh[plan.stage.name] = plan.fresh()
+        self.planned[plan.stage.name] = {p.item.id: p.item for p in plan.items}
+
+
+def prepare(stage: Stage, config: Any) -> dict:
+    return stage.prepare(ConfigView(config, stage.config)) if stage.prepare is not None else {}

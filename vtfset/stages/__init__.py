@@ -1,0 +1,50 @@
+"""The recipe's stages, one module each, in the order they run. A new stage is one module with a
+`STAGE` declaration and one line in RECIPE (docs/architecture.md, "Adding a stage")."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..runner import Result, Stage, done_items
+from ..runner.session import load_workspace
+from ..workspace import Workspace
+from . import crop, encode, probe, smooth, track
+
+RECIPE: list[Stage] = [
+    probe.STAGE,
+    track.STAGE,
+    crop.STAGE,
+    encode.STAGE,
+    smooth.STAGE,
+]
+
+
+def stage_names() -> list[str]:
+    return [s.name for s in RECIPE]
+
+
+def by_name(name: str) -> Stage:
+    for stage in RECIPE:
+        if stage.name == name:
+            return stage
+    raise KeyError(f"unknown stage {name!r}, expected one of {', '.join(stage_names())}")
+
+
+def output_path(workdir: str | Path, stage: str, item: str, role: str) -> Path:
+    """Where a finished item of `stage` keeps its `role` output (benches and tools use this, never a
+    literal file name)."""
+    return Workspace(workdir).item_dir(stage, item) / by_name(stage).outputs[role].name
+
+
+def finished(workdir: str | Path, stage: str) -> dict[str, Result]:
+    """Every up-to-date finished item of `stage` in a workspace (not every folder on disk: a stale
+    item, or one its source no longer yields, is left out), by item id."""
+    ws, config, videos, _ = load_workspace(workdir)
+    declared = by_name(stage).outputs
+    return {item: Result(ws.item_dir(stage, item), ws.record(stage, item)["result"], declared)
+            for item in done_items(RECIPE, config, videos, ws, stage)}
+
+
+def finished_outputs(workdir: str | Path, stage: str, role: str) -> list[Path]:
+    """The `role` files of every up-to-date finished item of `stage`, sorted by item id."""
+    return [result.path(role) for _, result in sorted(finished(workdir, stage).items())]

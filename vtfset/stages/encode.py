@@ -1,0 +1,97 @@
+"""The encode stage: per-frame FLAME / DECA coefficients of one clip, from its 512 crops, through
+the model pack's DECA-compatible ONNX encoder.
+
+The crop stage already framed each face as DECA frames it (side = 1.25 x the face box, centre moved
+down 0.12 x side), so DECA's 224 x 224 input is the 512 crop scaled by 224/512 (area filter): a fixed 3x3 transform,
+kept with the per-frame source transform so that a projection in the 224 image maps back to the 512
+crop and to the source frame. Frames stream from the crop video in batches; nothing holds a clip.
+
+Output `coefficients.npz`: float32 `shape` N x 100, `tex` 50, `exp` 50, `pose` 6, `cam` 3,
+`light` 27, `detail` 128; `crop224_from_crop` 3 x 3 and `crop224_from_source` N x 3 x 3.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+import av
+import numpy as np
+
+from ..encoder.contract import OUTPUTS as CONTRACT_OUTPUTS
+from ..encoder.contract import ContractError, Encoder
+from ..encoder.frames import batches, prefetch
+from ..encoder.packs import PackError, load_pack
+from ..geometry import rescale_transform
+from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage, StageRefused
+from . import track
+
+VERSION = "2"  # 2: crop224_from_crop (was crop224_from_crop512)
+OUTPUTS = {"coefficients": File("coefficients.npz", "npz")}
+
+
+def _role(config: ConfigView) -> str:
+    return "encoder_int8" if config.encode.precision == "int8" else "encoder"
+
+
+def prepare(config: ConfigView) -> dict:
+    """Refuse a damaged pack, a model that misses the contract, or a recipe that frames faces
+    differently from how the pack's encoder was trained, before any clip runs."""
+    try:
+        pack = load_pack(config.encode.pack, need=(_role(config),))
+        Encoder.load(pack.path(_role(config)), threads=1)
+    except (PackError, ContractError) as e:
+        raise StageRefused(f"encode: {e}") from None
+    recipe = {"box_scale": config.crop.box_scale, "centre_shift": config.crop.centre_shift}
+    for key, value in recipe.items():
+        if abs(pack.framing[key] - value) > 1e-9:
+            raise StageRefused(f"encode: the pack {pack.root} was trained on crops with {key} = "
+                               f"{pack.framing[key]}, but the recipe crops with crop.{key} = {value}; "
+                               "use the pack's framing or a pack made for yours")
+    return {"pack": pack.provenance(), "precision": config.encode.precision}
+
+
+@lru_cache(maxsize=2)
+def _encoder(path: str, threads: int) -> Encoder:
+    """One onnxruntime session per worker process, reused for every clip."""
+    return Encoder.load(path, threads=threads)
+
+
+def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
+    crop = inputs["crop"]
+    expected = crop.result["frames"]
+    # prepare() verified the checksums in the parent; the workers need not hash the model again.
+    path = load_pack(config.encode.pack, verify=False, need=(_role(config),)).path(_role(config))
+    encoder = _encoder(str(path), config.encode.threads or budget.threads)
+    parts: dict[str, list[np.ndarray]] = {name: [] for name in CONTRACT_OUTPUTS}
+    n = 0
+    video = crop.path("video")
+    try:
+        for images in prefetch(batches(video, config.encode.batch_size)):
+            values = encoder(images)
+            for name, v in values.items():
+                bad = ~np.isfinite(v).all(axis=1)
+                if bad.any():
+                    raise ItemError("non_finite", f"{video}: the encoder gave NaN or Inf "
+                                                  f"{name} at frame {n + int(np.flatnonzero(bad)[0])}")
+                parts[name].append(v.astype(np.float32))
+            n += len(images)
+    except av.error.FFmpegError as e:
+        raise ItemError("undecodable", f"{video}: the crop video does not decode after "
+                                       f"{n} frames ({e})") from None
+    if n != expected:
+        raise ItemError("crop_ended_early", f"{video}: {n} frames decoded, the crop record "
+                                            f"says {expected}")
+    with np.load(crop.path("arrays")) as c:
+        source_to_crop = c["transform"]
+    s = rescale_transform(crop.result["size"])
+    coefficients = {name: np.concatenate(v) for name, v in parts.items()}
+    np.savez(out / OUTPUTS["coefficients"].name, **coefficients, crop224_from_crop=s,
+             crop224_from_source=np.einsum("ij,njk->nik", s, source_to_crop))
+    return {"frames": n, "fps": crop.result["fps"], "model": Path(encoder.path).name,
+            "precision": config.encode.precision}
+
+
+STAGE = Stage(name="encode", version=VERSION, run=run, config=("encode", "crop"), after=("crop",),
+              items=track.CLIPS, outputs=OUTPUTS, prepare=prepare,
+              resources=Resources(threads=2, memory_mb=2048, gpu=True))
