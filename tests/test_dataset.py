@@ -435,6 +435,7 @@ def test_schema_shape_nonfinite_and_alignment_problems_name_shard_and_key(tmp_pa
                      "npz": encode_npz(arrays)},
         "nojson-c00": {"npz": good["npz"], "flac": good["flac"], "json": b"{not json"},
         "leaky-c00": {**good, "json": encode_json({**meta, "key": "leaky-c00", "split": "val"})},
+        "dot": {**good, "json": encode_json({**meta, "key": "dot"}), "v2.npz": good["npz"]},
     }
     _write_raw(tmp_path / "bad", samples)
     problems = {(p.key, p.kind): p for p in validate(tmp_path / "bad")}
@@ -445,6 +446,7 @@ def test_schema_shape_nonfinite_and_alignment_problems_name_shard_and_key(tmp_pa
     assert ("long-c00", "alignment") in problems  # 16 frames claimed, 15 frames of audio
     assert ("nojson-c00", "schema") in problems
     assert "split 'val' in a shard of split 'train'" in problems[("leaky-c00", "schema")].message
+    assert "member dot.v2.npz: a dot in its key" in problems[("dot", "member")].message
 
 
 def test_a_shard_missing_from_disk_or_the_index_is_reported(dataset, tmp_path):
@@ -547,3 +549,19 @@ def test_qa_gate_keeps_rejected_clips_out_and_counts():
     assert admit_clips(verdicts, include_unreviewed=False)[1]["unreviewed_left_out"] == 1
     with pytest.raises(SampleError, match="'maybe'"):
         admit_clips({"e": "maybe"})
+
+
+def test_long_keys_reproduce_and_webdataset_reads_them(tmp_path):
+    import webdataset as wds
+
+    spec = ClipSpec("v" * 150 + "-c00", "s", "train", 10)
+    members = clip_members(spec, tmp_path)
+    digests = []
+    for name in ("a", "b"):
+        with ShardWriter(tmp_path / name / "train", "train") as writer:
+            writer.write(spec.key, members)
+        digests.append(writer.shards[0].sha256)
+    assert digests[0] == digests[1]
+    shard = str(tmp_path / "a" / "train" / "train-000000.tar")
+    assert [s["__key__"] for s in wds.WebDataset(shard, shardshuffle=False)] == [spec.key]
+    assert [s["__key__"] for s in iter_samples(shard)] == [spec.key]

@@ -25,7 +25,8 @@ from .validate import Problem, validate
 __all__ = [
     "IdentityConfig", "ReaderConfig", "SampleConfig", "ShardConfig", "SplitConfig", "StatsConfig", "WindowConfig",
     "SampleError", "build_sample", "check_key", "decode_sample", "subject_identity", "iter_samples", "windows",
-    "ShardInfo", "ShardWriter", "admit_clips", "write_split", "read_index", "shard_order", "shard_paths", "write_index", "SplitError",
+    "ShardInfo", "ShardWriter", "admit_clips", "write_split", "read_index", "shard_order", "shard_paths",
+    "write_index", "SplitError",
     "SubjectInfo", "assign_splits", "split_sizes", "dataset_card", "dataset_stats", "to_markdown", "write_stats",
     "Problem", "validate",
 ]

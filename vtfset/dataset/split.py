@@ -84,8 +84,7 @@ def assign_splits(subjects: Mapping[str, SubjectInfo], ratios: Mapping[str, floa
         middle = (position + weights[subject] / 2) / free_total
         position += weights[subject]
         middles[subject] = middle
-        split = next((name for name in names if cuts[name][0] <= middle < cuts[name][1] and cuts[name][1] > cuts[name][0]),
-                     None)
+        split = next((name for name in names if cuts[name][0] <= middle < cuts[name][1]), None)
         if split is None:  # at the very end of the line or in a zero-length gap: the last split with room
             split = next(name for name in reversed(names) if cuts[name][1] > cuts[name][0])
         assignment[subject] = split

@@ -180,6 +180,8 @@ def dataset_card(stats: dict, description: str = "", license: str = "", source: 
     """The dataset card of docs/data-format.md, filled in from the statistics."""
     t = stats["table1"]
     coefficient_kinds = ", ".join(stats["coefficients"]) or "none"
+    split_lines = "\n".join(f"- {s}: {v['subjects']} subjects, {v['clips']} clips, {v['hours']:.4f} h"
+                            for s, v in stats["splits"].items())
     return f"""# Dataset card: {stats['name']}
 
 ## Summary
@@ -199,7 +201,7 @@ def dataset_card(stats: dict, description: str = "", license: str = "", source: 
 | Built with | vtfset {stats['vtfset_version']}, dataset fingerprint `{stats['fingerprint']}` |
 
 ## Splits (subject-disjoint)
-{chr(10).join(f"- {s}: {v['subjects']} subjects, {v['clips']} clips, {v['hours']:.4f} h" for s, v in stats['splits'].items())}
+{split_lines}
 
 ## Source videos and licence
 {source or '(where the videos come from, how they were selected)'}

@@ -71,7 +71,7 @@ def iter_problems(root: str | Path) -> Iterator[Problem]:
     if index.get("format_version") != FORMAT_VERSION:
         yield Problem(INDEX, None, "index", f"format_version {index.get('format_version')!r}, "
                                             f"expected {FORMAT_VERSION}")
-    listed = {entry["path"] for entry in index.get("shards", [])}
+    listed = {entry.get("path") for entry in index.get("shards", []) if isinstance(entry, dict)}
     on_disk = {p.relative_to(root).as_posix() for p in root.glob("*/*.tar")}
     for path in sorted(on_disk - listed):
         yield Problem(path, None, "index", "shard on disk but not in the index")
@@ -79,6 +79,9 @@ def iter_problems(root: str | Path) -> Iterator[Problem]:
     subject_splits: dict[str, dict[str, str]] = {}  # subject -> {split: first key seen there}
     counts: dict[str, dict] = {}
     for entry in index.get("shards", []):
+        if not (isinstance(entry, dict) and isinstance(entry.get("path"), str) and isinstance(entry.get("split"), str)):
+            yield Problem(INDEX, None, "index", f"shard entry {entry!r}: expected path, split, samples, bytes, sha256")
+            continue
         shard, split = entry["path"], entry["split"]
         if Path(shard).parent.name != split:
             yield Problem(shard, None, "index", f"listed under split {split!r} but lies in folder "
@@ -146,7 +149,11 @@ def check_sample(shard: str, split: str, key: str, members: dict[str, bytes]) ->
         check_key(key)
     except SampleError as e:
         yield problem("member", str(e))
-    unknown = sorted(set(members) - set(EXTENSIONS))
+    dotted = sorted(ext for ext in members if "." in ext)
+    for ext in dotted:
+        yield problem("member", f"member {key}.{ext}: a dot in its key (WebDataset reads key {key!r}, "
+                                f"extension {ext!r}); keys have no dots")
+    unknown = sorted(set(members) - set(EXTENSIONS) - set(dotted))
     if unknown:
         yield problem("member", f"unknown member extension(s) {unknown}, expected some of {EXTENSIONS}")
     for extension in ("json", "npz"):
