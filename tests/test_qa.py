@@ -156,9 +156,8 @@ def test_choose_frames_spreads_evenly_and_adds_distinct_worst_frames():
     badness[[20, 21, 22, 45]] = [5, 6, 5, 3]
     even, worst = choose_frames(badness, 4, 3, min_gap=5)
     assert even == [0, 20, 39, 59]
-    assert worst == [21, 45, 15] or worst == sorted(worst)
-    assert 21 in worst and 45 in worst and not set(worst) & set(even)
-    assert all(abs(a - b) >= 5 for a in worst for b in worst if a != b)
+    # 21 is the worst; 20 is already shown, 22 is too near 21; then 45; then the first of the rest.
+    assert worst == [1, 21, 45]
 
 
 def test_flags_and_suspicion_follow_the_thresholds():

@@ -139,7 +139,7 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
 
     subject = f"  subject {files.subject}" if files.subject else ""
     subtitle = (f"{len(arrays)} frames, {len(arrays) / fps:.1f} s{subject}   suspicion {suspicion:.2f}   "
-                f"flags: {', '.join(raised) or 'none'}   " + _summary(metrics))
+                f"flags: {', '.join(raised) or 'none'}\n" + _summary(metrics))
     sheet = contact_sheet(f"{files.clip_id}   crop | overlay | detail", subtitle, tiles,
                           config.sheet_panel_px, config.sheet_columns)
     write_image(out / f"{SHEET}.{ext}", sheet, config.image_format, config.jpeg_quality)

@@ -72,8 +72,25 @@ def resize(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
     return dst.get_pixels(oiio.UINT8)
 
 
+def wrap(text: str, width: int, size: int, font: str) -> list[str]:
+    """Words of text in lines that fit width pixels when drawn at size in font."""
+    lines: list[str] = []
+    for paragraph in text.split("\n"):
+        line = ""
+        for word in paragraph.split(" "):
+            candidate = f"{line} {word}" if line else word
+            if line and oiio.ImageBufAlgo.text_size(candidate, size, font).width > width:
+                lines.append(line)
+                line = word
+            else:
+                line = candidate
+        lines.append(line)
+    return lines
+
+
 def contact_sheet(title: str, subtitle: str, tiles: list[Tile], panel_px: int, columns: int) -> np.ndarray:
-    """A grid of tiles, `columns` per row, each three panels of panel_px and its caption beneath."""
+    """A grid of tiles, `columns` per row, each three panels of panel_px and its caption beneath;
+    the title and subtitle (wrapped to the sheet's width) above."""
     if not tiles:
         raise ValueError("a contact sheet needs at least one frame")
     lines = max(len(t.lines) for t in tiles)
@@ -81,13 +98,15 @@ def contact_sheet(title: str, subtitle: str, tiles: list[Tile], panel_px: int, c
     tile_w, tile_h = 3 * panel_px, panel_px + caption_h
     columns = min(columns, len(tiles))
     rows = -(-len(tiles) // columns)
-    header_h = 2 * (HEADER_PX + 6) + MARGIN
     width = MARGIN + columns * (tile_w + MARGIN)
+    sub_lines = wrap(subtitle, width - 2 * MARGIN, CAPTION_PX, FONT)
+    header_h = MARGIN + HEADER_PX + 6 + len(sub_lines) * (CAPTION_PX + 4) + MARGIN
     height = header_h + rows * (tile_h + MARGIN)
     sheet = oiio.ImageBuf(oiio.ImageSpec(width, height, 3, oiio.FLOAT))
     oiio.ImageBufAlgo.fill(sheet, BACKGROUND)
     _text(sheet, MARGIN, MARGIN + HEADER_PX, title, HEADER_PX, FONT_BOLD, TEXT)
-    _text(sheet, MARGIN, MARGIN + 2 * HEADER_PX + 4, subtitle, CAPTION_PX, FONT, TEXT)
+    for j, line in enumerate(sub_lines):
+        _text(sheet, MARGIN, MARGIN + HEADER_PX + 6 + (j + 1) * (CAPTION_PX + 4) - 4, line, CAPTION_PX, FONT, TEXT)
     for k, tile in enumerate(tiles):
         x = MARGIN + (k % columns) * (tile_w + MARGIN)
         y = header_h + (k // columns) * (tile_h + MARGIN)

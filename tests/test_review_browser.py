@@ -1,0 +1,170 @@
+"""The review browser: a real headless Chromium (Debian's, driven by Playwright) reviews a clip by
+keyboard, and the server refuses traversal, oversized bodies and bad decisions.
+
+The browser is /usr/bin/chromium from Debian's `chromium` package (`make system-libs` installs it);
+Playwright drives it as is, so no browser is downloaded. The test fails, not skips, without it.
+"""
+
+from __future__ import annotations
+
+import http.client
+import json
+import os
+import threading
+from pathlib import Path
+
+import pytest
+
+from vtfset.encoder.packs import load_pack
+from vtfset.qa import RenderConfig, RenderModel, clip_entry, load_decisions, make_server, render_clip
+from vtfset.qa.fixture import FixtureClip, write_fixture_clip
+from vtfset.qa.inputs import ClipFiles
+from vtfset.qa.server import MAX_BODY
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+CLIPS = ("vid-a-000", "vid-b-000", "vid-c-000")
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory):
+    """A workspace with one rendered fixture clip; the other index entries show its sheet too."""
+    root = tmp_path_factory.mktemp("ws")
+    dirs = write_fixture_clip(root / "fixture", FixtureClip(frames=8, size=96))
+    files = ClipFiles.from_stage_dirs(CLIPS[0], dirs["crop"], dirs["encode"], dirs["smooth"], subject="s1")
+    config = RenderConfig(sample_frames=2, worst_frames=1, worst_min_gap_s=0.05, detail_subdivisions=1,
+                          sheet_panel_px=96)
+    record = render_clip(files, RenderModel.from_pack(load_pack("standin")), config, root / "render" / CLIPS[0])
+    index = [{**clip_entry(CLIPS[0], record, f"render/{CLIPS[0]}"), "suspicion": 3.0}]
+    for k, clip in enumerate(CLIPS[1:], 1):
+        index.append({**index[0], "clip": clip, "subject": f"s{k + 1}", "suspicion": 2.0 - k,
+                      "flags": ["landmark_error"] if k == 1 else []})
+    outside = tmp_path_factory.mktemp("outside") / "secret.png"
+    outside.write_bytes(b"not for the reviewer")
+    (root / "render" / "escape.png").symlink_to(outside)
+    index[2] = {**index[2], "plot": "render/escape.png"}  # named by the index, but it leaves the workspace
+    (root / "secret.txt").write_text("workspace file outside the QA outputs")
+    return root, index
+
+
+@pytest.fixture()
+def server(workspace, tmp_path):
+    root, index = workspace
+    log = root / "qa" / "decisions.jsonl"
+    if log.exists():
+        log.unlink()
+    srv = make_server(root, index, port=0, reviewer="tester")
+    thread = threading.Thread(target=srv.serve_forever, daemon=True)
+    thread.start()
+    yield srv, root
+    srv.shutdown()
+    srv.server_close()
+
+
+def request(srv, method: str, path: str, body: bytes | None = None, headers: dict | None = None):
+    host, port = srv.server_address[:2]
+    conn = http.client.HTTPConnection(host, port, timeout=10)
+    try:
+        conn.request(method, path, body=body, headers=headers or {})
+        response = conn.getresponse()
+        return response.status, response.read()
+    finally:
+        conn.close()
+
+
+def post(srv, obj, **headers) -> tuple[int, bytes]:
+    body = json.dumps(obj).encode()
+    return request(srv, "POST", "/api/decisions", body, {"Content-Type": "application/json", **headers})
+
+
+@pytest.mark.parametrize("path", [
+    "/files/../secret.txt",
+    "/files/render/../secret.txt",
+    "/files/%2e%2e/secret.txt",
+    "/files/render/%2e%2e%2fsecret.txt",
+    "/files/%252e%252e/secret.txt",
+    "/files/render%252f..%252fsecret.txt",
+    "/files//etc/passwd",
+    "/files/%2fetc%2fpasswd",
+    "/files/secret.txt",
+    "/files/qa/decisions.jsonl",
+    "/files/render/escape.png",
+    "/files/render/%ff.png",
+    "/../../etc/passwd",
+])
+def test_traversal_absolute_encoded_and_symlinked_paths_are_404(server, path):
+    srv, _ = server
+    status, body = request(srv, "GET", path)
+    assert status == 404, (path, body)
+    assert b"not for the reviewer" not in body and b"root:" not in body
+
+
+def test_the_index_files_are_served(server, workspace):
+    srv, _ = server
+    _, index = workspace
+    status, body = request(srv, "GET", "/files/" + index[0]["sheet"])
+    assert status == 200 and body.startswith(b"\x89PNG")
+    status, body = request(srv, "GET", "/api/clips")
+    clips = json.loads(body)
+    assert status == 200 and [c["clip"] for c in clips["clips"]] == list(CLIPS)  # by suspicion, highest first
+    assert clips["progress"] == {"reviewed": 0, "total": 3}
+
+
+def test_bad_decisions_and_big_bodies_are_refused(server):
+    srv, root = server
+    assert post(srv, {"clip": "no-such-clip", "verdict": "reject", "note": ""})[0] == 400
+    assert post(srv, {"clip": CLIPS[0], "verdict": "maybe", "note": ""})[0] == 400
+    assert post(srv, {"clip": CLIPS[0], "verdict": "accept", "note": "", "reviewer": "someone else"})[0] == 400
+    assert post(srv, {"clip": CLIPS[0], "verdict": "accept", "note": "x" * (MAX_BODY + 1)})[0] == 413
+    assert request(srv, "POST", "/api/decisions", b"clip=a", {"Content-Type": "text/plain"})[0] == 415
+    assert request(srv, "POST", "/api/decisions", b"{", {"Content-Type": "application/json"})[0] == 400
+    assert post(srv, {"clip": CLIPS[0], "verdict": "accept", "note": ""}, Host="evil.example:80")[0] == 403
+    assert load_decisions(root / "qa" / "decisions.jsonl") == {}
+    status, body = post(srv, {"clip": CLIPS[0], "verdict": "accept", "note": "fine"})
+    assert status == 200 and json.loads(body)["progress"] == {"reviewed": 1, "total": 3}
+    assert load_decisions(root / "qa" / "decisions.jsonl")[CLIPS[0]].reviewer == "tester"
+
+
+def test_a_reviewer_rejects_by_keyboard_notes_and_sees_both_after_reload(server, tmp_path):
+    from playwright import sync_api  # the dev extra; a missing install fails here rather than skipping
+    assert CHROMIUM.is_file(), f"{CHROMIUM} is missing: `make system-libs` installs Debian's chromium package"
+    srv, root = server
+    expect = sync_api.expect
+    url = f"http://127.0.0.1:{srv.server_address[1]}/"
+    note = 'jaw lags the audio <img src=x onerror="document.title=1">'
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.goto(url)
+            page.wait_for_selector(f'#clip-list li[data-clip="{CLIPS[0]}"].current')
+            assert page.locator("#progress-text").inner_text() == "0 / 3 reviewed"
+            page.keyboard.press("j")  # the second clip by suspicion
+            page.wait_for_selector(f'#clip-list li[data-clip="{CLIPS[1]}"].current')
+            page.keyboard.press("r")
+            expect(page.locator("#verdict")).to_have_attribute("data-verdict", "reject")
+            page.keyboard.press("n")
+            page.keyboard.type(note)
+            page.keyboard.press("Enter")
+            expect(page.locator("#saved-note")).to_have_text(note)
+
+            page.reload()
+            page.wait_for_selector(f'#clip-list li[data-clip="{CLIPS[1]}"].current')
+            assert page.locator("#verdict").get_attribute("data-verdict") == "reject"
+            assert page.locator("#verdict").inner_text() == "rejected by tester"
+            assert page.locator("#note").input_value() == note
+            assert page.locator("#saved-note").inner_text() == note  # shown as text ...
+            assert page.locator("#saved-note img").count() == 0 and page.title() != "1"  # ... not as markup
+            assert page.locator("#progress-text").inner_text() == "1 / 3 reviewed"
+            assert page.locator(f'#clip-list li[data-clip="{CLIPS[1]}"] .badge.reject').count() == 1
+            expect(page.locator("#sheet")).to_have_js_property("complete", True)
+            assert page.locator("#sheet").evaluate("img => img.naturalWidth") > 0
+            shot = Path(os.environ.get("VTFSET_REVIEW_SCREENSHOT", tmp_path / "review.png"))
+            page.screenshot(path=str(shot), full_page=False)
+            assert shot.stat().st_size > 10_000
+        finally:
+            browser.close()
+    decisions = load_decisions(root / "qa" / "decisions.jsonl")
+    assert decisions[CLIPS[1]].verdict == "reject" and decisions[CLIPS[1]].note == note
+    assert CLIPS[0] not in decisions
