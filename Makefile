@@ -22,6 +22,11 @@ system-libs:
 		echo "installing EGL/Mesa (offscreen rendering)"; \
 		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libegl1 libgl1-mesa-dri libgles2 >/dev/null; \
 	fi
+	@# The review browser's test drives Debian's Chromium headless (Playwright, no browser download).
+	@if [ ! -x /usr/bin/chromium ]; then \
+		echo "installing chromium (review browser test)"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null; \
+	fi
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
