@@ -185,7 +185,9 @@ def encode_npz(arrays: Mapping[str, np.ndarray]) -> bytes:
     with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_STORED) as archive:
         for name in sorted(arrays):
             entry = io.BytesIO()
-            np.lib.format.write_array(entry, np.ascontiguousarray(arrays[name]), allow_pickle=False)
+            value = np.ascontiguousarray(arrays[name])
+            value = value.astype(value.dtype.newbyteorder("<"), copy=False)  # the format is little-endian
+            np.lib.format.write_array(entry, value, allow_pickle=False)
             info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_DATE)
             info.create_system = 3  # unix, whatever the writing machine
             info.external_attr = 0o644 << 16
@@ -200,7 +202,19 @@ def decode_npz(data: bytes) -> dict[str, np.ndarray]:
 
 
 def encode_json(obj: Mapping) -> bytes:
-    return (json.dumps(obj, sort_keys=True, ensure_ascii=False, allow_nan=False, indent=1) + "\n").encode("utf-8")
+    return (json.dumps(obj, sort_keys=True, ensure_ascii=False, allow_nan=False, indent=1, default=_plain)
+            + "\n").encode("utf-8")
+
+
+def _plain(value):
+    """NumPy scalars and arrays in metadata (a record's figures often are) as JSON numbers and lists."""
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return value.as_posix()
+    raise TypeError(f"metadata value {value!r} of type {type(value).__name__} is not JSON")
 
 
 # --- building one sample ---------------------------------------------------------------------------
