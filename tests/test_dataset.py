@@ -65,6 +65,8 @@ def test_identity_flags_a_mislabelled_clip_and_no_genuine_one():
     # The median over clips ignores the wrong one.
     assert np.abs(result["shape"] - person[0]).mean() < 0.05
     assert result["shape"].dtype == np.float32 and result["spread_tex"].shape == (50,)
+    from vtfset.dataset.identity import identity_json
+    assert json.loads(json.dumps(identity_json(result)))["flagged"] == ["other-person"]
 
 
 def test_identity_with_too_few_clips_flags_nothing():

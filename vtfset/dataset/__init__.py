@@ -14,7 +14,7 @@ statistics and readers (format: docs/data-format.md).
 from .config import (IdentityConfig, ReaderConfig, SampleConfig, ShardConfig, SplitConfig, StatsConfig,
                      WindowConfig)
 from .format import SampleError, build_sample, check_key, decode_sample
-from .identity import subject_identity
+from .identity import identity_json, subject_identity
 from .reader import iter_samples, windows
 from .shards import (ShardInfo, ShardWriter, admit_clips, read_index, shard_order, shard_paths, write_index,
                      write_split)
@@ -24,7 +24,7 @@ from .validate import Problem, validate
 
 __all__ = [
     "IdentityConfig", "ReaderConfig", "SampleConfig", "ShardConfig", "SplitConfig", "StatsConfig", "WindowConfig",
-    "SampleError", "build_sample", "check_key", "decode_sample", "subject_identity", "iter_samples", "windows",
+    "SampleError", "build_sample", "check_key", "decode_sample", "subject_identity", "identity_json", "iter_samples", "windows",
     "ShardInfo", "ShardWriter", "admit_clips", "write_split", "read_index", "shard_order", "shard_paths",
     "write_index", "SplitError",
     "SubjectInfo", "assign_splits", "split_sizes", "dataset_card", "dataset_stats", "to_markdown", "write_stats",

@@ -77,3 +77,8 @@ def subject_identity(clips: dict[str, tuple[np.ndarray, np.ndarray]],
         if flagged:
             result["flagged"].append(clip)
     return result
+
+
+def identity_json(result: dict) -> dict:
+    """subject_identity's result with its arrays as lists, for a JSON record."""
+    return {key: (value.tolist() if isinstance(value, np.ndarray) else value) for key, value in result.items()}
