@@ -567,3 +567,34 @@ def test_long_keys_reproduce_and_webdataset_reads_them(tmp_path):
     shard = str(tmp_path / "a" / "train" / "train-000000.tar")
     assert [s["__key__"] for s in wds.WebDataset(shard, shardshuffle=False)] == [spec.key]
     assert [s["__key__"] for s in iter_samples(shard)] == [spec.key]
+
+
+def _tiny_mp4(frames: int) -> bytes:
+    import io
+
+    import av
+
+    buffer = io.BytesIO()
+    with av.open(buffer, "w", format="mp4") as container:
+        stream = container.add_stream("libx264", rate=30)
+        stream.width = stream.height = 64
+        stream.pix_fmt = "yuv420p"
+        for i in range(frames):
+            image = np.full((64, 64, 3), 8 * i, np.uint8)
+            for packet in stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")):
+                container.mux(packet)
+        for packet in stream.encode():
+            container.mux(packet)
+    return buffer.getvalue()
+
+
+def test_an_mp4_member_travels_and_its_frame_count_is_checked(tmp_path):
+    spec = ClipSpec("vid-c00", "s1", "train", 10)
+    right = clip_members(spec, tmp_path, mp4=_tiny_mp4(10))
+    wrong = clip_members(ClipSpec("bad-c00", "s1", "train", 10), tmp_path, mp4=_tiny_mp4(7))
+    _write_raw(tmp_path / "ds", {"bad-c00": wrong, "vid-c00": right})
+    problems = validate(tmp_path / "ds")
+    assert [(p.key, p.kind) for p in problems] == [("bad-c00", "member")]
+    assert "7 frames, json frames 10" in problems[0].message
+    sample = next(s for s in iter_samples(tmp_path / "ds") if s["__key__"] == "vid-c00")
+    assert sample["mp4"] == right["mp4"]
