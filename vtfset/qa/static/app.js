@@ -86,14 +86,15 @@ function renderCurrent() {
   $("note").value = c && c.decision ? c.decision.note : "";
   $("saved-note").textContent = c && c.decision ? c.decision.note : "";
   $("saved-note-box").hidden = !(c && c.decision && c.decision.note);
-  const table = $("metrics");
-  table.replaceChildren();
+  const grid = $("metrics");
+  grid.replaceChildren();
   if (c) {
     for (const [name, value] of Object.entries(c.metrics)) {
       if (value === null || typeof value === "object") continue;
-      const cell = el("td", { text: typeof value === "number" ? Number(value.toPrecision(4)).toString() : String(value) });
-      if (c.flags.includes(name)) cell.className = "flagged";
-      table.append(el("tr", {}, [el("td", { text: name }), cell]));
+      const shown = typeof value === "number" ? Number(value.toPrecision(4)).toString() : String(value);
+      const cell = el("div", { class: c.flags.includes(name) ? "metric flagged" : "metric" },
+        [el("span", { class: "name", text: name }), el("span", { class: "value", text: shown })]);
+      grid.append(cell);
     }
   }
   for (const key of ["sheet", "plot"]) {
