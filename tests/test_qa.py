@@ -245,3 +245,12 @@ def test_concurrent_appends_keep_every_line_whole(tmp_path):
     assert len(lines) == 80 and all(json.loads(line)["note"] == note[:2000] for line in lines)
     assert len(load_decisions(log)) == 80
     assert os.stat(log).st_size == sum(len(line) + 1 for line in lines)
+
+
+def test_write_export_writes_the_three_lists_with_counts(tmp_path):
+    from vtfset.qa import write_export
+
+    lists = export({"a": decision("a", "reject")}, ["a", "b"])
+    path = write_export(tmp_path / "qa" / "export.json", lists)
+    assert json.loads(path.read_text()) == {"accepted": [], "rejected": ["a"], "unreviewed": ["b"],
+                                            "counts": {"accepted": 0, "rejected": 1, "unreviewed": 1}}

@@ -168,3 +168,16 @@ def test_a_reviewer_rejects_by_keyboard_notes_and_sees_both_after_reload(server,
     decisions = load_decisions(root / "qa" / "decisions.jsonl")
     assert decisions[CLIPS[1]].verdict == "reject" and decisions[CLIPS[1]].note == note
     assert CLIPS[0] not in decisions
+
+
+def test_the_index_is_built_from_render_records_or_says_what_to_run(tmp_path, workspace):
+    from vtfset.qa import NoRenderRecords, clips_index_from_workspace
+
+    with pytest.raises(NoRenderRecords, match="--until render"):
+        clips_index_from_workspace(tmp_path)
+    root, index = workspace
+    record = json.loads((root / "render" / CLIPS[0] / "qa.json").read_text())
+    (tmp_path / "render" / CLIPS[0]).mkdir(parents=True)
+    (tmp_path / "render" / CLIPS[0] / "record.json").write_text(json.dumps({"item": CLIPS[0], "result": record}))
+    built = clips_index_from_workspace(tmp_path)
+    assert built[0]["sheet"] == f"render/{CLIPS[0]}/sheet.png" and built[0]["frames"] == index[0]["frames"]

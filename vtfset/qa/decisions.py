@@ -111,6 +111,16 @@ def load_decisions(path: str | os.PathLike[str]) -> dict[str, Decision]:
     return latest
 
 
+def write_export(path: str | os.PathLike[str], lists: dict[str, list[str]]) -> Path:
+    """Write export()'s lists as JSON (atomically: temporary name, fsync, rename), with counts."""
+    from vtfset.atomic import atomic_write_json
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(path, {**lists, "counts": {k: len(v) for k, v in lists.items()}})
+    return path
+
+
 def export(decisions: dict[str, Decision], clips: Iterable[str]) -> dict[str, list[str]]:
     """Accepted, rejected and unreviewed clip ids (sorted) among `clips`; decisions on clips not in
     `clips` (since removed from the workspace) are left out."""

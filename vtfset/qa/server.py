@@ -17,7 +17,8 @@ Security, for a server that reads a folder a reviewer points it at: it binds to 
 told otherwise; /files/ serves only the exact relative paths the index names, after one decode,
 and only when the resolved file lies inside the workspace (so `../`, absolute paths,
 percent-encoded and double-encoded traversal and symlinks out of the workspace are all 404);
-requests whose Host is not this server's are refused (DNS rebinding); POST bodies must be JSON
+requests whose Host is not this server's are refused (DNS rebinding; a server bound to every
+interface, 0.0.0.0, accepts any Host, as it is meant to be reached by other names); POST bodies must be JSON
 (a cross-site form cannot send that without a CORS preflight, which is never granted), at most
 MAX_BODY bytes (413), and name a known clip and verdict (400). The page shows notes with
 textContent only, and a Content-Security-Policy forbids inline script.
@@ -46,6 +47,7 @@ CONTENT_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg
                  ".json": "application/json", ".exr": "image/x-exr"}
 MAX_BODY = 16 * 1024  # a decision is a few hundred bytes; a note at most a few KB
 DEFAULT_PORT = 8765
+WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 INDEX_PATH_KEYS = ("sheet", "plot", "video")
 SECURITY_HEADERS = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self'; style-src 'self'; script-src 'self'; "
@@ -57,7 +59,29 @@ SECURITY_HEADERS = {
 
 
 class ClipsIndexError(ValueError):
-    pass
+    """A clips index that cannot be served; the message names the row or file."""
+
+
+class NoRenderRecords(ClipsIndexError):
+    """The workspace has no render records yet: nothing to review."""
+
+
+def clips_index_from_workspace(workspace_root: str | Path, stage: str = "render") -> list[dict]:
+    """The clips index from the render stage's records, <root>/<stage>/<clip>/record.json, each
+    holding {"item": clip, "result": render_clip's dict}; raises NoRenderRecords when there are none."""
+    root = Path(workspace_root)
+    index = []
+    for record_path in sorted((root / stage).glob("*/record.json")):
+        try:
+            record = json.loads(record_path.read_text(encoding="utf-8"))
+            clip, result = record["item"], record["result"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise ClipsIndexError(f"{record_path}: not a render record ({e})") from None
+        index.append(clip_entry(clip, result, f"{stage}/{record_path.parent.name}"))
+    if not index:
+        raise NoRenderRecords(f"{root / stage}: no render records; run the pipeline through the render stage "
+                              f"first (vtfset run ... --until render)")
+    return index
 
 
 def clip_entry(clip: str, record: dict, render_dir: str, subject: str | None = None) -> dict:
@@ -165,8 +189,8 @@ class ReviewHandler(BaseHTTPRequestHandler):
         self._json(status, {"error": message})
 
     def _host_ok(self) -> bool:
-        host = self.headers.get("Host", "")
-        return host in self.server.allowed_hosts  # type: ignore[attr-defined]
+        allowed = self.server.allowed_hosts  # type: ignore[attr-defined]
+        return allowed is None or self.headers.get("Host", "") in allowed
 
     # --- routes ---
     def do_HEAD(self) -> None:
@@ -243,7 +267,7 @@ class ReviewHandler(BaseHTTPRequestHandler):
 class ReviewServer(ThreadingHTTPServer):
     daemon_threads = True
     verbose = False
-    allowed_hosts: set[str]
+    allowed_hosts: set[str] | None
 
 
 def make_server(workspace_root: str | Path, clips_index: list[dict], host: str = "127.0.0.1",
@@ -256,6 +280,8 @@ def make_server(workspace_root: str | Path, clips_index: list[dict], host: str =
     bound = server.server_address[1]
     names = {host, "127.0.0.1", "localhost", "[::1]"}
     server.allowed_hosts = {f"{name}:{bound}" for name in names} | ({name for name in names} if bound == 80 else set())
+    if host in WILDCARD_HOSTS:
+        server.allowed_hosts = None  # bound to every interface on purpose: any name may reach it
     return server
 
 
