@@ -15,7 +15,8 @@ ROOT = Path(__file__).parents[1]
 def test_shipped_recipes_load():
     paper = load_config(ROOT / "pipelines" / "vtfset.toml")
     assert (paper.media.fps, paper.media.sample_rate, paper.media.crop_size) == (30.0, 16000, 512)
-    assert paper.smooth.offsets == [-3, -2, -1, 0] and paper.encode.pack == "deca"
+    assert paper.smooth.offsets == [-3, -2, -1, 0]
+    assert paper.encode.pack == str(ROOT / "pipelines" / "deca")  # relative to the recipe, not the cwd
     demo = load_config(recipe_path("demo"))
     assert demo.name == "demo" and demo.encode.pack == "standin"
 

@@ -160,7 +160,7 @@ def test_ctrl_c_stops_cleanly_and_the_rerun_finishes(tmp_path, workers):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err.decode()
     assert "Traceback" not in err.decode()
-    finished = list(ws.done_items("first"))
+    finished = sorted(p.parent.name for p in ws.stage_dir("first").glob("*/record.json"))
     assert 2 <= len(finished) < n
     assert all(ws.record("first", i)["result"]["clips"] for i in finished)
 

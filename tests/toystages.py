@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -25,10 +26,17 @@ def _pause() -> None:
 
 def first(item, inputs, config, out: Path, budget) -> dict:
     _pause()
-    if Path(item.video.path).read_bytes().startswith(b"BAD"):
+    content = Path(item.video.path).read_bytes()
+    if content.startswith(b"KILL"):  # a native crash or the OOM killer, as the runner sees it
+        os.kill(os.getpid(), signal.SIGKILL)
+    if content.startswith(b"NAN"):
+        (out / "first.txt").write_text("nan\n")
+        return {"clips": [], "score": float("nan"), "zero": -0.0}
+    if content.startswith(b"BAD"):
         raise ItemError("bad_input", f"{item.video.path}: toy input marked bad")
     (out / "first.txt").write_text(f"{item.id} scan={config.probe.scan_packets}\n")
-    return {"clips": [{"id": f"{item.id}-c{i}", "n": i} for i in range(2)]}
+    clips = 1 if content.startswith(b"ONE") else 2
+    return {"clips": [{"id": f"{item.id}-c{i}", "n": i} for i in range(clips)]}
 
 
 def second(item, inputs, config, out: Path, budget) -> dict:

@@ -4,6 +4,7 @@ either the old file or the whole new one, never a part, even after a crash or a 
 from __future__ import annotations
 
 import json
+import math
 import os
 import uuid
 from pathlib import Path
@@ -33,16 +34,37 @@ def fsync_dir(path: Path) -> None:
 def atomic_write_bytes(path: Path, data: bytes) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{uuid.uuid4().hex[:8]}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)  # a full disk or a kill mid-write leaves no temporary behind
+        raise
     fsync_dir(path.parent)
 
 
+def plain_json(obj: Any) -> Any:
+    """obj with NaN and infinities as null and -0.0 as 0.0: strict JSON that every reader accepts
+    and that prints the same for the same numbers."""
+    if isinstance(obj, float):
+        return None if not math.isfinite(obj) else (0.0 if obj == 0 else obj)
+    if isinstance(obj, dict):
+        return {k: plain_json(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain_json(v) for v in obj]
+    return obj
+
+
+def dumps(obj: Any, **kwargs: Any) -> str:
+    """JSON text of obj as vtfset writes every record: strict (no NaN), keys sorted."""
+    return json.dumps(plain_json(obj), sort_keys=True, allow_nan=False, default=str, **kwargs)
+
+
 def atomic_write_json(path: Path, obj: Any) -> None:
-    atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n").encode())
+    atomic_write_bytes(path, (dumps(obj, indent=2) + "\n").encode())
 
 
 def read_json(path: Path) -> Any | None:

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -21,6 +20,7 @@ from .runner import Interrupted, RunRefused, StageRefused, cores, pipeline_statu
 from .runner.session import load_workspace, run_recipe
 from .stages import RECIPE, finished_outputs, stage_names
 from .bench import KINDS as BENCH_KINDS
+from .atomic import dumps
 from .workspace import Workspace, WorkspaceError
 
 EXIT_FAILED_ITEMS = 1
@@ -99,8 +99,8 @@ def cmd_status(args: argparse.Namespace) -> int:
     ws, config, videos, snapshot = load_workspace(args.workdir)
     stages = pipeline_status(RECIPE, config, videos, ws, until=snapshot.get("until"))
     if args.json:
-        print(json.dumps({"workspace": str(ws.root), "recipe": config.name, "videos": len(videos),
-                          "stages": stages}, indent=2))
+        print(dumps({"workspace": str(ws.root), "recipe": config.name, "videos": len(videos),
+                     "stages": stages}, indent=2))
     else:
         _say(f"workspace {ws.root}: recipe {config.name!r}, {len(videos)} video(s)")
         _print_summary(ws, stages)
@@ -151,6 +151,8 @@ def cmd_models_check(args: argparse.Namespace) -> int:
 
     if not Path(args.model).is_file():
         raise CliError(f"{args.model}: no such file")
+    if args.batch < 1:
+        raise CliError(f"--batch {args.batch}: expected at least 1 frame")
     report = check_model(args.model, batch=args.batch)
     _say(report.text())
     return 0 if report.ok else 1
@@ -292,10 +294,13 @@ def main(argv: list[str] | None = None) -> int:
     except (Interrupted, KeyboardInterrupt):
         print("interrupted: finished items are kept; run the same command again to resume", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except BrokenPipeError:
-        # The reader went away (`vtfset status W --json | head`): nothing left to say to it.
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-        return 0
+    except OSError as e:
+        if isinstance(e, BrokenPipeError):
+            raise  # the console script's business (vtfset/entry.py)
+        # A full disk, a read-only workspace, a folder we may not write: one line, the file and why.
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"error: {where}{e.strerror or e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
 
 
 if __name__ == "__main__":

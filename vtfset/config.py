@@ -21,13 +21,15 @@ class ConfigError(ValueError):
 
 
 def _opt(default: Any, help: str, *, min: float | None = None, max: float | None = None,
-         choices: tuple | None = None, speed: bool = False) -> Any:
+         choices: tuple | None = None, speed: bool = False, path_unless: tuple | None = None) -> Any:
     """A config field with its default, a one-line description and the range it must lie in.
 
     `speed`: the key changes how fast results are made, never the results (threads, batch sizes),
     so it is left out of fingerprints and changing it reruns nothing.
+    `path_unless`: the key is a path, resolved relative to the recipe file that sets it, unless it is
+    one of these names (bundled things).
     """
-    meta = {"help": help, "min": min, "max": max, "choices": choices, "speed": speed}
+    meta = {"help": help, "min": min, "max": max, "choices": choices, "speed": speed, "path_unless": path_unless}
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: type(default)(default), metadata=meta)
     return field(default=default, metadata=meta)
@@ -107,7 +109,8 @@ class CropConfig:
 
 @dataclass(frozen=True)
 class EncodeConfig:
-    pack: str = _opt("standin", "model pack: 'standin' (bundled) or a path to a pack folder")
+    pack: str = _opt("standin", "model pack: 'standin' (bundled) or a pack folder, relative to the recipe file",
+                     path_unless=("standin",))
     batch_size: int = _opt(32, "frames per encoder batch", min=1, max=4096, speed=True)
     precision: str = _opt("fp32", "fp32, or int8 for the pack's quantised encoder (`vtfset models quantize`)",
                           choices=("fp32", "int8"))
@@ -251,7 +254,21 @@ def load_config(path: str | Path) -> PipelineConfig:
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
-    return parse_config(table, str(path))
+    return _resolve_paths(parse_config(table, str(path)), path.resolve().parent)
+
+
+def _resolve_paths(obj: Any, base: Path) -> Any:
+    """Relative path keys made absolute against the recipe's folder, so a recipe means the same
+    files from whatever directory it is run."""
+    changes = {}
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            changes[f.name] = _resolve_paths(value, base)
+        elif f.metadata.get("path_unless") is not None and value not in f.metadata["path_unless"]:
+            target = Path(value).expanduser()
+            changes[f.name] = str(target if target.is_absolute() else (base / target).resolve())
+    return dataclasses.replace(obj, **changes)
 
 
 def describe(cls: type = PipelineConfig, prefix: str = "") -> list[tuple[str, Any, dict]]:

@@ -16,6 +16,7 @@ from pathlib import Path
 REQUIRED = ("video_id", "path", "subject_id")
 OPTIONAL = ("start", "end", "split", "source_url", "license")
 SPLITS = ("train", "val", "test")
+TIMES = ("start", "end")
 
 # Ids become file names and WebDataset keys; WebDataset splits keys at the first dot, so no dots.
 SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,127}$")
@@ -67,10 +68,19 @@ def _rows(path: Path) -> tuple[list[tuple[int, dict]], list[str]]:
                 continue
             for key in sorted(set(row) - known):
                 problems.append(f"{path}:{lineno}: unknown key {key!r}, expected {', '.join(REQUIRED + OPTIONAL)}")
-            rows.append((lineno, row))
+            row = {k: v for k, v in row.items() if v is not None}  # null means absent
+            for key, value in sorted(row.items()):
+                if key in TIMES:
+                    continue
+                if key in known and not isinstance(value, str):
+                    problems.append(f"{path}:{lineno}: {key} is {json.dumps(value)} ({type(value).__name__}), "
+                                    "expected a string")
+            rows.append((lineno, {k: v for k, v in row.items() if k in TIMES or isinstance(v, str)}))
         return rows, problems
     reader = csv.DictReader(text.splitlines())
     header = reader.fieldnames or []
+    for col in sorted({c for c in header if header.count(c) > 1}):
+        problems.append(f"{path}:1: column {col!r} appears {header.count(col)} times, expected once")
     for col in header:
         if col not in known:
             problems.append(f"{path}:1: unknown column {col!r}, expected {', '.join(REQUIRED + OPTIONAL)}")
@@ -91,6 +101,9 @@ def _rows(path: Path) -> tuple[list[tuple[int, dict]], list[str]]:
 
 def _time(value, key: str, where: str, problems: list[str]) -> float | None:
     if value is None or value == "":
+        return None
+    if isinstance(value, bool):
+        problems.append(f"{where}: {key} is {json.dumps(value)}, expected seconds as a number")
         return None
     try:
         t = float(value)
@@ -126,12 +139,20 @@ def load_manifest(path: str | Path, check_files: bool = True) -> list[Video]:
             problems.append(f"{where}: duplicate video_id {vid!r} (first on line {seen[vid]})")
         elif vid:
             seen[vid] = lineno
+        subject = values.get("subject_id", "")
+        if subject and not SAFE_ID.match(subject):
+            problems.append(f"{where}: subject_id {subject!r} is unsafe as a file name, expected {SAFE_ID_TEXT}")
         file = None
         if values.get("path"):
             file = Path(values["path"])
             if not file.is_absolute():
                 file = path.parent / file
-            if check_files and not file.is_file():
+            try:
+                missing = check_files and not file.is_file()
+            except OSError as e:  # a name the file system cannot hold (ENAMETOOLONG), ...
+                problems.append(f"{where}: path {values['path'][:80]!r}...: {e.strerror}")
+                file, missing = None, False
+            if missing:
                 problems.append(f"{where}: file not found: {file}")
         start = _time(values.get("start"), "start", where, problems)
         end = _time(values.get("end"), "end", where, problems)

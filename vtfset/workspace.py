@@ -7,6 +7,7 @@
       (W itself is flock()ed by the one runner working on it)
       <stage>/<item>/           a finished item: its outputs and record.json (written last)
       <stage>/_failed/<item>.json   the latest failure of an item that has no finished output
+      <stage>/_retired/<item>-<run>/  a finished item its source no longer yields (kept, not counted)
       <stage>/.tmp/             work in progress; wiped when a run reaches that stage
 
 An item folder only ever appears by renaming a complete, fsynced temporary folder into place, so a
@@ -22,12 +23,14 @@ import shutil
 import time
 import uuid
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
-from .atomic import atomic_write_bytes, atomic_write_json, fsync_dir, fsync_tree, read_json
+from .atomic import atomic_write_bytes, dumps, atomic_write_json, fsync_dir, fsync_tree, read_json
+from .manifest import SAFE_ID, SAFE_ID_TEXT
 
 RECORD = "record.json"
 FAILED = "_failed"
+RETIRED = "_retired"
 TMP = ".tmp"
 
 
@@ -68,13 +71,24 @@ class Workspace:
         return self.root / stage
 
     def item_dir(self, stage: str, item: str) -> Path:
+        if not SAFE_ID.match(item) or item.startswith(("_", ".")):
+            # Ids come from manifests and records; one that could name a path outside W never does.
+            raise WorkspaceError(f"damaged workspace: {self.root / stage}: item id {item!r} is not a safe name "
+                                 f"({SAFE_ID_TEXT})")
         return self.root / stage / item
 
     def record_path(self, stage: str, item: str) -> Path:
         return self.item_dir(stage, item) / RECORD
 
     def failure_path(self, stage: str, item: str) -> Path:
-        return self.root / stage / FAILED / f"{item}.json"
+        return self.item_dir(stage, item).parent / FAILED / f"{item}.json"
+
+    def retire(self, stage: str, item: str, run: str) -> Path:
+        """Move a finished item that nothing lists any more aside (kept, never deleted)."""
+        target = self.root / stage / RETIRED / f"{item}-{run}"
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.rename(self.item_dir(stage, item), target)
+        return target
 
     def tmp_dir(self, stage: str) -> Path:
         return self.root / stage / TMP
@@ -88,13 +102,6 @@ class Workspace:
     def failure(self, stage: str, item: str) -> dict | None:
         failure = read_json(self.failure_path(stage, item))
         return failure if _well_formed(failure, FAILURE_KEYS) else None
-
-    def done_items(self, stage: str) -> Iterator[str]:
-        d = self.stage_dir(stage)
-        if d.is_dir():
-            for child in sorted(d.iterdir()):
-                if not child.name.startswith((".", "_")) and (child / RECORD).is_file():
-                    yield child.name
 
     def publish(self, stage: str, item: str, tmp: Path) -> Path:
         """Move a finished temporary item folder into place, replacing an older (stale) result."""
@@ -113,7 +120,7 @@ class Workspace:
 
     def log_event(self, **event: Any) -> None:
         """Append one line to events.jsonl; one write of a short line is atomic under O_APPEND."""
-        line = json.dumps({"t": round(time.time(), 3), **event}, sort_keys=True, default=str) + "\n"
+        line = dumps({"t": round(time.time(), 3), **event}) + "\n"
         fd = os.open(self.events_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
         try:
             os.write(fd, line.encode())
@@ -150,7 +157,7 @@ class Workspace:
     def save_snapshot(self, snapshot: dict, videos: list[dict]) -> None:
         atomic_write_json(self.snapshot_path, snapshot)
         atomic_write_bytes(self.manifest_path,
-                           "".join(json.dumps(v, sort_keys=True) + "\n" for v in videos).encode())
+                           "".join(dumps(v) + "\n" for v in videos).encode())
 
     def load_snapshot(self) -> tuple[dict, list[dict]]:
         """The snapshot and the manifest rows; WorkspaceError when either is missing or damaged."""

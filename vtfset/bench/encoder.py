@@ -4,6 +4,7 @@ weights), in fp32 and int8."""
 
 from __future__ import annotations
 
+import os
 import shutil
 import sys
 from pathlib import Path
@@ -30,7 +31,11 @@ def _encoder_pack(folder: Path, name: str, encoder: Path) -> Path:
     pack.mkdir(parents=True)
     for src, dst in ((encoder, "encoder.onnx"), (ASSET_DIR / "standin_detail_v1.onnx", "detail.onnx"),
                      (ASSET_DIR / "standin_head_v1.npz", "head.npz")):
-        (pack / dst).symlink_to(src.resolve())  # a DECA-sized encoder is 200 MB: link, do not copy
+        # A DECA-sized encoder is 200 MB: a hard link, not a copy (a pack holds no symlinks out of it).
+        try:
+            os.link(src.resolve(), pack / dst)
+        except OSError:  # another file system
+            shutil.copy(src, pack / dst)
     write_pack(pack, "standin", name, "bench", {"encoder": "encoder.onnx", "detail_decoder": "detail.onnx",
                                                "head": "head.npz"})
     return pack

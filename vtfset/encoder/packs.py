@@ -80,8 +80,10 @@ def load_pack(ref: str | Path, verify: bool = True, need: tuple[str, ...] = REQU
                         f"({', '.join(BUNDLED)}) or a folder made by `vtfset models export-deca`)")
     try:
         table = tomllib.loads(manifest.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as e:
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise PackError(f"{manifest}: not valid TOML ({e})") from None
+    if not isinstance(table.get("files", {}), dict):
+        raise PackError(f"{manifest}: files: expected a table of files.<role> tables")
     kind = table.get("kind")
     if kind not in KINDS:
         raise PackError(f"{manifest}: kind is {kind!r}, expected one of {', '.join(KINDS)}")
@@ -91,7 +93,7 @@ def load_pack(ref: str | Path, verify: bool = True, need: tuple[str, ...] = REQU
             raise PackError(f"{manifest}: files.{role}: unknown role, expected one of {', '.join(ROLES)}")
         if not isinstance(entry, dict) or not {"path", "sha256"} <= set(entry):
             raise PackError(f"{manifest}: files.{role}: expected a table with path and sha256")
-        path = root / entry["path"]
+        path = _inside(root, entry["path"], f"{manifest}: files.{role}")
         if not path.is_file():
             raise PackError(f"{manifest}: files.{role}: {path} is missing")
         if verify:
@@ -105,6 +107,17 @@ def load_pack(ref: str | Path, verify: bool = True, need: tuple[str, ...] = REQU
         raise PackError(f"{manifest}: missing files.{', files.'.join(missing)}")
     return ModelPack(root, kind, str(table.get("name", root.name)), str(table.get("version", "")), files,
                      _framing(table.get("framing", {}), manifest))
+
+
+def _inside(root: Path, name: object, where: str) -> Path:
+    """A pack's file, which must lie inside the pack folder: no absolute path, no `..`, no symlink
+    that leads out (a pack is checked and moved as one folder)."""
+    if not isinstance(name, str) or not name or Path(name).is_absolute() or ".." in Path(name).parts:
+        raise PackError(f"{where}: path {name!r}: expected a file name inside the pack folder")
+    path = root / name
+    if not path.resolve().is_relative_to(root.resolve()):
+        raise PackError(f"{where}: {name} leads outside the pack folder (a symlink?); copy the file in")
+    return path
 
 
 def _framing(table: object, manifest: Path) -> dict[str, float]:

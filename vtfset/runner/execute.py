@@ -92,10 +92,19 @@ def _remove(path: Path) -> None:
     shutil.rmtree(path, ignore_errors=True)
 
 
+def record_failure(task: Task, reason: str, error_type: str, message: str) -> Outcome:
+    """Record a failure the item could not record itself (its worker process died)."""
+    return _write_failure(Workspace(task.workspace), task, 0.0, 0, reason, error_type, message)
+
+
 def _fail(ws: Workspace, task: Task, t0: float, attempt: int, reason: str, error_type: str, message: str,
           tmp: Path, tb: str | None = None) -> Outcome:
     _remove(tmp)
-    seconds = time.time() - t0
+    return _write_failure(ws, task, time.time() - t0, attempt, reason, error_type, message, tb)
+
+
+def _write_failure(ws: Workspace, task: Task, seconds: float, attempt: int, reason: str, error_type: str,
+                   message: str, tb: str | None = None) -> Outcome:
     atomic_write_json(ws.failure_path(task.stage.name, task.item.id), {
         "stage": task.stage.name, "item": task.item.id,
         "video_id": task.item.video.video_id if task.item.video else None,

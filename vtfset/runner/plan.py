@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..manifest import Video
-from ..workspace import Workspace
+from ..manifest import SAFE_ID, SAFE_ID_TEXT
+from ..workspace import Workspace, WorkspaceError
 from .fingerprint import item_fingerprint
 from .stage import DATASET, ConfigView, Item, Listed, PerClip, PerGroup, PerVideo, Result, Stage
 
@@ -73,9 +74,22 @@ class Planner:
             if v.video_id not in self.fresh.get(kind.lister, {}):
                 continue  # the lister's own record says why (failed or blocked there)
             record = self.ws.record(kind.lister, v.video_id)
-            for entry in record["result"].get(kind.key, []):
+            for entry in self._entries(record, kind.lister, v.video_id, kind.key):
                 items.append(Item(entry["id"], v, entry))
         return items
+
+    def _entries(self, record: dict, stage: str, item: str, key: str) -> list[dict]:
+        """The sub-items a record lists, each {"id": a safe name, ...}; a damaged list is an error
+        naming the record, since the ids become folder names."""
+        entries = record["result"].get(key, [])
+        where = self.ws.record_path(stage, item)
+        if not isinstance(entries, list):
+            raise WorkspaceError(f"damaged workspace: {where}: result.{key} is not a list")
+        for n, entry in enumerate(entries):
+            if not isinstance(entry, dict) or not isinstance(entry.get("id"), str) or not SAFE_ID.match(entry["id"]):
+                raise WorkspaceError(f"damaged workspace: {where}: result.{key}[{n}] has no safe id "
+                                     f"({SAFE_ID_TEXT})")
+        return entries
 
     def _groups(self, name: str, kind: PerGroup) -> list[Item]:
         over = self.planned.get(kind.over, {})
@@ -101,7 +115,7 @@ class Planner:
         items, group_of = [], {}
         for group_id in sorted(self.fresh.get(kind.lister, {})):
             record = self.ws.record(kind.lister, group_id)
-            for entry in record["result"].get(kind.key, []):
+            for entry in self._entries(record, kind.lister, group_id, kind.key):
                 members = tuple(leaves[m] for m in sorted(entry.get("members", [])) if m in leaves)
                 for m in members:
                     group_of[m.id] = entry["id"]
@@ -183,6 +197,26 @@ class Planner:
     def _files_present(self, stage: Stage, item: Item) -> bool:
         folder = self.ws.item_dir(stage.name, item.id)
         return all((folder / f.name).is_file() for f in stage.outputs.values() if f.required)
+
+    def retire(self, plan: StagePlan, run: str) -> list[str]:
+        """Move aside the finished items of `plan`'s stage that nothing lists any more: clips a video's
+        fresh track no longer yields, groups with no members left. Videos dropped from the manifest
+        keep their items (a run over part of a corpus is normal)."""
+        stage, kind = plan.stage, plan.stage.items
+        if isinstance(kind, PerVideo) or not self.ws.stage_dir(stage.name).is_dir():
+            return []
+        planned = {p.item.id for p in plan.items}
+        listed_videos = set(self.fresh.get(kind.lister, {})) if isinstance(kind, PerClip) else set()
+        retired = []
+        for child in sorted(self.ws.stage_dir(stage.name).iterdir()):
+            if child.name.startswith((".", "_")) or child.name in planned or not SAFE_ID.match(child.name):
+                continue
+            record = self.ws.record(stage.name, child.name)
+            if record is None or (isinstance(kind, PerClip) and record.get("video_id") not in listed_videos):
+                continue
+            self.ws.retire(stage.name, child.name, run)
+            retired.append(child.name)
+        return retired
 
     def settle(self, plan: StagePlan) -> None:
         """Remember what `plan`'s stage has fresh, for the stages after it."""

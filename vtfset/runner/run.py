@@ -89,7 +89,8 @@ def run_stages(stages: list[Stage], config: Any, videos: list[Video], ws: Worksp
             progress.close()
         plan = planner.plan(stage, prepared[stage.name])
         planner.settle(plan)
-        summary[stage.name] = counts(plan, ws) | {"ran": len(outcomes)}
+        retired = planner.retire(plan, run_id)
+        summary[stage.name] = counts(plan, ws) | {"ran": len(outcomes), "retired": len(retired)}
     return {"run": run_id, "stages": summary}
 
 

@@ -39,9 +39,15 @@ def prepare(config: ConfigView) -> dict:
     differently from how the pack's encoder was trained, before any clip runs."""
     try:
         pack = load_pack(config.encode.pack, need=(_role(config),))
-        Encoder.load(pack.path(_role(config)), threads=1)
-    except (PackError, ContractError) as e:
+    except PackError as e:
         raise StageRefused(f"encode: {e}") from None
+    model = pack.path(_role(config))
+    try:
+        Encoder.load(model, threads=1)
+    except ContractError as e:
+        raise StageRefused(f"encode: {e}") from None
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises several unrelated types for bad files
+        raise StageRefused(f"encode: onnxruntime cannot load {model}: {str(e).splitlines()[0][:300]}") from None
     recipe = {"box_scale": config.crop.box_scale, "centre_shift": config.crop.centre_shift}
     for key, value in recipe.items():
         if abs(pack.framing[key] - value) > 1e-9:

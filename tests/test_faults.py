@@ -1,0 +1,321 @@
+"""Hostile and careless input: each class ends with a clear message and the right exit code, never a
+traceback, and never with data lost or files written outside the workspace."""
+
+import errno
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import toystages
+from encoder_fixtures import make_pack, named_encoder
+from vtfset.cli import main
+from vtfset.config import ConfigError, load_config
+from vtfset.encoder.packs import PackError, load_pack
+from vtfset.manifest import ManifestError, load_manifest
+from vtfset.recipes import recipe_path
+from vtfset.workspace import Workspace, WorkspaceBusy
+
+TESTS = Path(__file__).parent
+VTFSET = Path(sys.executable).parent / "vtfset"
+
+
+def starts(ws: Workspace, run: str | None = None) -> Counter:
+    return Counter((e["stage"], e["item"]) for e in ws.events()
+                   if e["event"] == "start" and (run is None or e["run"] == run))
+
+
+# -- runner and executor --------------------------------------------------------------------------
+def test_a_worker_that_dies_fails_only_its_item_and_is_not_retried_a_third_time(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 4)
+    Path(videos[1].path).write_bytes(b"KILL")
+    ws = Workspace(tmp_path / "w")
+    r = toystages.run(ws.root, videos, workers=2)
+    first = r["stages"]["first"]
+    assert (first["done"], first["failed"]) == (3, 1) and first["failure_reasons"] == [["worker_died", 1]]
+    failure = ws.failure("first", "v01")
+    assert "SIGKILL" in failure["message"] and failure["error_type"] == "WorkerDied"
+    assert starts(ws)[("first", "v01")] <= 3  # in the pool once, then alone at most twice
+    assert r["stages"]["third"]["done"] == 6  # the run went on with a fresh pool
+
+
+def test_one_worker_finishes_the_running_item_on_ctrl_c(tmp_path):
+    env = dict(os.environ, TOY_DELAY="0.6", PYTHONPATH=str(TESTS))
+    proc = subprocess.Popen([sys.executable, str(TESTS / "toystages.py"), str(tmp_path / "w"), str(tmp_path / "in"),
+                             "6", "1"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    ws = Workspace(tmp_path / "w")
+    deadline = time.time() + 60
+    while not any(e["event"] == "start" for e in ws.events()) and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.2)  # the first item is mid-way
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and b"Traceback" not in err
+    events = ws.events()
+    started = {e["item"] for e in events if e["event"] == "start"}
+    done = {e["item"] for e in events if e["event"] == "done"}
+    assert started == done and len(done) >= 1, "the running item was abandoned instead of finished"
+
+
+def test_ctrl_c_while_the_command_starts_exits_130_with_one_line(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 1)
+    del videos
+    proc = subprocess.Popen([str(VTFSET), "status", str(tmp_path)], stderr=subprocess.PIPE, stdout=subprocess.PIPE)
+    time.sleep(0.05)  # still importing
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode == 130:
+        assert b"Traceback" not in err and len(err.decode().strip().splitlines()) == 1
+    else:  # the machine was fast enough to finish first: the ordinary refusal
+        assert proc.returncode == 2
+
+
+@pytest.mark.parametrize("workers", ["-1", "10000"])
+def test_workers_out_of_range_are_refused(tmp_path, capsys, workers):
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("video_id,path,subject_id\nv,v.mp4,s\n")
+    (tmp_path / "v.mp4").write_bytes(b"x")
+    code = main(["run", "--pipeline", str(recipe_path("demo")), "--manifest", str(manifest),
+                 "--workdir", str(tmp_path / "w"), "--workers", workers])
+    assert code == 2 and f"--workers {workers}" in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()
+
+
+def test_the_lock_is_the_workspace_folder_itself(tmp_path):
+    ws = Workspace(tmp_path / "w")
+    with ws.lock():
+        assert list(ws.root.iterdir()) == []  # no lock file that could be deleted to get around it
+        with pytest.raises(WorkspaceBusy):
+            with Workspace(tmp_path / "w").lock():
+                pass
+
+
+def test_a_foreign_folder_is_refused_and_left_as_it_was(tmp_path, capsys):
+    mine = tmp_path / "photos"
+    mine.mkdir()
+    (mine / "holiday.jpg").write_bytes(b"precious")
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("video_id,path,subject_id\nv,v.mp4,s\n")
+    (tmp_path / "v.mp4").write_bytes(b"x")
+    code = main(["run", "--pipeline", str(recipe_path("demo")), "--manifest", str(manifest), "--workdir", str(mine)])
+    assert code == 2 and "not a vtfset workspace" in capsys.readouterr().err
+    assert sorted(p.name for p in mine.iterdir()) == ["holiday.jpg"]
+    assert (mine / "holiday.jpg").read_bytes() == b"precious"
+
+
+def test_a_record_listing_an_unsafe_clip_id_is_a_damaged_workspace_not_a_write_outside(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 2)
+    ws = Workspace(tmp_path / "w")
+    toystages.run(ws.root, videos, workers=1)
+    record = json.loads(ws.record_path("first", "v00").read_text())
+    record["result"]["clips"] = [{"id": "../../escaped", "n": 0}]
+    ws.record_path("first", "v00").write_text(json.dumps(record))
+    with pytest.raises(Exception, match="damaged workspace: .*record.json: result.clips\\[0\\] has no safe id"):
+        toystages.run(ws.root, videos, workers=1)
+    assert not (tmp_path / "escaped").exists() and not (ws.root / "escaped").exists()
+
+
+def test_clips_a_source_no_longer_yields_are_retired_everywhere(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 2)
+    ws = Workspace(tmp_path / "w")
+    toystages.run(ws.root, videos, workers=1)
+    time.sleep(0.01)
+    Path(videos[0].path).write_bytes(b"ONE clip now")
+    r = toystages.run(ws.root, videos, workers=1)
+    assert r["stages"]["third"]["done"] == 3 and r["stages"]["third"]["retired"] == 1
+    assert not ws.item_dir("third", "v00-c1").exists()
+    assert [p.name.split("-")[:2] for p in (ws.stage_dir("third") / "_retired").iterdir()] == [["v00", "c1"]]
+    assert json.loads((ws.item_dir("dataset", "dataset") / "dataset.json").read_text()) == {"s0": 1, "s1": 2}
+
+
+def test_a_full_disk_at_start_up_is_one_line_and_leaves_no_temporary(tmp_path, capsys, monkeypatch):
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("video_id,path,subject_id\nv,v.mp4,s\n")
+    (tmp_path / "v.mp4").write_bytes(b"x")
+    real_fsync = os.fsync
+
+    def full(fd):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(os, "fsync", full)
+    code = main(["run", "--pipeline", str(recipe_path("demo")), "--manifest", str(manifest),
+                 "--workdir", str(tmp_path / "w")])
+    monkeypatch.setattr(os, "fsync", real_fsync)
+    err = capsys.readouterr().err
+    assert code == 2 and err.count("\n") == 1 and "No space left on device" in err
+    assert not [p for p in (tmp_path / "w").rglob("*") if p.name.endswith(".tmp")]
+
+
+def test_failed_items_make_run_exit_1_unless_allowed(tmp_path, capsys):
+    manifest = tmp_path / "m.csv"
+    manifest.write_text("video_id,path,subject_id\nv,v.mp4,s\n")
+    (tmp_path / "v.mp4").write_bytes(b"not a video")
+    args = ["run", "--pipeline", str(recipe_path("demo")), "--manifest", str(manifest), "--workdir", str(tmp_path / "w"),
+            "--until", "probe"]
+    assert main(args) == 1
+    assert main(args + ["--allow-failures"]) == 0
+    assert "not_a_video" in capsys.readouterr().out
+
+
+def test_records_are_strict_json(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 1)
+    Path(videos[0].path).write_bytes(b"NAN")
+    ws = Workspace(tmp_path / "w")
+    toystages.run(ws.root, videos, workers=1)
+    text = ws.record_path("first", "v00").read_text()
+    assert "NaN" not in text and "-0.0" not in text
+    assert json.loads(text)["result"] == {"clips": [], "score": None, "zero": 0.0}
+
+
+def test_status_into_a_closed_pipe_exits_quietly(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 1)
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f"video_id,path,subject_id\nv,{videos[0].path},s\n")
+    main(["run", "--pipeline", str(recipe_path("demo")), "--manifest", str(manifest), "--workdir", str(tmp_path / "w"),
+          "--until", "probe", "--allow-failures"])
+    out = subprocess.run(f"'{VTFSET}' status '{tmp_path / 'w'}' --json | head -c 10", shell=True,
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stderr == "" and out.stdout == "{\n  \"recipe"[:10]
+
+
+def test_models_check_refuses_a_batch_below_one(tmp_path, capsys):
+    model = named_encoder(tmp_path / "m.onnx")
+    assert main(["models", "check", str(model), "--batch", "0"]) == 2
+    assert "--batch 0" in capsys.readouterr().err
+
+
+# -- config ---------------------------------------------------------------------------------------
+@pytest.mark.parametrize("body, expected", [
+    ("[track]\ndetect_score = nan\n", "track.detect_score: got nan, expected finite numbers"),
+    ("[track]\nmax_gap_s = inf\n", "track.max_gap_s: got inf"),
+    ("[smooth]\nweights = [1e308, 1e308, 1e308, 1e308]\n", "smooth.weights: got"),
+    ("[smooth]\nweights = [0.1, nan, 0.3, 0.4]\n", "smooth.weights: got"),
+    ("[smooth]\noffsets = [-3.0, -2, -1, 0]\n", "smooth.offsets: got [-3.0, -2, -1, 0], expected integer"),
+    ("[smooth]\nsavgol_length = 8\n", "smooth.savgol_length: got 8, expected an odd length"),
+    ("[smooth]\nsavgol_length = 5\nsavgol_order = 5\n", "smooth.savgol_order: got 5, expected below"),
+    ("[encode]\nbatch_size = 2.0\n", "encode.batch_size: got 2.0 (float), expected int"),
+])
+def test_non_finite_and_malformed_numbers_are_refused(tmp_path, body, expected):
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(body)
+    with pytest.raises(ConfigError, match=None) as e:
+        load_config(recipe)
+    assert expected in str(e.value) and str(recipe) in str(e.value)
+
+
+def test_a_binary_recipe_is_a_clear_error(tmp_path):
+    recipe = tmp_path / "r.toml"
+    recipe.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff")
+    with pytest.raises(ConfigError, match="not a text recipe"):
+        load_config(recipe)
+
+
+# -- model packs ----------------------------------------------------------------------------------
+def test_a_pack_path_is_relative_to_the_recipe_not_the_current_directory(tmp_path, monkeypatch):
+    make_pack(tmp_path / "recipes" / "mypack", named_encoder(tmp_path / "n.onnx"))
+    (tmp_path / "recipes" / "r.toml").write_text('[encode]\npack = "mypack"\n')
+    monkeypatch.chdir(tmp_path)
+    config = load_config(tmp_path / "recipes" / "r.toml")
+    assert load_pack(config.encode.pack).root == tmp_path / "recipes" / "mypack"
+
+
+@pytest.mark.parametrize("path", ["../outside.onnx", "/etc/passwd", "link.onnx"])
+def test_pack_files_must_stay_inside_the_pack(tmp_path, path):
+    pack = make_pack(tmp_path / "pack", named_encoder(tmp_path / "n.onnx"))
+    (tmp_path / "outside.onnx").write_bytes(b"x")
+    (pack / "link.onnx").symlink_to(tmp_path / "outside.onnx")
+    text = (pack / "pack.toml").read_text().replace('path = "encoder.onnx"', f'path = "{path}"')
+    (pack / "pack.toml").write_text(text)
+    with pytest.raises(PackError, match="inside the pack folder|outside the pack folder"):
+        load_pack(pack, verify=False)
+
+
+def _recipe_with_pack(tmp_path: Path, pack: Path) -> Path:
+    recipe = tmp_path / "r.toml"
+    recipe.write_text(f'[encode]\npack = "{pack}"\n')
+    return recipe
+
+
+@pytest.mark.parametrize("damage", ["shape", "unloadable"])
+def test_a_broken_pack_refuses_the_run_before_any_media_work(tmp_path, capsys, damage):
+    pack = make_pack(tmp_path / "pack", named_encoder(tmp_path / "n.onnx"))
+    if damage == "shape":
+        (pack / "pack.toml").write_text('kind = "standin"\nfiles = "encoder.onnx"\n')
+    else:
+        (pack / "encoder.onnx").write_bytes(b"not onnx at all")
+        text = (pack / "pack.toml").read_text()
+        import hashlib
+        digest = hashlib.sha256(b"not onnx at all").hexdigest()
+        lines = text.splitlines()
+        i = lines.index("[files.encoder]")
+        lines[i + 2] = f'sha256 = "{digest}"'
+        (pack / "pack.toml").write_text("\n".join(lines) + "\n")
+    videos = toystages.make_videos(tmp_path / "in", 1)
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f"video_id,path,subject_id\nv,{videos[0].path},s\n")
+    code = main(["run", "--pipeline", str(_recipe_with_pack(tmp_path, pack)), "--manifest", str(manifest),
+                 "--workdir", str(tmp_path / "w")])
+    out, err = capsys.readouterr()
+    assert code == 2 and "encode" in err
+    assert ("files: expected a table" in err) if damage == "shape" else ("onnxruntime cannot load" in err)
+    assert "refused" in out and not (tmp_path / "w" / "probe").exists()  # nothing ran
+    assert main(["status", str(tmp_path / "w")]) == 0
+    assert "refused" in capsys.readouterr().out
+
+
+def test_status_of_a_run_with_until_shows_only_the_stages_it_asked_for(tmp_path, capsys):
+    videos = toystages.make_videos(tmp_path / "in", 1)
+    manifest = tmp_path / "m.csv"
+    manifest.write_text(f"video_id,path,subject_id\nv,{videos[0].path},s\n")
+    main(["run", "--pipeline", str(recipe_path("demo")), "--manifest", str(manifest), "--workdir", str(tmp_path / "w"),
+          "--until", "probe", "--allow-failures"])
+    capsys.readouterr()
+    assert main(["status", str(tmp_path / "w"), "--json"]) == 0
+    assert list(json.loads(capsys.readouterr().out)["stages"]) == ["probe"]
+
+
+# -- manifests ------------------------------------------------------------------------------------
+def _jsonl(tmp_path: Path, *rows: dict) -> Path:
+    (tmp_path / "v.mp4").write_bytes(b"x")
+    path = tmp_path / "m.jsonl"
+    path.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return path
+
+
+@pytest.mark.parametrize("row, expected", [
+    ({"video_id": None, "path": "v.mp4", "subject_id": "s"}, "missing video_id"),
+    ({"video_id": 7, "path": "v.mp4", "subject_id": "s"}, "video_id is 7 (int), expected a string"),
+    ({"video_id": "v", "path": ["v.mp4"], "subject_id": "s"}, "path is [\"v.mp4\"] (list), expected a string"),
+    ({"video_id": "v", "path": "v.mp4", "subject_id": {"n": 1}}, "subject_id is {\"n\": 1} (dict)"),
+    ({"video_id": "v", "path": "v.mp4", "subject_id": "s", "start": True}, "start is true, expected seconds"),
+    ({"video_id": "v", "path": "v.mp4", "subject_id": "../up"}, "subject_id '../up' is unsafe"),
+    ({"video_id": "v", "path": "x" * 300 + ".mp4", "subject_id": "s"}, "File name too long"),
+])
+def test_bad_jsonl_values_are_refused_on_their_line(tmp_path, row, expected):
+    with pytest.raises(ManifestError) as e:
+        load_manifest(_jsonl(tmp_path, row))
+    assert any(expected in p and ":1:" in p for p in e.value.problems), e.value.problems
+
+
+def test_null_optional_fields_mean_absent_and_a_workspace_manifest_feeds_back(tmp_path):
+    path = _jsonl(tmp_path, {"video_id": "v", "path": "v.mp4", "subject_id": "s", "start": None, "split": None,
+                             "license": None})
+    (video,) = load_manifest(path)
+    assert video.start is None and video.split is None
+    ws = Workspace(tmp_path / "w")
+    ws.save_snapshot({"config": {}}, [video.to_dict()])
+    assert load_manifest(ws.manifest_path) == [video]
+
+
+def test_a_csv_with_a_duplicate_column_is_refused(tmp_path):
+    (tmp_path / "v.mp4").write_bytes(b"x")
+    path = tmp_path / "m.csv"
+    path.write_text("video_id,path,subject_id,path\nv,v.mp4,s,other.mp4\n")
+    with pytest.raises(ManifestError) as e:
+        load_manifest(path)
+    assert any("column 'path' appears 2 times" in p for p in e.value.problems)
