@@ -254,3 +254,13 @@ def test_write_export_writes_the_three_lists_with_counts(tmp_path):
     path = write_export(tmp_path / "qa" / "export.json", lists)
     assert json.loads(path.read_text()) == {"accepted": [], "rejected": ["a"], "unreviewed": ["b"],
                                             "counts": {"accepted": 0, "rejected": 1, "unreviewed": 1}}
+
+
+def test_sparse_normals_match_the_renderers(model):
+    from vtfset.heads.render import vertex_normals
+    from vtfset.qa.panels import Normals
+
+    head = model.head
+    vertices = head.template + np.random.default_rng(3).normal(0, 1e-3, head.template.shape)
+    np.testing.assert_allclose(Normals(head.faces, head.n_vertices)(vertices), vertex_normals(vertices, head.faces),
+                               atol=1e-12)

@@ -4,13 +4,15 @@
 
 Each decision is one os.write of one whole line to a file opened with O_APPEND, then fsync: the
 kernel places an O_APPEND write at the end atomically, so concurrent writers never interleave
-within a line, and a crash can at worst leave the last line cut short. Loading keeps the last
+within a line, and a crash can at worst leave the last line cut short (an advisory lock serialises
+writers while each checks for such a fragment). Loading keeps the last
 decision per clip (a changed mind is a new line; nothing is rewritten) and skips a cut-short or
 otherwise unreadable line with a warning naming the file and line.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import warnings
@@ -70,6 +72,10 @@ def append_decision(path: str | os.PathLike[str], decision: Decision,
     line = (json.dumps(asdict(decision), ensure_ascii=False, sort_keys=True) + "\n").encode("utf-8")
     fd = os.open(path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)  # read: to check the last byte
     try:
+        # The lock makes the check of the last byte and the write one step among writers that use
+        # this function: without it a writer could see another's line half copied and take it for
+        # a fragment. The write itself needs no lock to stay whole (O_APPEND).
+        fcntl.flock(fd, fcntl.LOCK_EX)
         if _ends_mid_line(fd):
             # A crash cut the last line short: start ours on a fresh line, so it is not glued onto
             # the fragment (the fragment is then skipped on load, ours is kept).

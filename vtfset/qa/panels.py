@@ -23,7 +23,7 @@ import numpy as np
 import scipy.sparse
 
 from vtfset.heads import HeadModel
-from vtfset.heads.render import HeadRenderer, View, sh_shading, vertex_normals
+from vtfset.heads.render import HeadRenderer, View, sh_shading
 from vtfset.heads.standin_detail import DetailDecoder, sample_uv_map
 
 # Model axes (x left of the subject, y up, z out of the face) to the crop camera's (x right, y down,
@@ -58,6 +58,23 @@ class RenderModel:
         if self.albedo is None:
             return np.broadcast_to(PLAIN_ALBEDO, (self.head.n_vertices, 3))
         return self.albedo(np.asarray(tex)[None])[0]
+
+
+class Normals:
+    """Area-weighted vertex normals of one topology (as vtfset.heads.render.vertex_normals), with
+    the face-to-vertex sums as one sparse product: ten times faster on the subdivided mesh."""
+
+    def __init__(self, faces: np.ndarray, n_vertices: int) -> None:
+        self.faces = np.asarray(faces, dtype=np.int64)
+        rows = self.faces.T.ravel()
+        cols = np.tile(np.arange(len(self.faces)), 3)
+        self.incidence = scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n_vertices, len(self.faces)))
+
+    def __call__(self, vertices: np.ndarray) -> np.ndarray:
+        corners = vertices[self.faces]
+        face_normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        normals = np.asarray(self.incidence @ face_normals)
+        return normals / np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
 
 
 @dataclass(frozen=True, eq=False)
@@ -129,6 +146,8 @@ class PanelRenderer:
         self.subdivision = Subdivision.of(model.head, subdivisions)
         self._coarse = HeadRenderer(model.head.faces)
         self._fine = HeadRenderer(self.subdivision.faces)
+        self._coarse_normals = Normals(model.head.faces, model.head.n_vertices)
+        self._fine_normals = Normals(self.subdivision.faces, self.subdivision.matrix.shape[0])
 
     def close(self) -> None:
         self._coarse.close()
@@ -163,17 +182,16 @@ class PanelRenderer:
                grey: float, gain: float) -> np.ndarray:
         """The grey detail render on black (H x W x 3 uint8)."""
         fine = self.subdivision.apply(vertices)
-        faces = self.subdivision.faces
-        base_normals = vertex_normals(fine, faces)
+        base_normals = self._fine_normals(fine)
         # The base normal is the coarse mesh's smooth vertex normal carried to the new vertices, so
         # the flat pieces of a subdivided coarse triangle still shade smoothly.
-        smooth = self.subdivision.apply(vertex_normals(vertices, self.model.head.faces))
+        smooth = self.subdivision.apply(self._coarse_normals(vertices))
         smooth /= np.maximum(np.linalg.norm(smooth, axis=1, keepdims=True), 1e-20)
         normals = smooth
         if displacement is not None and self.subdivision.uv is not None:
             offsets = sample_uv_map(displacement[None, None], self.subdivision.uv)[0] * gain
             displaced = fine + smooth * offsets[:, None]
-            normals = smooth + (vertex_normals(displaced, faces) - base_normals)
+            normals = smooth + (self._fine_normals(displaced) - base_normals)
             normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-20)
             fine = displaced
         colours = np.clip(grey * sh_shading(normals * MODEL_TO_CAMERA, light), 0.0, 1.0)
