@@ -349,3 +349,28 @@ def test_configs_presets_ablations_and_toml(tmp_path):
     repo = Path(__file__).resolve().parent.parent / "pipelines"
     for name in ("train-tiny", "train-paper", "train-tiny-wo-dis", "train-tiny-wo-wint", "train-tiny-wo-both"):
         load_config(repo / f"{name}.toml")
+
+
+def test_commands_train_and_eval_on_shards(samples, tmp_path, capsys):
+    from vtfset.trainer.synthetic import write_sample_shards
+
+    shards = write_sample_shards(samples, tmp_path / "shards")
+    config = tmp_path / "small.toml"
+    config.write_text('name = "small"\n[vqvae]\nd_model = 16\nlayers = 1\nheads = 2\ncodebook_size = 32\n'
+                      'code_dim = 8\n[transformer]\nd_model = 16\nlayers = 1\nheads = 2\n'
+                      '[vqvae_optim]\nepochs = 1\n[transformer_optim]\nepochs = 1\n')
+    parser = argparse.ArgumentParser()
+    add_commands(parser.add_subparsers(dest="command"))
+    run_dir = tmp_path / "run"
+    args = parser.parse_args(["train", "--shards", str(shards), "--config", str(config), "--out", str(run_dir)])
+    assert args.func(args) == 0
+    out = capsys.readouterr().out
+    assert "train small: 6 clips" in out and "windows/s" in out and "ETA" in out and (run_dir / "model.pt").is_file()
+    args = parser.parse_args(["eval", "--run", str(run_dir), "--shards", str(shards), "--json"])
+    assert args.func(args) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["split"] == "test" and report["clips"] == 2 and "nearest_neighbour" in report
+    # Training again with another config into the same run folder is refused, not silently mixed.
+    args = parser.parse_args(["train", "--shards", str(shards), "--config", "tiny", "--out", str(run_dir)])
+    with pytest.raises(TrainerError, match="another config"):
+        args.func(args)

@@ -31,6 +31,24 @@ MOUTH_STREAM = slice(3, 184)
 ALL_STREAM = slice(0, 184)
 
 
+def stream_groups(stream: slice) -> list[slice]:
+    """The groups inside a stream, as slices of the stream's own channels."""
+    out = []
+    for group in GROUPS.values():
+        start, stop = max(group.start, stream.start), min(group.stop, stream.stop)
+        if start < stop:
+            out.append(slice(start - stream.start, stop - stream.start))
+    return out
+
+
+def group_balanced(per_channel_error, groups: list[slice]):
+    """The mean over groups of each group's mean error: every group (jaw 3, exp 50, detail 128)
+    weighs the same in a loss, whatever its channel count. Without it the 128 detail channels,
+    mostly a per-subject constant, take 71% of the mouth stream's loss and the VQ-VAE spends its
+    codes on them and none on the jaw."""
+    return sum(per_channel_error[..., g].mean() for g in groups) / len(groups)
+
+
 @dataclass
 class Clip:
     key: str

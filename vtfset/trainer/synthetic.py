@@ -11,6 +11,7 @@ Subjects, not utterances, are split (subject-disjoint train/val/test), as the sp
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -67,6 +68,33 @@ def synthetic_samples(config: SyntheticConfig = SyntheticConfig()) -> list[dict]
             meta = {"key": key, "video_id": f"{subject}-u{u + 1:02d}", "clip_id": key, "subject": subject,
                     "split": split, "fps": config.fps, "sample_rate": rate, "frames": n, "audio_samples": len(audio),
                     "start_s": 0.0, "end_s": seconds, "source": "synthetic (in memory)", "coefficients": "truth",
+                    "pack": {"name": "none (ground truth)"}, "fingerprints": {},
                     "qa": {"verdict": "unreviewed", "flags": []}}
             samples.append({"__key__": key, "json": meta, "npz": npz, "audio": audio, "sample_rate": rate})
     return samples
+
+
+def write_sample_shards(samples: list[dict], root: str | Path) -> Path:
+    """A shard set (root/<split>/<split>-NNNNNN.tar + index.json) of in-memory samples, through
+    vtfset.dataset's writer: a ground-truth shard set without rendering a video."""
+    from vtfset.dataset.format import build_sample
+    from vtfset.dataset.shards import ShardWriter, shard_order, write_index
+
+    root = Path(root)
+    by_split: dict[str, dict[str, dict]] = {}
+    for sample in samples:
+        by_split.setdefault(sample["json"]["split"], {})[sample["__key__"]] = sample
+    infos = []
+    for split, members in sorted(by_split.items()):
+        with ShardWriter(root / split, split) as writer:
+            for key in shard_order(members):
+                s = members[key]
+                npz = s["npz"]
+                coefficients = {name: npz[name] for name in ("shape", "tex", "exp", "pose", "cam", "light", "detail")}
+                meta = {k: v for k, v in s["json"].items() if k not in ("frames", "audio_samples")}
+                writer.write(key, build_sample(meta, (s["audio"], s["sample_rate"]), coefficients, None,
+                                               npz["identity_shape"], npz["identity_tex"], npz["crop_transform"],
+                                               npz["landmarks"]))
+        infos += writer.shards
+    write_index(root, infos)
+    return root

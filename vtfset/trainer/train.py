@@ -22,7 +22,7 @@ from torch import nn
 
 from vtfset.trainer import checkpoint
 from vtfset.trainer.config import OptimConfig, TrainConfig
-from vtfset.trainer.data import Clip, Normaliser, load_clips
+from vtfset.trainer.data import Normaliser, group_balanced, load_clips, stream_groups
 from vtfset.trainer.errors import TrainerError
 from vtfset.trainer.model import Talker
 
@@ -210,7 +210,7 @@ def _vqvae_loss(model: Talker, batch: dict, config: TrainConfig) -> tuple[dict[s
         z = vq.encode(x)
         z_q, vq_loss, _ = vq.quantizer(z)
         reconstruction = vq.decode(z_q)
-        losses[f"{name}_rec"] = torch.mean(torch.abs(reconstruction.float() - x))
+        losses[f"{name}_rec"] = group_balanced(torch.abs(reconstruction.float() - x), stream_groups(s))
         losses[f"{name}_vq"] = vq_loss.float()
         z_e[name] = z.detach()
     return losses, z_e
@@ -261,8 +261,8 @@ def _transformer_batches(model: Talker, prepared, config: TrainConfig, rng: np.r
 
 
 def _transformer_loss(model: Talker, batch: dict, config: TrainConfig) -> tuple[dict[str, torch.Tensor], dict]:
-    """Eqs. 14-15: MSE between the decoded prediction and the real motion, and between the
-    predicted and the real latents. The frozen decoder passes the coefficient loss's gradient to
+    """Eqs. 14-15: MSE between the decoded prediction and the real motion (group-balanced, as the
+    VQ-VAE's reconstruction), and between the predicted and the real latents. The frozen decoder passes the coefficient loss's gradient to
     the predictor."""
     w = config.window
     losses = {}
@@ -270,8 +270,8 @@ def _transformer_loss(model: Talker, batch: dict, config: TrainConfig) -> tuple[
         predicted = model.predictors[name](batch["audio"], batch[f"{name}_previous"])
         b, length, d = predicted.shape
         decoded = model.vqvaes[name].decode(predicted.reshape(b * length // w, w, d)).reshape(b, length, -1)
-        losses[f"{name}_coef"] = config.transformer.coefficient_weight * torch.mean(
-            (decoded.float() - batch["motion"][..., s]) ** 2)
+        losses[f"{name}_coef"] = config.transformer.coefficient_weight * group_balanced(
+            (decoded.float() - batch["motion"][..., s]) ** 2, stream_groups(s))
         losses[f"{name}_latent"] = config.transformer.latent_weight * torch.mean(
             (predicted.float() - batch[f"{name}_target"]) ** 2)
     return losses, {}

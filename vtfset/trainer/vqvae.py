@@ -4,7 +4,7 @@ w quantized latents back to motion. One VQ-VAE for head pose (3 channels), one f
 3 + exp 50 + detail 128 = 181); the w/o Dis. ablation uses one over all 184.
 
 Loss (the paper's eqs. 12-13), with sg the stop-gradient:
-    L_rec = |X - D(z_q)|_1
+    L_rec = |X - D(z_q)|_1     (in training, averaged per channel group: data.group_balanced)
     L_vq  = ||sg[z_e] - z_q||^2 + beta ||z_e - sg[z_q]||^2
 The decoder sees z_e + sg[z_q - z_e] (straight-through): in the forward pass the quantized
 latents, in the backward pass the reconstruction's gradient passes to the encoder unchanged.
@@ -153,7 +153,7 @@ class MotionVQVAE(nn.Module):
         z_e = self.encode(x)
         z_q, vq_loss, idx = self.quantizer(z_e)
         reconstruction = self.decode(z_q)
-        return reconstruction, torch.mean(torch.abs(reconstruction - x)), vq_loss, idx
+        return reconstruction, torch.mean(torch.abs(reconstruction - x)), vq_loss, idx  # train.py balances groups
 
     @torch.no_grad()
     def latents(self, x: torch.Tensor) -> torch.Tensor:
