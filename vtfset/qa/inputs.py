@@ -78,17 +78,17 @@ def _need(path: Path | None, what: str) -> Path:
 
 
 def _read_npz(path: Path, keys: tuple[str, ...], what: str) -> dict[str, np.ndarray]:
+    _need(path, what)
     try:
-        with np.load(_need(path, what)) as z:
-            missing = [k for k in keys if k not in z.files]
-            if missing:
-                raise ClipInputError("bad_input", f"{path}: no {', '.join(missing)} array (the {what} "
-                                                  f"should hold {', '.join(keys)})")
-            return {k: z[k] for k in z.files}
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files}
     except (OSError, ValueError) as e:
-        if isinstance(e, ClipInputError):
-            raise
         raise ClipInputError("bad_input", f"{path}: not a readable npz ({e})") from None
+    missing = [k for k in keys if k not in arrays]
+    if missing:
+        raise ClipInputError("bad_input", f"{path}: no {', '.join(missing)} array (the {what} "
+                                          f"should hold {', '.join(keys)})")
+    return arrays
 
 
 def _check_finite(path: Path, arrays: dict[str, np.ndarray], keys: tuple[str, ...]) -> None:

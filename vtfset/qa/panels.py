@@ -90,20 +90,16 @@ class Subdivision:
         n = head.n_vertices
         matrix = scipy.sparse.identity(n, format="csr")
         faces = np.asarray(head.faces, dtype=np.int64)
-        uv = None
+        uv = corner_uv = None
         if head.uv is not None:
             # Per vertex, the UV of its first corner: at a seam any side serves (the displacement is
-            # zero off the face, where the seams run).
+            # zero off the face, where the seams run). Midpoint UVs come from each face's own UV
+            # corners, so a seam edge does not average coordinates across the seam.
             uv = np.zeros((n, 2))
             uv[faces[::-1].ravel()] = head.uv.coords[head.uv.faces[::-1].ravel()]
-            uv_faces = np.asarray(head.uv.faces, dtype=np.int64)
-            uv_coords = np.asarray(head.uv.coords, dtype=np.float64)
-            # Midpoint UVs come from each face's own UV corners, so a seam edge does not average
-            # coordinates across the seam.
-            corner_uv = uv_coords[uv_faces]  # F x 3 x 2
+            corner_uv = np.asarray(head.uv.coords, dtype=np.float64)[np.asarray(head.uv.faces, dtype=np.int64)]
         for _ in range(levels):
-            faces, matrix, corner_uv_next, uv = _split(faces, matrix, uv, corner_uv if uv is not None else None)
-            corner_uv = corner_uv_next
+            faces, matrix, corner_uv, uv = _split(faces, matrix, uv, corner_uv)
         return cls(matrix.tocsr(), faces, uv)
 
     def apply(self, vertices: np.ndarray) -> np.ndarray:
