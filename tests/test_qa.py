@@ -264,3 +264,26 @@ def test_sparse_normals_match_the_renderers(model):
     vertices = head.template + np.random.default_rng(3).normal(0, 1e-3, head.template.shape)
     np.testing.assert_allclose(Normals(head.faces, head.n_vertices)(vertices), vertex_normals(vertices, head.faces),
                                atol=1e-12)
+
+
+def test_a_head_without_uv_landmarks_or_albedo_still_renders(clip, model, tmp_path):
+    """As a deca pack's FLAME loads: no UV map (no detail), no albedo model, here no landmarks either."""
+    bare = RenderModel(replace(model.head, uv=None, landmarks5=None), None, model.detail_decoder, "deca")
+    record = render_clip(clip, bare, FAST, tmp_path)
+    assert record["metrics"]["landmark_error"] is None and "landmark_error" not in record["ratios"]
+    assert "no UV map" in record["detail"] and (tmp_path / "sheet.png").is_file()
+
+
+def test_track_arrays_give_detection_score_and_bridged_share(clip, model, tmp_path):
+    n = 10
+    detected = np.zeros(n, dtype=bool)
+    detected[[0, 2, 8]] = True  # stride 2; the detector missed at 4 and 6
+    np.savez(tmp_path / "tracks.npz", t0_frames=np.arange(-2, n + 2, dtype=np.int32),
+             t0_scores=np.full(n + 4, 0.5, np.float32), t0_detected=np.concatenate([[True, False], detected, [False, True]]))
+    files = replace(clip, tracks=tmp_path / "tracks.npz", track=0)
+    metrics = clip_metrics(load_clip(files), model.head, SIZE, FlagThresholds())["clip"]
+    assert metrics["detection_score"] == pytest.approx(0.5) and metrics["interpolated_share"] == pytest.approx(0.5)
+    raised, _, _ = flags(metrics, FlagThresholds())
+    assert {"detection_score", "interpolated_share"} <= set(raised)
+    with pytest.raises(ClipInputError, match="no t1_frames"):
+        load_clip(replace(files, track=1))
