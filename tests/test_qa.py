@@ -76,9 +76,9 @@ def test_the_overlay_lands_on_the_rendered_head(clip, model):
     k, crop = next(crop_frames(clip.crop_video, {4}))
     with PanelRenderer(model, 0) as renderer:
         vertices = renderer.posed(sm, k)
-        view = crop_view(sm["cam"][k], arrays.crop224_from_crop512, SIZE)
+        view = crop_view(sm["cam"][k], arrays.crop224_from_crop, SIZE)
         same = renderer.overlay(crop, vertices, sm["tex"][k], sm["light"][k], view, 1.0)
-        shifted = crop_view(sm["cam"][k] + np.array([0, 0.06, 0]), arrays.crop224_from_crop512, SIZE)
+        shifted = crop_view(sm["cam"][k] + np.array([0, 0.06, 0]), arrays.crop224_from_crop, SIZE)
         off = renderer.overlay(crop, vertices, sm["tex"][k], sm["light"][k], shifted, 1.0)
     diff_same = np.abs(same.astype(int) - crop).mean()
     diff_off = np.abs(off.astype(int) - crop).mean()
@@ -88,9 +88,9 @@ def test_the_overlay_lands_on_the_rendered_head(clip, model):
 def test_projection_agrees_with_the_renderers_view(clip, model):
     arrays = load_clip(clip)
     points = model_landmarks(model.head, arrays.smoothed)
-    ours = project(points, arrays.smoothed["cam"], arrays.crop224_from_crop512)
+    ours = project(points, arrays.smoothed["cam"], arrays.crop224_from_crop)
     for k in (0, 5):
-        view = crop_view(arrays.smoothed["cam"][k], arrays.crop224_from_crop512, SIZE)
+        view = crop_view(arrays.smoothed["cam"][k], arrays.crop224_from_crop, SIZE)
         np.testing.assert_allclose(view.project(points[k]), ours[k], atol=1e-9)
 
 
@@ -287,3 +287,17 @@ def test_track_arrays_give_detection_score_and_bridged_share(clip, model, tmp_pa
     assert {"detection_score", "interpolated_share"} <= set(raised)
     with pytest.raises(ClipInputError, match="no t1_frames"):
         load_clip(replace(files, track=1))
+
+
+def test_coefficients_of_the_first_encode_version_still_load(clip, tmp_path):
+    """Encode stage version 1 named the 224 <- crop transform crop224_from_crop512."""
+    old = copy_clip(clip, tmp_path)
+    with np.load(old.raw) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["crop224_from_crop512"] = arrays.pop("crop224_from_crop")
+    np.savez(old.raw, **arrays)
+    np.testing.assert_array_equal(load_clip(old).crop224_from_crop, load_clip(clip).crop224_from_crop)
+    del arrays["crop224_from_crop512"]
+    np.savez(old.raw, **arrays)
+    with pytest.raises(ClipInputError, match="crop224_from_crop or crop224_from_crop512"):
+        load_clip(old)

@@ -43,7 +43,7 @@ def bench_render(model: RenderModel | None = None, size: int = 512, repeats: int
             for k in range(repeats + 1):
                 f = k % len(arrays)
                 vertices = renderer.posed(sm, f)
-                view = crop_view(sm["cam"][f], arrays.crop224_from_crop512, size)
+                view = crop_view(sm["cam"][f], arrays.crop224_from_crop, size)
                 t0 = time.perf_counter()
                 renderer.overlay(crop, vertices, sm["tex"][f], sm["light"][f], view, config.overlay_alpha)
                 t1 = time.perf_counter()

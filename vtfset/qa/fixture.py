@@ -102,7 +102,7 @@ def write_fixture_clip(folder: str | Path, spec: FixtureClip = FixtureClip(), st
     samples = round(n / spec.fps * spec.sample_rate)
     tone = 0.2 * np.sin(2 * np.pi * 180 * np.arange(samples) / spec.sample_rate) * (np.arange(samples) % 4000 < 2500)
     write_wav(dirs["crop"] / "audio.wav", tone.astype(np.float32), spec.sample_rate)
-    extra = {"crop224_from_crop512": m224, "crop224_from_source": np.einsum("ij,njk->nik", m224, transform)}
+    extra = {"crop224_from_crop": m224, "crop224_from_source": np.einsum("ij,njk->nik", m224, transform)}
     np.savez(dirs["encode"] / "coefficients.npz", **raw, **extra)
     np.savez(dirs["smooth"] / "smoothed.npz", **coefficients, **extra, identity_shape=coefficients["shape"][0],
              identity_tex=coefficients["tex"][0])

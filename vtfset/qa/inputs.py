@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 
 COEFFICIENT_KEYS = ("shape", "tex", "exp", "pose", "cam", "light", "detail")
+# The encoder's 224 <- crop transform; encode stage version 1 named it crop224_from_crop512.
+ENCODER_TRANSFORM_KEYS = ("crop224_from_crop", "crop224_from_crop512")
 CROP_KEYS = ("transform", "landmarks", "box", "frame_index", "time")
 
 
@@ -63,7 +65,7 @@ class ClipArrays:
     time: np.ndarray  # N, seconds in the source
     raw: dict[str, np.ndarray]  # the encoder's coefficients
     smoothed: dict[str, np.ndarray]  # the smooth stage's, with the clip identity as shape and tex
-    crop224_from_crop512: np.ndarray  # 3 x 3, OpenCV pixel centres
+    crop224_from_crop: np.ndarray  # 3 x 3, OpenCV pixel centres (the crop is 512 in the recipe)
     scores: np.ndarray | None  # N detector scores, when the tracks are given
     detected: np.ndarray | None  # N bools: False where the tracker interpolated
 
@@ -104,7 +106,11 @@ def load_clip(files: ClipFiles) -> ClipArrays:
     """Read and check one clip's arrays; raises ClipInputError naming the file at fault."""
     _need(files.crop_video, "crop video")
     crop = _read_npz(files.crop_arrays, CROP_KEYS, "crop arrays")
-    raw = _read_npz(files.raw, COEFFICIENT_KEYS + ("crop224_from_crop512",), "raw coefficients")
+    raw = _read_npz(files.raw, COEFFICIENT_KEYS, "raw coefficients")
+    transform_key = next((k for k in ENCODER_TRANSFORM_KEYS if k in raw), None)
+    if transform_key is None:
+        raise ClipInputError("bad_input", f"{files.raw}: no {' or '.join(ENCODER_TRANSFORM_KEYS)} array (the "
+                                          f"encoder's 224 <- crop transform)")
     smoothed = _read_npz(files.smoothed, COEFFICIENT_KEYS, "smoothed coefficients")
     n = len(crop["frame_index"])
     if n == 0:
@@ -124,7 +130,7 @@ def load_clip(files: ClipFiles) -> ClipArrays:
     return ClipArrays(crop["transform"].astype(np.float64), crop["landmarks"].astype(np.float64),
                       crop["box"].astype(np.float64), crop["frame_index"], crop["time"].astype(np.float64),
                       {k: raw[k] for k in COEFFICIENT_KEYS}, {k: smoothed[k] for k in COEFFICIENT_KEYS},
-                      np.asarray(raw["crop224_from_crop512"], dtype=np.float64), scores, detected)
+                      np.asarray(raw[transform_key], dtype=np.float64), scores, detected)
 
 
 def _track_frames(files: ClipFiles, frame_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -43,21 +43,21 @@ def cv_to_continuous() -> np.ndarray:
     return np.array([[1.0, 0, 0.5], [0, 1.0, 0.5], [0, 0, 1]])
 
 
-def crop_from_encoder(crop224_from_crop512: np.ndarray) -> np.ndarray:
+def crop_from_encoder(crop224_from_crop: np.ndarray) -> np.ndarray:
     """Continuous 512-crop pixels from continuous 224-crop pixels, via the encoder's transform."""
     shift = cv_to_continuous()
-    return shift @ np.linalg.inv(crop224_from_crop512) @ np.linalg.inv(shift)
+    return shift @ np.linalg.inv(crop224_from_crop) @ np.linalg.inv(shift)
 
 
-def crop_view(cam: np.ndarray, crop224_from_crop512: np.ndarray, crop_size: int) -> View:
+def crop_view(cam: np.ndarray, crop224_from_crop: np.ndarray, crop_size: int) -> View:
     """The renderer's view of DECA's camera `cam`, regressed in the 224 crop, in the 512 crop."""
-    return frame_view(cam, crop_from_encoder(crop224_from_crop512), ENCODER_SIZE, (crop_size, crop_size))
+    return frame_view(cam, crop_from_encoder(crop224_from_crop), ENCODER_SIZE, (crop_size, crop_size))
 
 
-def project(points: np.ndarray, cam: np.ndarray, crop224_from_crop512: np.ndarray) -> np.ndarray:
+def project(points: np.ndarray, cam: np.ndarray, crop224_from_crop: np.ndarray) -> np.ndarray:
     """N x P x 3 model points with N cameras to N x P x 2 continuous 512-crop pixels (as crop_view)."""
     pixels224 = crop_to_pixels(project_orthographic(points, cam.astype(np.float64))[..., :2], ENCODER_SIZE)
-    m = crop_from_encoder(crop224_from_crop512)
+    m = crop_from_encoder(crop224_from_crop)
     return pixels224 @ m[:2, :2].T + m[:2, 2]
 
 
@@ -144,7 +144,7 @@ def clip_metrics(arrays: ClipArrays, head: HeadModel, crop_size: int, thresholds
             per_frame[f"landmark_error_{kind}"] = np.full(n, np.nan)
             per_frame[f"jitter_{kind}"] = np.full(n, np.nan)
             continue
-        pixels = project(points, coefficients["cam"], arrays.crop224_from_crop512)
+        pixels = project(points, coefficients["cam"], arrays.crop224_from_crop)
         per_frame[f"landmark_error_{kind}"] = np.linalg.norm(pixels - detected, axis=-1).mean(-1) / size
         per_frame[f"jitter_{kind}"] = second_difference(pixels) / size
         per_frame[f"landmarks_{kind}"] = pixels

@@ -108,7 +108,7 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
         sm = arrays.smoothed
         for k, crop in crop_frames(files.crop_video, set(shown)):
             vertices = renderer.posed(sm, k)
-            view = crop_view(sm["cam"][k], arrays.crop224_from_crop512, crop_size)
+            view = crop_view(sm["cam"][k], arrays.crop224_from_crop, crop_size)
             overlay = renderer.overlay(crop, vertices, sm["tex"][k], sm["light"][k], view, config.overlay_alpha)
             displacement = renderer.displacement(sm, k)
             detail = renderer.detail(vertices, displacement, sm["light"][k], view, config.detail_albedo, config.detail_gain)
@@ -214,7 +214,7 @@ def _overlay_video(path: Path, files: ClipFiles, arrays: ClipArrays, renderer: P
         for k, crop in crop_frames(files.crop_video, None):
             if k >= len(arrays):
                 break
-            view = crop_view(sm["cam"][k], arrays.crop224_from_crop512, crop_size)
+            view = crop_view(sm["cam"][k], arrays.crop224_from_crop, crop_size)
             overlay = renderer.overlay(crop, renderer.posed(sm, k), sm["tex"][k], sm["light"][k], view,
                                        config.overlay_alpha)
             frame = av.VideoFrame.from_ndarray(np.concatenate([crop, overlay], axis=1), format="rgb24")
