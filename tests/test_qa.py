@@ -301,3 +301,9 @@ def test_coefficients_of_the_first_encode_version_still_load(clip, tmp_path):
     np.savez(old.raw, **arrays)
     with pytest.raises(ClipInputError, match="crop224_from_crop or crop224_from_crop512"):
         load_clip(old)
+
+
+def test_unmeasurable_metrics_flag_as_worst_and_stay_json():
+    raised, ratios, suspicion = flags({"landmark_error": float("nan"), "face_size_px": 0.0}, FlagThresholds())
+    assert raised == ["face_size_px", "landmark_error"] and suspicion == 1e6
+    json.dumps(ratios, allow_nan=False)

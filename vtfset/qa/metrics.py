@@ -36,6 +36,7 @@ ENCODER_SIZE = 224  # DECA's input, the crop the camera was regressed in
 VERTEX_CHUNK = 64  # frames posed at once: bounds memory to the chunk, not the clip
 # Metrics that flag a clip when they fall below their threshold (all others flag above it).
 LOWER_IS_WORSE = ("face_size_px", "detection_score")
+MAX_RATIO = 1e6  # a ratio for "infinitely bad" that JSON can carry
 
 
 def cv_to_continuous() -> np.ndarray:
@@ -196,13 +197,15 @@ def flags(metrics: dict[str, float | None], thresholds: FlagThresholds) -> tuple
         value = metrics.get(name)
         if value is None:
             continue
-        if name in LOWER_IS_WORSE:
-            ratios[name] = float(threshold / value) if value > 0 else float("inf")
+        if not np.isfinite(value):
+            ratios[name] = MAX_RATIO  # a metric that cannot be measured sensibly is as suspicious as can be
+        elif name in LOWER_IS_WORSE:
+            ratios[name] = float(threshold / value) if value > 0 else MAX_RATIO
         else:
-            ratios[name] = float(value / threshold)
+            ratios[name] = min(float(value / threshold), MAX_RATIO)
     raised = sorted(name for name, r in ratios.items() if r >= 1.0)
     suspicion = max(ratios.values()) if ratios else 0.0
-    return raised, {k: round(v, 4) for k, v in sorted(ratios.items())}, round(min(suspicion, 1e6), 4)
+    return raised, {k: round(v, 4) for k, v in sorted(ratios.items())}, round(suspicion, 4)
 
 
 def choose_frames(badness: np.ndarray, sample: int, worst: int, min_gap: int) -> tuple[list[int], list[int]]:

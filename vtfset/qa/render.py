@@ -58,8 +58,10 @@ def crop_frames(path: Path, wanted: set[int] | None) -> Iterator[tuple[int, np.n
 
 
 def _round(value):
+    """Rounded for the record; a non-finite float (a zero-sized face box) becomes None, as JSON has
+    no NaN or Infinity."""
     if isinstance(value, float):
-        return round(value, 6)
+        return round(value, 6) if np.isfinite(value) else None
     if isinstance(value, dict):
         return {k: _round(v) for k, v in value.items()}
     if isinstance(value, list):
