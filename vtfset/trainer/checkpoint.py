@@ -86,9 +86,7 @@ def read_run_config(run: Path) -> TrainConfig:
         data = json.loads(path.read_text())["config"]
     except (json.JSONDecodeError, KeyError, TypeError) as e:
         raise TrainerError(f"{path}: not a trainer run file ({e})") from None
-    data = dict(data)
-    data["base"] = "paper" if str(data.get("name", "")).startswith("paper") else "tiny"
-    return from_dict(data, str(path))
+    return from_dict({"base": "tiny", **data}, str(path))  # every key is given: the base fills nothing
 
 
 def load_model(run: Path):

@@ -27,6 +27,7 @@ from vtfset.trainer.errors import TrainerError
 from vtfset.trainer.model import Talker
 
 StepHook = Callable[[str, int, int], None]  # (stage, epoch, step) after each optimiser step
+PROGRESS_EVERY_S = 30.0  # a progress line inside long epochs (the paper config's take minutes)
 
 
 def pick_device(name: str | None = None) -> torch.device:
@@ -56,8 +57,7 @@ def train(samples_or_shards: str | Path | Iterable[dict], config: TrainConfig, o
         f"of {len({c.subject for c in clips})} subjects, device {dev}"
         f"{' (bfloat16 autocast)' if _amp(dev, config) else ''}, run {run}")
 
-    done_transformer = checkpoint.latest(run, "transformer")
-    if done_transformer is None or done_transformer[0] == 0:
+    if checkpoint.latest(run, "transformer") is None:  # a transformer checkpoint holds the finished VQ-VAEs too
         _run_stage("vqvae", model, prepared, config, config.vqvae_optim, run, dev, log, on_step)
     _run_stage("transformer", model, prepared, config, config.transformer_optim, run, dev, log, on_step)
     final = run / "model.pt"
@@ -109,7 +109,7 @@ def _run_stage(stage: str, model: Talker, prepared: list[tuple[np.ndarray, np.nd
         batches = (_vqvae_batches if stage == "vqvae" else _transformer_batches)(model, prepared, config, rng, device)
         if total_steps is None:
             total_steps = len(batches) * (optim.epochs - start)
-        epoch_started = time.perf_counter()
+        epoch_started = last_progress = time.perf_counter()
         sums: dict[str, float] = {}
         windows = 0
         model.train()
@@ -131,6 +131,12 @@ def _run_stage(stage: str, model: Talker, prepared: list[tuple[np.ndarray, np.nd
                 sums[name] = sums.get(name, 0.0) + float(value.detach())
             windows += batch["windows"]
             steps_done += 1
+            if time.perf_counter() - last_progress > PROGRESS_EVERY_S:
+                last_progress = time.perf_counter()
+                eta = (last_progress - stage_started) / steps_done * (total_steps - steps_done)
+                log(f"{stage} epoch {epoch + 1}/{optim.epochs} step {step + 1}/{len(batches)}: "
+                    + ", ".join(f"{k} {v / (step + 1):.4g}" for k, v in sorted(sums.items()))
+                    + f" | {windows / (last_progress - epoch_started):.0f} windows/s, ETA {_duration(eta)}")
             if on_step is not None:
                 on_step(stage, epoch, step)
         seconds = time.perf_counter() - epoch_started
@@ -148,6 +154,8 @@ def _run_stage(stage: str, model: Talker, prepared: list[tuple[np.ndarray, np.nd
         checkpoint.save(checkpoint.checkpoint_path(run, stage, epoch + 1), {
             "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
             "optimizer": optimiser.state_dict(), "stage": stage, "epoch": epoch + 1,
+            # Kept for inspection only: each epoch reseeds from (seed, stage, epoch), so resuming
+            # needs no saved random state.
             "rng_torch": torch.get_rng_state()})
         with open(run / "train-log.jsonl", "a") as f:
             f.write(json.dumps(record, sort_keys=True) + "\n")
