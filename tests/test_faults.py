@@ -11,6 +11,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 import toystages
 from encoder_fixtures import make_pack, named_encoder
@@ -319,3 +320,36 @@ def test_a_csv_with_a_duplicate_column_is_refused(tmp_path):
     with pytest.raises(ManifestError) as e:
         load_manifest(path)
     assert any("column 'path' appears 2 times" in p for p in e.value.problems)
+
+
+# -- model files ----------------------------------------------------------------------------------
+def test_export_deca_on_a_file_that_is_not_a_torch_checkpoint_says_so(tmp_path, capsys):
+    import pickle
+    import numpy as np
+    from test_flame_loader import flame_arrays, write_flame
+
+    flame = tmp_path / "generic_model.pkl"
+    write_flame(flame, flame_arrays(np.random.default_rng(0)))
+    for name, content in (("notes.tar", b"just text"), ("arrays.pkl", pickle.dumps({"E_flame": np.zeros(3)}))):
+        (tmp_path / name).write_bytes(content)
+        code = main(["models", "export-deca", "--checkpoint", str(tmp_path / name), "--flame", str(flame),
+                     "--out", str(tmp_path / f"out-{name}")])
+        err = capsys.readouterr().err
+        assert code == 2 and "not a torch checkpoint" in err and "pickle code" not in err, err
+
+
+@pytest.mark.parametrize("shape", [(10**7, 10**7), (5, -1), (5,), "big"])
+def test_a_sparse_field_with_an_implausible_shape_is_refused_before_allocating(shape):
+    from vtfset.heads.safe_pickle import _dense
+
+    state = {"_shape": shape, "data": np.ones(2), "indices": np.array([0, 1]), "indptr": np.array([0, 1, 2])}
+    with pytest.raises(TypeError, match="sparse matrix"):
+        _dense(state, "csr")
+
+
+def test_a_sparse_field_whose_indices_leave_its_shape_is_refused():
+    from vtfset.heads.safe_pickle import _dense
+
+    state = {"_shape": (2, 3), "data": np.ones(2), "indices": np.array([0, 7]), "indptr": np.array([0, 1, 2])}
+    with pytest.raises(TypeError, match="do not fit"):
+        _dense(state, "csr")

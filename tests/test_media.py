@@ -38,6 +38,9 @@ VIDEOS = {
     "uhd": AstronautVideo(seconds=1.2, size=(3840, 2160), seed=8),
     "silent": AstronautVideo(seconds=1.5, audio="none"),
     "one-frame": AstronautVideo(seconds=1 / 30),
+    "gap": AstronautVideo(seconds=4.0, gap=(1.5, 2.5), seed=9),
+    "slides": AstronautVideo(seconds=1.5, fps=4.0, seed=10),
+    "short-audio": AstronautVideo(seconds=1.5, audio_seconds=0.5, seed=11),
 }
 FILE_NAMES = {"fps25": "talk ü 25.mp4"}  # spaces and non-ASCII in a file name
 CUT_FRAME = 45
@@ -208,3 +211,21 @@ def test_awkward_inputs_are_recorded_with_reasons(corpus):
     assert one["frames"] == 1 and one["clips"] == [] and sum(one["drops"]["frames"].values()) == 1
     noface = ws.record("track", "noface")["result"]
     assert noface["clips"] == [] and noface["drops"]["frames"] == {"no_face": noface["frames"]}
+
+
+def test_a_gap_in_the_timestamps_ends_clips_and_its_frames_are_counted(corpus):
+    ws, _ = corpus
+    track = ws.record("track", "gap")["result"]
+    # The last frame before the hole is repeated for media.max_repeat_s (15 grid frames), then the
+    # grid frames up to 2.5 s are in the hole: about 15 (one either way by timestamp rounding).
+    assert 14 <= track["gap_frames"] <= 16 and track["drops"]["frames"]["timestamp_gap"] == track["gap_frames"]
+    assert all(c["stop_frame"] <= 61 or c["start_frame"] >= 74 for c in track["clips"])
+    assert len(track["clips"]) == 2  # one clip each side of the hole
+
+
+@pytest.mark.parametrize("vid, reason", [("slides", "mostly_repeated"), ("short-audio", "mostly_padded_audio")])
+def test_a_clip_of_mostly_repeated_frames_or_padded_audio_is_dropped(corpus, vid, reason):
+    ws, _ = corpus
+    (clip,) = clips_of(ws, vid)
+    failure = ws.failure("crop", clip["id"])
+    assert failure["reason"] == reason and "media.max_" in failure["message"]

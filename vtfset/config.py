@@ -57,6 +57,14 @@ class MediaConfig:
     fps: float = _opt(30.0, "frame rate every clip is resampled to", min=1.0, max=240.0)
     sample_rate: int = _opt(16000, "audio sample rate of every clip (mono)", min=8000, max=96000)
     crop_size: int = _opt(512, "side of the square face crop in pixels", min=64, max=2048)
+    max_repeat_s: float = _opt(0.5, "longest a source frame may be repeated to fill a gap in its timestamps; "
+                                    "frames further into a gap are in no clip (reason timestamp_gap)",
+                               min=0.0, max=60.0)
+    max_repeated_share: float = _opt(0.6, "drop a clip whose frames are mostly repeats of the frame before "
+                                          "(reason mostly_repeated: a slide show or a frozen stream)",
+                                     min=0.0, max=1.0)
+    max_padded_audio_share: float = _opt(0.5, "drop a clip whose audio is mostly silence padded in where the "
+                                              "source has none (reason mostly_padded_audio)", min=0.0, max=1.0)
 
 
 @dataclass(frozen=True)
@@ -167,6 +175,65 @@ class SmoothConfig:
 
 
 @dataclass(frozen=True)
+class IdentityConfig:
+    """A subject's identity (shape, tex) from all its clips, and clips far from it flagged."""
+
+    flag_distance: float = _opt(4.0, "flag a clip whose identity lies this many within-subject spreads from its "
+                                     "subject's (a wrong person or a mislabelled row)", min=0.0, max=1000.0)
+    spread_floor: float = _opt(0.05, "the within-subject spread never counts as smaller than this (coefficient "
+                                     "units), so near-identical clips do not flag rounding noise", min=0.0, max=10.0)
+    min_clips: int = _opt(3, "fewest clips a subject needs before any is flagged (the median must outvote one)",
+                          min=2, max=1000)
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    """Subject-disjoint train / val / test, deterministic from the subject ids and the seed; the
+    manifest's `split` column pins a subject."""
+
+    train: float = _opt(0.8, "share of the dataset in the train split", min=0.0, max=1.0)
+    val: float = _opt(0.1, "share in the val split", min=0.0, max=1.0)
+    test: float = _opt(0.1, "share in the test split", min=0.0, max=1.0)
+    seed: int = _opt(0, "seed of the subjects' order", min=0, max=2**31 - 1)
+    balance: str = _opt("hours", "what the shares measure", choices=("hours", "clips", "subjects"))
+
+    def ratios(self) -> dict[str, float]:
+        return {"train": self.train, "val": self.val, "test": self.test}
+
+    def _check(self, where: str) -> None:
+        if self.train + self.val + self.test <= 0:
+            raise ConfigError(f"{where}train, val, test: got {self.ratios()}, expected a positive sum")
+
+
+@dataclass(frozen=True)
+class ShardConfig:
+    """WebDataset shards per split (format: docs/data-format.md)."""
+
+    # WebDataset's authors suggest 100 MB to 1 GB: large enough for sequential reads, small enough
+    # to shuffle and to split across nodes and workers.
+    target_bytes: int = _opt(256 * 2**20, "a shard is closed before a sample would take it past this size",
+                             min=2**16, max=2**40)
+    max_samples: int = _opt(0, "most samples in one shard; 0 = no limit", min=0, max=10**9)
+    order_seed: int = _opt(0, "seed of the order clips are laid into shards (a shard mixes subjects; a rebuild "
+                              "gives the same bytes)", min=0, max=2**31 - 1)
+    include_unreviewed: bool = _opt(True, "clips no reviewer decided on enter the shards (rejected ones never do)")
+    include_video: bool = _opt(False, "add each clip's 512 crops as <key>.mp4")
+    audio_format: str = _opt("flac", "audio member of each sample", choices=("flac", "wav"))
+
+
+@dataclass(frozen=True)
+class StatsConfig:
+    """The dataset's statistics: the paper's Table 1 row, per-split counts, histograms."""
+
+    dataset_name: str = _opt("vtfset dataset", "the dataset's name in Table 1 and on its card")
+    moving_degrees: float = _opt(1.0, "a clip moves its jaw / head when the rotation spans at least this (degrees)",
+                                 min=0.0, max=180.0)
+    moving_detail: float = _opt(1e-3, "a clip has detail motion when its detail code's std over frames averages "
+                                      "at least this", min=0.0, max=10.0)
+    histogram_bins: int = _opt(20, "bins of the histograms", min=2, max=1000)
+
+
+@dataclass(frozen=True)
 class PipelineConfig:
     name: str = _opt("custom", "recipe name, recorded in provenance")
     description: str = _opt("", "what this recipe is for")
@@ -177,6 +244,10 @@ class PipelineConfig:
     crop: CropConfig = field(default_factory=CropConfig)
     encode: EncodeConfig = field(default_factory=EncodeConfig)
     smooth: SmoothConfig = field(default_factory=SmoothConfig)
+    identity: IdentityConfig = field(default_factory=IdentityConfig)
+    split: SplitConfig = field(default_factory=SplitConfig)
+    shard: ShardConfig = field(default_factory=ShardConfig)
+    stats: StatsConfig = field(default_factory=StatsConfig)
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -24,6 +24,7 @@ import shutil
 import tempfile
 import time
 import warnings
+import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 
@@ -49,6 +50,7 @@ CHECK_BATCH = 2  # differs from the export's batch of 1, so the check also prove
 ENCODER_FILE = "deca_encoder.onnx"
 DETAIL_DECODER_FILE = "deca_detail_decoder.onnx"
 REPORT_FILE = "export_report.json"
+_TORCH_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C  # the first value of torch's legacy save format
 _WEIGHTS_ONLY_REFUSAL = "Weights only load failed"  # how torch.load starts the message
 
 
@@ -114,8 +116,32 @@ def export_deca(checkpoint: Path, flame: Path, out: Path) -> dict:
     return report
 
 
+def is_torch_file(path: Path) -> bool:
+    """Whether the file is in one of torch.save's formats: a zip archive holding `<name>/data.pkl`,
+    or the legacy format, a pickle stream that starts with torch's magic number."""
+    if zipfile.is_zipfile(path):
+        with zipfile.ZipFile(path) as archive:
+            return any(name.endswith("/data.pkl") or name == "data.pkl" for name in archive.namelist())
+    try:
+        with open(path, "rb") as f:
+            first = _MagicOnly(f).load()
+    except Exception:  # noqa: BLE001 - anything that is not a plain integer first is not torch's
+        return False
+    return first == _TORCH_LEGACY_MAGIC
+
+
+class _MagicOnly(pickle.Unpickler):
+    """Reads the first pickled value of a file and refuses every global, so nothing is built or run."""
+
+    def find_class(self, module: str, name: str):
+        raise pickle.UnpicklingError(f"global {module}.{name}")
+
+
 def load_checkpoint(path: Path) -> tuple[dict[str, Mapping[str, torch.Tensor]], list[str]]:
     """The three state_dicts of a DECA checkpoint, and the names of the entries not used."""
+    if not is_torch_file(path):
+        raise DecaExportError(f"{path}: not a torch checkpoint (expected DECA's deca_model.tar, as torch.save "
+                              "writes it; this file is another kind: check the --checkpoint path)")
     try:
         content = torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as error:

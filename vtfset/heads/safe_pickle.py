@@ -26,6 +26,9 @@ from numpy._core.multiarray import _reconstruct, scalar
 from numpy._core.numeric import _frombuffer
 
 _CHUMPY_MODULES = ("chumpy.ch", "chumpy.reordering", "chumpy.ch_ops")
+# FLAME's largest matrix is 5023 x 5023 at most (its J_regressor is 5 x 5023); far above, a file is damaged.
+MAX_SIDE = 1_000_000
+MAX_DENSE_ELEMENTS = 64 * 2**20
 # scipy moved its sparse classes into private modules; pickles name either.
 _SPARSE_CLASSES = {
     ("scipy.sparse.csc", "csc_matrix"): "csc",
@@ -156,7 +159,21 @@ def _dense(state: dict[str, Any], compressed: str) -> np.ndarray:
     if not {"_shape", "data", "indices", "indptr"} <= state.keys():
         raise TypeError(f"a sparse matrix without the expected attributes (found {sorted(state)})")
     data, indices, indptr = (np.asarray(state[key]) for key in ("data", "indices", "indptr"))
-    dense = np.zeros(tuple(state["_shape"]), dtype=data.dtype)
+    shape = state["_shape"]
+    # Checked before anything is allocated: a damaged or hostile file must not ask for terabytes.
+    if (not isinstance(shape, (tuple, list)) or len(shape) != 2
+            or not all(isinstance(n, (int, np.integer)) and 0 <= n <= MAX_SIDE for n in shape)
+            or shape[0] * shape[1] > MAX_DENSE_ELEMENTS):
+        raise TypeError(f"a sparse matrix of shape {shape!r}, expected two sides of at most {MAX_SIDE} "
+                        f"and {MAX_DENSE_ELEMENTS} elements in all")
+    major_side = shape[1] if compressed == "csc" else shape[0]
+    minor_side = shape[0] if compressed == "csc" else shape[1]
+    if (data.ndim != 1 or indices.shape != data.shape or indptr.shape != (major_side + 1,)
+            or not np.issubdtype(indices.dtype, np.integer) or not np.issubdtype(indptr.dtype, np.integer)
+            or (len(indptr) and (indptr[0] != 0 or indptr[-1] != len(data) or np.any(np.diff(indptr) < 0)))
+            or (len(indices) and (indices.min() < 0 or indices.max() >= minor_side))):
+        raise TypeError(f"a sparse matrix of shape {tuple(shape)} whose data, indices and indptr do not fit it")
+    dense = np.zeros(tuple(int(n) for n in shape), dtype=data.dtype)
     major = np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
     rows, cols = (indices, major) if compressed == "csc" else (major, indices)
     np.add.at(dense, (rows, cols), data)  # add, as scipy does for repeated entries

@@ -10,6 +10,7 @@ import numpy as np
 
 # Why a frame is in no clip, in the order they are tested.
 NO_FACE, NOT_DOMINANT, SMALL_FACE, LOW_SCORE, SHORT_RUN = "no_face", "not_dominant", "small_face", "low_score", "short_run"
+TIMESTAMP_GAP = "timestamp_gap"  # a frame repeated further into a gap of the source's timestamps than allowed
 
 
 @dataclass(frozen=True)

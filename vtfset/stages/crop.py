@@ -26,7 +26,7 @@ from ..media.warp import warp
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
 from . import track
 
-VERSION = "1"
+VERSION = "2"  # 2: repeated frames and padded audio checked
 OUTPUTS = {
     "video": File("crop.mp4", "video/mp4"),
     "arrays": File("crop.npz", "npz"),
@@ -51,9 +51,11 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
         stream.width = stream.height = size
         stream.pix_fmt = "yuv420p"
         stream.options = {"crf": str(cfg.crf), "preset": cfg.preset}
-        written, times = 0, []
+        written, times, repeated, shown = 0, [], 0, None
         try:
             for gf in frames_at_rate(path, fps, origin, a, b):
+                repeated += gf.frame is shown
+                shown = gf.frame
                 rgb, _ = to_rgb(gf.frame)
                 crop = warp(rgb, m[gf.index - a], size, cfg.interpolation)
                 out_frame = av.VideoFrame.from_ndarray(crop, format="rgb24")
@@ -70,18 +72,26 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
         raise ItemError("video_ended_early", f"{path}: clip frames [{a}, {b}) at {fps} fps, "
                                              f"but the video gave {written}")
 
+    if written and repeated / written > media.max_repeated_share:
+        raise ItemError("mostly_repeated", f"{path}: {repeated} of the clip's {written} frames repeat the frame "
+                                           f"before (more than media.max_repeated_share = {media.max_repeated_share})")
+
     g0, g1 = sample_range(a, b, fps, media.sample_rate)
     try:
         samples, padded = read_span(path, origin, g0, g1, media.sample_rate)
     except AudioError as e:
         raise ItemError("no_audio", str(e)) from None
+    if g1 > g0 and padded / (g1 - g0) > media.max_padded_audio_share:
+        raise ItemError("mostly_padded_audio", f"{path}: {padded} of the clip's {g1 - g0} audio samples are "
+                                               "silence padded in where the source has no audio (more than "
+                                               f"media.max_padded_audio_share = {media.max_padded_audio_share})")
     write_wav(out / OUTPUTS["audio"].name, samples, media.sample_rate)
 
     np.savez(out / OUTPUTS["arrays"].name, transform=m.astype(np.float64), landmarks=apply_transforms(m, marks).astype(np.float32),
              box=boxes.astype(np.float32), frame_index=np.arange(a, b, dtype=np.int32),
              time=np.asarray(times, dtype=np.float64))
     return {"frames": written, "start_frame": a, "stop_frame": b, "start_s": origin + a / fps,
-            "seconds": written / fps, "fps": fps, "size": size, "audio_samples": g1 - g0,
+            "seconds": written / fps, "fps": fps, "size": size, "audio_samples": g1 - g0, "repeated_frames": repeated,
             "audio_padded_samples": padded, "sample_rate": media.sample_rate,
             "crop_side_px": [round(float(square[:, 2].min()), 2), round(float(square[:, 2].max()), 2)]}
 

@@ -22,12 +22,12 @@ import numpy as np
 from ..face.retinaface import RetinaFace
 from ..face.tracker import Track, Tracker
 from ..geometry import face_side
-from ..media.clips import NO_FACE, NOT_DOMINANT, SegmentRules, count_drops, split_run, usable_runs
+from ..media.clips import NO_FACE, NOT_DOMINANT, TIMESTAMP_GAP, SegmentRules, count_drops, split_run, usable_runs
 from ..media.decode import DecodeError, frames_at_rate, to_rgb, upright_size, video_origin
 from ..media.shots import ShotDetector
 from ..runner import Budget, ConfigView, File, Item, ItemError, PerClip, Resources, Result, Stage
 
-VERSION = "1"
+VERSION = "2"  # 2: timestamp gaps end tracks
 OUTPUTS = {"tracks": File("tracks.npz", "npz")}
 CLIPS = PerClip("track", "clips")  # the item kind of every per-clip stage: the clips this stage lists
 
@@ -76,8 +76,20 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             f.landmarks[:] /= image_scale
         tracker.update(index, found)
 
+    gaps: list[int] = []  # grid frames too far into a gap of the source's timestamps
     try:
         for gf in frames_at_rate(path, fps, origin, first, stop):
+            n = gf.index + 1 - first
+            if gf.time - gf.source_time > config.media.max_repeat_s:
+                # No face is tracked across the gap: tracks end at its start, as at a cut.
+                if not gaps or gaps[-1] != gf.index - 1:
+                    if last is not None:
+                        detect(*last)
+                        last = None
+                    tracker.cut()
+                gaps.append(gf.index)
+                shot_start = gf.index + 1
+                continue
             if gf.frame is not cached_source:  # a repeated source frame is converted once
                 small, scale = to_rgb(gf.frame, cfg.detect_max_side)
                 cached_source, size = gf.frame, upright_size(gf.frame)
@@ -95,7 +107,6 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
                 last = None
             else:
                 last = (gf.index, small, scale)
-            n = gf.index + 1 - first
     except DecodeError as e:
         raise ItemError("undecodable", str(e)) from None
     if last is not None:
@@ -108,6 +119,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     rules = SegmentRules(cfg.min_face_px, cfg.min_score, max(1, round(cfg.min_clip_s * fps)),
                          max(1, round(cfg.max_clip_s * fps)))
     labels = np.full(n, NO_FACE, dtype=object)
+    labels[np.asarray(gaps, dtype=int) - first] = TIMESTAMP_GAP
     for t in others:
         labels[t.first - first:t.last + 1 - first] = NOT_DOMINANT
     clips, arrays, summaries, clip_drops = [], {}, [], Counter()
@@ -132,7 +144,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     short_tracks = sum(1 for s in range(len(kept)) if not any(c["track"] == s for c in clips))
     return {
         "fps": fps, "origin_s": origin, "first_frame": first, "frames": n, "size": list(size),
-        "cuts": cuts, "tracks": summaries, "clips": clips,
+        "cuts": cuts, "gap_frames": len(gaps), "tracks": summaries, "clips": clips,
         "drops": {
             "frames": dict(sorted(frame_drops.items())),
             "tracks": dict(Counter({NOT_DOMINANT: len(others), "no_clip": short_tracks})),

@@ -39,14 +39,20 @@ class AstronautVideo:
     second_face: bool = False  # a second copy of the face at half size, on the right
     rotation: int = 0  # display rotation (degrees, counter-clockwise); pixels are stored turned
     variable_rate: bool = False  # frame durations drawn between 0.5 and 1.5 nominal frames
+    gap: tuple[float, float] | None = None  # no frames in [start, end): a hole in the timestamps
+    audio_seconds: float | None = None  # audio shorter than the video (None: as long)
 
     def frame_times(self) -> np.ndarray:
         if not self.variable_rate:
-            return np.arange(int(round(self.seconds * self.fps))) / self.fps
-        rng = np.random.default_rng(self.seed + 1000)
-        steps = rng.uniform(0.5, 1.5, int(self.seconds * self.fps * 2)) / self.fps
-        t = np.concatenate([[0.0], np.cumsum(steps)])
-        return t[t < self.seconds]
+            t = np.arange(int(round(self.seconds * self.fps))) / self.fps
+        else:
+            rng = np.random.default_rng(self.seed + 1000)
+            steps = rng.uniform(0.5, 1.5, int(self.seconds * self.fps * 2)) / self.fps
+            t = np.concatenate([[0.0], np.cumsum(steps)])
+            t = t[t < self.seconds]
+        if self.gap is not None:
+            t = t[(t < self.gap[0]) | (t >= self.gap[1])]
+        return t
 
 
 def _camera(t: float, phase: np.ndarray) -> tuple[float, float, float]:
@@ -93,7 +99,8 @@ def chirp_phase(t: np.ndarray, seconds: float) -> np.ndarray:
 
 def audio(spec: AstronautVideo) -> np.ndarray:
     """Mono float32 audio: a tone whose loudness rises and falls like syllables, or a linear chirp."""
-    t = np.arange(int(round(spec.seconds * spec.sample_rate))) / spec.sample_rate
+    seconds = spec.seconds if spec.audio_seconds is None else spec.audio_seconds
+    t = np.arange(int(round(seconds * spec.sample_rate))) / spec.sample_rate
     if spec.audio == "chirp":
         return (0.3 * np.sin(chirp_phase(t, spec.seconds))).astype(np.float32)
     envelope = 0.5 * (1 - np.cos(2 * np.pi * 4.0 * t)) * (0.6 + 0.4 * np.sin(2 * np.pi * 0.5 * t))
