@@ -143,7 +143,7 @@ class ShardWriter:
         current = self._current
         if current is not None and current.samples and (
                 current.bytes + size > self.config.target_bytes
-                or (self.config.max_samples is not None and current.samples >= self.config.max_samples)):
+                or (self.config.max_samples and current.samples >= self.config.max_samples)):
             self._finish()
         if self._current is None:
             self._start()

@@ -10,6 +10,7 @@ exactly the work that is missing or stale.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,7 +19,7 @@ from ..manifest import Video
 from ..manifest import SAFE_ID, SAFE_ID_TEXT
 from ..workspace import Workspace, WorkspaceError
 from .fingerprint import item_fingerprint
-from .stage import DATASET, ConfigView, Item, Listed, PerClip, PerGroup, PerVideo, Result, Stage
+from .stage import DATASET, FACT, FACTS, ConfigView, Item, Listed, PerClip, PerGroup, PerVideo, Result, Stage
 
 DONE, FAILED, PENDING, BLOCKED = "done", "failed", "pending", "blocked"
 
@@ -154,8 +155,8 @@ class Planner:
 
     def result(self, stage_name: str, item_id: str) -> Result:
         stage = self.by_name[stage_name]
-        return Result(self.ws.item_dir(stage_name, item_id), self.ws.record(stage_name, item_id)["result"],
-                      stage.outputs)
+        record = self.ws.record(stage_name, item_id)
+        return Result(self.ws.item_dir(stage_name, item_id), record["result"], stage.outputs, record["fingerprint"])
 
     # -- planning --------------------------------------------------------------------------------
     def plan(self, stage: Stage, prepared: dict) -> StagePlan:
@@ -181,7 +182,13 @@ class Planner:
             if blocked_by:
                 planned.append(PlannedItem(item, "", BLOCKED, blocked_by=blocked_by))
                 continue
-            fp = item_fingerprint(stage, item, self.config, upstream_fps, prepared)
+            facts = prepared.get(FACTS)
+            if facts is not None:
+                # An input the workspace holds per item (a reviewer's decision): only its own fact
+                # goes into the item's fingerprint, so one new decision reruns one item.
+                item = dataclasses.replace(item, data={**item.data, FACT: facts.get(item.id)})
+            shared = {k: v for k, v in prepared.items() if k != FACTS}
+            fp = item_fingerprint(stage, item, self.config, upstream_fps, shared)
             planned.append(PlannedItem(item, fp, self._state(stage, item, fp), inputs))
         return StagePlan(stage, planned)
 
@@ -224,5 +231,5 @@ class Planner:
         self.planned[plan.stage.name] = {p.item.id: p.item for p in plan.items}
 
 
-def prepare(stage: Stage, config: Any) -> dict:
-    return stage.prepare(ConfigView(config, stage.config)) if stage.prepare is not None else {}
+def prepare(stage: Stage, config: Any, ws: Workspace) -> dict:
+    return stage.prepare(ConfigView(config, stage.config), ws.root) if stage.prepare is not None else {}

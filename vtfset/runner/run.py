@@ -47,11 +47,11 @@ def stages_until(stages: list[Stage], until: str | None) -> list[Stage]:
     return stages[: names.index(until) + 1]
 
 
-def _prepare_all(stages: list[Stage], config: Any) -> tuple[dict[str, dict], dict[str, str]]:
+def _prepare_all(stages: list[Stage], config: Any, ws: Workspace) -> tuple[dict[str, dict], dict[str, str]]:
     prepared, refused = {}, {}
     for stage in stages:
         try:
-            prepared[stage.name] = prepare(stage, config)
+            prepared[stage.name] = prepare(stage, config, ws)
         except StageRefused as e:
             refused[stage.name] = str(e)
     return prepared, refused
@@ -61,7 +61,7 @@ def run_stages(stages: list[Stage], config: Any, videos: list[Video], ws: Worksp
                until: str | None = None, stream=None) -> dict:
     """Run every stage in order (up to `until`); return per-stage counts after the run."""
     selected = stages_until(stages, until)
-    prepared, refused = _prepare_all(selected, config)
+    prepared, refused = _prepare_all(selected, config, ws)
     if refused:
         summary = {s.name: ({"refused": refused[s.name]} if s.name in refused else {"not_run": True})
                    for s in selected}
@@ -118,7 +118,7 @@ def pipeline_status(stages: list[Stage], config: Any, videos: list[Video], ws: W
     out = {}
     for stage in stages_until(stages, until):
         try:
-            prepared = prepare(stage, config)
+            prepared = prepare(stage, config, ws)
         except StageRefused as e:
             out[stage.name] = {"refused": str(e), "outputs": describe_outputs(stage)}
             planner.fresh[stage.name], planner.planned[stage.name] = {}, {}
@@ -134,6 +134,6 @@ def done_items(stages: list[Stage], config: Any, videos: list[Video], ws: Worksp
     the sources no longer yield, or a stale one, is not listed)."""
     planner = Planner(stages, config, videos, ws)
     for stage in stages_until(stages, stage_name):
-        plan = planner.plan(stage, prepare(stage, config))
+        plan = planner.plan(stage, prepare(stage, config, ws))
         planner.settle(plan)
     return sorted(planner.fresh[stage_name])

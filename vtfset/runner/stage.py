@@ -75,6 +75,7 @@ class Result:
     dir: Path
     result: dict
     files: dict[str, File] = field(default_factory=dict)
+    fingerprint: str = ""  # of the finished item: provenance for what is made from it
 
     def path(self, role: str) -> Path:
         if role not in self.files:
@@ -126,6 +127,7 @@ class Listed:
 
 ItemKind = Union[PerVideo, PerClip, PerGroup, Listed]
 DATASET = "dataset"  # the id of the one item of a whole-dataset stage
+FACTS, FACT = "facts", "fact"  # per-item inputs from `prepare` (see Stage.prepare)
 
 
 class ConfigView:
@@ -163,10 +165,12 @@ class Stage:
     items: ItemKind = PerVideo()
     outputs: dict[str, File] = field(default_factory=dict)  # role -> file, every file it writes
     resources: Resources = Resources()
-    # Called once before any item of any stage is planned. It refuses the whole stage by raising
-    # StageRefused (a model that misses its contract, a damaged model pack), and what it returns —
-    # e.g. the checksums of the models the stage will load — is part of every item's fingerprint.
-    prepare: Callable[[ConfigView], dict] | None = None
+    # Called once, with the workspace folder, before any item of any stage is planned. It refuses the
+    # whole stage by raising StageRefused (a model that misses its contract, a damaged model pack),
+    # and what it returns — e.g. the checksums of the models the stage will load — is part of every
+    # item's fingerprint, except under FACTS: {item id: fact}, each item's own input from the
+    # workspace (a reviewer's decision), which reaches that item alone as item.data[FACT].
+    prepare: Callable[[ConfigView, Path], dict] | None = None
 
     @property
     def is_aggregate(self) -> bool:

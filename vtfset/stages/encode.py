@@ -26,7 +26,7 @@ from ..geometry import rescale_transform
 from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage, StageRefused
 from . import track
 
-VERSION = "2"  # 2: crop224_from_crop (was crop224_from_crop512)
+VERSION = "3"  # 2: crop224_from_crop (was crop224_from_crop512); 3: the pack in the record
 OUTPUTS = {"coefficients": File("coefficients.npz", "npz")}
 
 
@@ -34,7 +34,7 @@ def _role(config: ConfigView) -> str:
     return "encoder_int8" if config.encode.precision == "int8" else "encoder"
 
 
-def prepare(config: ConfigView) -> dict:
+def prepare(config: ConfigView, workspace: Path) -> dict:
     """Refuse a damaged pack, a model that misses the contract, or a recipe that frames faces
     differently from how the pack's encoder was trained, before any clip runs."""
     try:
@@ -67,7 +67,8 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     crop = inputs["crop"]
     expected = crop.result["frames"]
     # prepare() verified the checksums in the parent; the workers need not hash the model again.
-    path = load_pack(config.encode.pack, verify=False, need=(_role(config),)).path(_role(config))
+    pack = load_pack(config.encode.pack, verify=False, need=(_role(config),))
+    path = pack.path(_role(config))
     encoder = _encoder(str(path), config.encode.threads or budget.threads)
     parts: dict[str, list[np.ndarray]] = {name: [] for name in CONTRACT_OUTPUTS}
     n = 0
@@ -95,7 +96,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     np.savez(out / OUTPUTS["coefficients"].name, **coefficients, crop224_from_crop=s,
              crop224_from_source=np.einsum("ij,njk->nik", s, source_to_crop))
     return {"frames": n, "fps": crop.result["fps"], "model": Path(encoder.path).name,
-            "precision": config.encode.precision}
+            "precision": config.encode.precision, "pack": pack.provenance()}
 
 
 STAGE = Stage(name="encode", version=VERSION, run=run, config=("encode", "crop"), after=("crop",),
