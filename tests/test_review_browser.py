@@ -151,6 +151,16 @@ def test_a_reviewer_rejects_by_keyboard_notes_and_sees_both_after_reload(server,
 
             page.reload()
             page.wait_for_selector(f'#clip-list li[data-clip="{CLIPS[1]}"].current')
+            page.select_option("#filter-flag", "landmark_error")
+            expect(page.locator("#clip-list li")).to_have_count(1)
+            page.select_option("#filter-flag", "")
+            page.select_option("#filter-subject", "s3")
+            expect(page.locator("#clip-list li")).to_have_count(1)
+            page.select_option("#filter-subject", "")
+            page.select_option("#filter-status", "unreviewed")
+            expect(page.locator("#clip-list li")).to_have_count(2)
+            page.select_option("#filter-status", "")
+            page.locator("#main").click(position={"x": 5, "y": 5})  # keys go to the page, not the select
             assert page.locator("#verdict").get_attribute("data-verdict") == "reject"
             assert page.locator("#verdict").inner_text() == "rejected by tester"
             assert page.locator("#note").input_value() == note
