@@ -307,3 +307,11 @@ def test_unmeasurable_metrics_flag_as_worst_and_stay_json():
     raised, ratios, suspicion = flags({"landmark_error": float("nan"), "face_size_px": 0.0}, FlagThresholds())
     assert raised == ["face_size_px", "landmark_error"] and suspicion == 1e6
     json.dumps(ratios, allow_nan=False)
+
+
+def test_a_near_perfect_detection_score_is_not_suspicious():
+    thresholds = FlagThresholds()
+    _, ratios, _ = flags({"detection_score": 0.999}, thresholds)
+    assert ratios["detection_score"] < 0.01
+    raised, ratios, _ = flags({"detection_score": thresholds.detection_score - 0.05}, thresholds)
+    assert raised == ["detection_score"] and ratios["detection_score"] > 1

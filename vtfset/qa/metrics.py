@@ -36,6 +36,9 @@ ENCODER_SIZE = 224  # DECA's input, the crop the camera was regressed in
 VERTEX_CHUNK = 64  # frames posed at once: bounds memory to the chunk, not the clip
 # Metrics that flag a clip when they fall below their threshold (all others flag above it).
 LOWER_IS_WORSE = ("face_size_px", "detection_score")
+# Scores in [0, 1] are compared by their shortfall from a perfect 1, (1 - value) / (1 - threshold):
+# the plain threshold / value would put every clip with a near-perfect score at 0.85 of suspicion.
+SHORTFALL = ("detection_score",)
 MAX_RATIO = 1e6  # a ratio for "infinitely bad" that JSON can carry
 
 
@@ -187,6 +190,9 @@ def clip_metrics(arrays: ClipArrays, head: HeadModel, crop_size: int, thresholds
 def flags(metrics: dict[str, float | None], thresholds: FlagThresholds) -> tuple[list[str], dict[str, float], float]:
     """Flags raised, each metric's ratio to its threshold (>= 1 flags it), and the suspicion score.
 
+    The ratio is value / threshold; for metrics where lower is worse, threshold / value; for the
+    detection score, its shortfall from 1 over the threshold's.
+
     Suspicion is the largest ratio: 1 or more means at least one flag, and clips sort by how far
     their worst metric is past (or short of) its threshold.
     """
@@ -199,6 +205,8 @@ def flags(metrics: dict[str, float | None], thresholds: FlagThresholds) -> tuple
             continue
         if not np.isfinite(value):
             ratios[name] = MAX_RATIO  # a metric that cannot be measured sensibly is as suspicious as can be
+        elif name in SHORTFALL:
+            ratios[name] = min(float((1 - value) / (1 - threshold)), MAX_RATIO) if threshold < 1 else MAX_RATIO
         elif name in LOWER_IS_WORSE:
             ratios[name] = float(threshold / value) if value > 0 else MAX_RATIO
         else:
