@@ -61,6 +61,7 @@ class RenderConfig:
         if self.sheet_columns < 1 or self.sheet_panel_px < 16:
             raise ValueError("render.sheet_columns must be 1 or more and render.sheet_panel_px 16 or more")
 
-    @property
-    def extension(self) -> str:
-        return "jpg" if self.image_format == "jpeg" else "png"
+
+def image_extension(image_format: str) -> str:
+    """The file extension of render.image_format."""
+    return "jpg" if image_format == "jpeg" else "png"

@@ -20,8 +20,6 @@ side in crop pixels, so a 100 px face and a 400 px face are judged alike):
 
 from __future__ import annotations
 
-from dataclasses import asdict
-
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -39,6 +37,11 @@ LOWER_IS_WORSE = ("face_size_px", "detection_score")
 # Scores in [0, 1] are compared by their shortfall from a perfect 1, (1 - value) / (1 - threshold):
 # the plain threshold / value would put every clip with a near-perfect score at 0.85 of suspicion.
 SHORTFALL = ("detection_score",)
+# The metrics that raise flags, each by the threshold of the same name (landmark_error_frame is
+# the per-frame threshold behind bad_frame_share).
+FLAGGED = ("landmark_error", "bad_frame_share", "jitter", "face_size_px", "detection_score", "interpolated_share",
+           "identity_spread")
+THRESHOLD_NAMES = FLAGGED + ("landmark_error_frame",)
 MAX_RATIO = 1e6  # a ratio for "infinitely bad" that JSON can carry
 
 
@@ -197,10 +200,8 @@ def flags(metrics: dict[str, float | None], thresholds: FlagThresholds) -> tuple
     their worst metric is past (or short of) its threshold.
     """
     ratios: dict[str, float] = {}
-    for name, threshold in asdict(thresholds).items():
-        if name == "landmark_error_frame":
-            continue  # a per-frame threshold, behind bad_frame_share
-        value = metrics.get(name)
+    for name in FLAGGED:
+        threshold, value = getattr(thresholds, name), metrics.get(name)
         if value is None:
             continue
         if not np.isfinite(value):

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import asdict
 from fractions import Fraction
 from pathlib import Path
 from typing import Iterator
@@ -26,9 +25,9 @@ import numpy as np
 from vtfset.media.audio import read_wav
 from vtfset.synth.astronaut import mux_audio
 
-from .config import RenderConfig
+from .config import RenderConfig, image_extension
 from .inputs import ClipArrays, ClipFiles, ClipInputError, load_clip
-from .metrics import choose_frames, clip_metrics, crop_view, flags
+from .metrics import THRESHOLD_NAMES, choose_frames, clip_metrics, crop_view, flags
 from .panels import PanelRenderer, RenderModel
 from .plot import audio_envelope, trajectory_plot
 from .sheet import Tile, contact_sheet, write_exr, write_image
@@ -101,7 +100,7 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
     even, worst = choose_frames(per_frame["badness"], config.sample_frames, config.worst_frames,
                                 max(1, round(config.worst_min_gap_s * fps)))
     shown = sorted(set(even) | set(worst))
-    ext = config.extension
+    ext = image_extension(config.image_format)
     written: list[str] = []
     tiles: list[Tile] = []
     frames_out = []
@@ -163,7 +162,7 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
         "sheet": f"{SHEET}.{ext}", "plot": PLOT, "video": VIDEO if config.full_video else None,
         "files": sorted(written + [METRICS]), "renders": renders,
         "seconds": time.perf_counter() - started,
-        "thresholds": asdict(config.thresholds),
+        "thresholds": {name: getattr(config.thresholds, name) for name in THRESHOLD_NAMES},
     })
     tmp = out / f".{METRICS}.partial"
     tmp.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n", encoding="utf-8")
