@@ -245,7 +245,7 @@ def test_interrupted_training_resumes_to_identical_weights(samples, tmp_path, ab
 def test_eval_reports_metrics_and_baselines(run, samples):
     report = evaluate(run, samples, split="test")
     assert report["subjects"] == ["synth-s004"] and report["clips"] == 2
-    for name in ("model", "mean_motion", "nearest_neighbour"):
+    for name in ("model", "mean_motion", "nearest_neighbour", "vqvae_reconstruction"):
         row = report[name]
         for key in ("pose_l2", "mouth_l2", "jaw_l2", "detail_l2", "frechet", "diversity", "audio_jaw_r"):
             assert np.isfinite(row[key]), (name, key)

@@ -14,15 +14,47 @@ import json
 import time
 from pathlib import Path
 
-from vtfset.trainer.config import ABLATIONS, preset
+import numpy as np
+
+from vtfset.heads.standin import EXPRESSION_NAMES
+from vtfset.trainer.config import ABLATIONS, FeatureConfig, preset
+from vtfset.trainer.data import GROUPS, load_clips
 from vtfset.trainer.eval import evaluate
+from vtfset.trainer.features import audio_envelope
+from vtfset.trainer.metrics import all_metrics
 from vtfset.trainer.synthetic import SyntheticConfig, synthetic_samples
 from vtfset.trainer.train import train
 
 COLUMNS = (("pose_l2", "pose L2 (rad)"), ("mouth_l2", "mouth L2 (jaw+exp)"), ("jaw_l2", "jaw L2 (rad)"),
            ("lips_l2", "lips L2"), ("detail_l2", "detail L2"), ("frechet", "FD"), ("diversity", "diversity"),
            ("audio_jaw_r", "audio-jaw r"))
-LABELS = {"full": "full (VividTalker)", "wo-dis": "w/o Dis.", "wo-wint": "w/o WinT.", "wo-both": "w/o both"}
+LABELS = {"full": "full (VividTalker)", "wo-dis": "w/o Dis.", "wo-wint": "w/o WinT.", "wo-both": "w/o both",
+          "ceiling": "ceiling: audio-driven channels true, mean elsewhere",
+          "vqvae_reconstruction": "full's VQ-VAEs on the real motion"}
+# The channels vtfset.synth.motion drives from the audio: the jaw and the mouth's vowel shapes and
+# the accent brows. Everything else in the expression (a slow random drift, blinks) and the
+# detail code's per-subject offset carry no audio information.
+AUDIO_DRIVEN = [*range(GROUPS["jaw"].start, GROUPS["jaw"].stop),
+                *(GROUPS["exp"].start + EXPRESSION_NAMES.index(name)
+                  for name in ("lips_part", "pucker", "lip_stretch", "brows_raise"))]
+
+
+def audio_driven_ceiling(samples: list[dict], features: FeatureConfig = FeatureConfig()) -> dict[str, float]:
+    """The metrics of an oracle that knows the audio-driven channels exactly and predicts the
+    training mean for every other one: the best any audio-to-motion model can do on this corpus."""
+    train, test = (load_clips(samples, split, features) for split in ("train", "test"))
+    mean = np.concatenate([c.motion for c in train]).mean(0)
+    scale = np.ones(mean.shape)
+    for group in GROUPS.values():
+        frames = np.concatenate([c.motion[:, group] for c in train])
+        scale[group] = np.sqrt(np.mean((frames - frames.mean(0)) ** 2))
+    oracle = []
+    for clip in test:
+        prediction = np.broadcast_to(mean, clip.motion.shape).copy()
+        prediction[:, AUDIO_DRIVEN] = clip.motion[:, AUDIO_DRIVEN]
+        oracle.append(prediction)
+    envelopes = [audio_envelope(c.audio, c.frames, features) for c in test]
+    return all_metrics(oracle, [c.motion for c in test], envelopes, features.fps, scale)
 
 
 def run_ablations(out: Path, base: str = "tiny", corpus: SyntheticConfig = SyntheticConfig(subjects=24, utterances=6,
@@ -39,8 +71,10 @@ def run_ablations(out: Path, base: str = "tiny", corpus: SyntheticConfig = Synth
         if ablation == ablations[0]:
             results["rows"]["mean_motion"] = report["mean_motion"]
             results["rows"]["nearest_neighbour"] = report["nearest_neighbour"]
+            results["rows"]["vqvae_reconstruction"] = report["vqvae_reconstruction"]
             results["real"] = report["real"]
             results["test"] = {k: report[k] for k in ("clips", "frames", "subjects")}
+    results["rows"]["ceiling"] = audio_driven_ceiling(samples)
     return results
 
 

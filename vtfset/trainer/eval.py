@@ -5,6 +5,9 @@ baselines that every figure has to beat:
 - nearest neighbour: each window of w frames takes the motion of the training window whose
   (normalised) log-mel features are closest in L2, a model-free audio-to-motion lookup.
 
+and, as a diagnostic, the real motion passed through the VQ-VAEs (`vqvae_reconstruction`): what
+the codebooks keep of it, a bound on what the transformer can reach through the frozen decoders.
+
     report = evaluate("runs/tiny", "shards/", split="test")
     report["model"]["mouth_l2"], report["mean_motion"]["mouth_l2"]
 """
@@ -30,6 +33,20 @@ def predict_clip(model: Talker, audio: np.ndarray, n_frames: int) -> np.ndarray:
     normaliser = model.normaliser
     mel = normaliser.mel(log_mel_frames(audio, n_frames, model.config.features))
     return normaliser.unmotion(model.predict(mel))
+
+
+@torch.no_grad()
+def reconstruct_clip(model: Talker, motion: np.ndarray) -> np.ndarray:
+    """The real motion through the VQ-VAEs (encode, quantize, decode), window by window: what the
+    codebook keeps of it, the best the transformer can reach through the frozen decoders."""
+    normaliser = model.normaliser
+    w = model.config.window
+    windows = torch.from_numpy(group_windows(normaliser.motion(motion), w))
+    out = torch.zeros_like(windows)
+    for name, s in model.streams.items():
+        vq = model.vqvaes[name]
+        out[..., s] = vq.decode(vq.latents(windows[..., s]))
+    return normaliser.unmotion(out.reshape(-1, out.shape[-1]).numpy()[:len(motion)])
 
 
 class NearestNeighbour:
@@ -81,6 +98,8 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
         train = load_clips(samples, "train", config.features)
         retrieval = NearestNeighbour(train, normaliser, config.window)
         report["nearest_neighbour"] = all_metrics([retrieval.predict(c.mel) for c in clips], real, envelopes, fps, scale)
+    report["vqvae_reconstruction"] = all_metrics([reconstruct_clip(model, c.motion) for c in clips], real, envelopes,
+                                                 fps, scale)
     report["real"] = {"diversity": diversity(real, scale)}
     report["real"]["audio_jaw_r"], report["real"]["audio_jaw_lag_s"] = audio_jaw_correlation(real, envelopes, fps)
     return report
@@ -91,7 +110,7 @@ def format_report(report: dict) -> str:
     lines = [f"eval {report['config']} on {report['split']}: {report['clips']} clips, {report['frames']} frames, "
              f"subjects {', '.join(report['subjects'])}",
              f"{'':<18}" + "".join(f"{c:>12}" for c in columns)]
-    for name in ("model", "mean_motion", "nearest_neighbour", "real"):
+    for name in ("model", "mean_motion", "nearest_neighbour", "vqvae_reconstruction", "real"):
         if name in report:
             row = report[name]
             lines.append(f"{name:<18}" + "".join(f"{row[c]:>12.4f}" if c in row else f"{'':>12}" for c in columns))
