@@ -8,7 +8,8 @@ replicated borders. The 3x3 transform from source pixels (of the upright frame) 
 kept per frame, so anything found in the crop maps back to the source.
 
 Outputs: `crop.mp4` (H.264), `crop.npz` (transform N x 3 x 3, landmarks N x 5 x 2 in crop pixels,
-box N x 4 in source pixels, frame_index, time), `audio.wav` (16-bit PCM mono).
+box N x 4 in source pixels, frame_index, time, detected: whether the detector ran on the frame
+and found the face, rather than the landmarks being interpolated), `audio.wav` (16-bit PCM mono).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from ..media.warp import warp
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
 from . import track
 
-VERSION = "2"  # 2: repeated frames and padded audio checked
+VERSION = "3"  # 2: repeated frames and padded audio checked; 3: `detected` mask
 OUTPUTS = {
     "video": File("crop.mp4", "video/mp4"),
     "arrays": File("crop.npz", "npz"),
@@ -42,6 +43,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
         frames = arrays[f"t{ti}_frames"]
         sel = slice(int(a - frames[0]), int(b - frames[0]))
         boxes, marks = arrays[f"t{ti}_boxes"][sel], arrays[f"t{ti}_landmarks"][sel]
+        detected = arrays[f"t{ti}_detected"][sel]
     square = deca_squares(boxes, cfg.box_scale, cfg.centre_shift, cfg.smooth_s * fps)
     m = crop_transforms(square, size)
     origin = tracks.result["origin_s"]
@@ -89,7 +91,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
 
     np.savez(out / OUTPUTS["arrays"].name, transform=m.astype(np.float64), landmarks=apply_transforms(m, marks).astype(np.float32),
              box=boxes.astype(np.float32), frame_index=np.arange(a, b, dtype=np.int32),
-             time=np.asarray(times, dtype=np.float64))
+             time=np.asarray(times, dtype=np.float64), detected=detected.astype(bool))
     return {"frames": written, "start_frame": a, "stop_frame": b, "start_s": origin + a / fps,
             "seconds": written / fps, "fps": fps, "size": size, "audio_samples": g1 - g0, "repeated_frames": repeated,
             "audio_padded_samples": padded, "sample_rate": media.sample_rate,

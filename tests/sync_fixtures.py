@@ -1,0 +1,51 @@
+"""Synthetic talking videos whose audio is in sync, shifted, or another utterance's (test_sync.py,
+test_mesh.py): the synthetic corpus's video stream copied packet by packet, its audio re-encoded."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import av
+import numpy as np
+
+from vtfset.synth.astronaut import mux_audio
+
+
+def read_audio(path: Path) -> tuple[np.ndarray, int]:
+    """A video's audio as mono float32 and its rate."""
+    with av.open(str(path)) as c:
+        stream = c.streams.audio[0]
+        chunks = [f.to_ndarray().reshape(-1) for f in c.decode(stream)]
+        return np.concatenate(chunks).astype(np.float32), stream.rate
+
+
+def remux(video: Path, samples: np.ndarray, rate: int, out: Path) -> Path:
+    """`video`'s video stream (copied, not re-encoded) with `samples` as its AAC audio."""
+    with av.open(str(video)) as src, av.open(str(out), "w") as dst:
+        vin = src.streams.video[0]
+        vout = dst.add_stream_from_template(vin)
+        aout = dst.add_stream("aac", rate=rate, layout="mono")
+        for packet in src.demux(vin):
+            if packet.dts is None:
+                continue
+            packet.stream = vout
+            dst.mux(packet)
+        mux_audio(dst, aout, samples.astype(np.float32))
+    return out
+
+
+def shifted(video: Path, seconds: float, out: Path) -> Path:
+    """The audio `seconds` later than the video (silence in front, the tail cut)."""
+    samples, rate = read_audio(video)
+    k = int(round(seconds * rate))
+    late = np.concatenate([np.zeros(k, np.float32), samples[:len(samples) - k]])
+    return remux(video, late, rate, out)
+
+
+def replaced(video: Path, other: Path, out: Path) -> Path:
+    """`video` with `other`'s audio, cut or padded with silence to the same length."""
+    samples, rate = read_audio(video)
+    voice, other_rate = read_audio(other)
+    assert other_rate == rate, (other, other_rate, rate)
+    voice = np.concatenate([voice, np.zeros(max(0, len(samples) - len(voice)), np.float32)])[:len(samples)]
+    return remux(video, voice, rate, out)

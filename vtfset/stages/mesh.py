@@ -1,0 +1,139 @@
+"""The mesh stage: dense face landmarks on every crop frame, the mouth opening, audio-visual sync.
+
+The crop stage's five landmarks are the detector's on every stride-th frame and interpolated in
+between, so under fast motion they lag the face. Here MediaPipe Face Mesh (vtfset/face/mesh.py)
+measures 468 points on every frame of the 512 crop: the first frame's region is the crop's centre
+square (x `mesh.crop_margin`, eyes levelled by the five points), each next frame's comes from the
+frame before (MediaPipe's own tracking), and a frame whose face presence falls below
+`mesh.min_presence` restarts from the crop. From the mesh: the mouth opening per frame (inner lips
+over the outer eye corners), a geometric head-pose proxy, and how far the five points are from the
+mesh's on frames the detector saw and on frames it did not.
+
+The mouth opening is cross-correlated with the audio envelope (vtfset/media/sync.py) over
++-`sync.max_lag_s`: best lag, its correlation and a confidence. A clip with no sync (a voice-over,
+another speaker, the wrong audio) or a lag beyond `sync.max_offset_s` is flagged, and dropped
+when `sync.action = "drop"` (reasons no_av_sync, av_offset).
+
+Output `mesh.npz`: landmarks N x 468 x 3 (crop pixels; z relative depth on x's scale), presence N,
+measured N (the frame's face presence passed), mouth N, head_angles N x 3 (pitch, yaw, roll in
+degrees), envelope N (the audio's log RMS per frame), sync_lags and sync_curve (frames, Pearson r).
+"""
+
+from __future__ import annotations
+
+import time
+from functools import lru_cache
+from pathlib import Path
+
+import av
+import numpy as np
+
+from ..face.mesh import FaceMesh, MeshUnavailable, Roi, head_angles, mouth_opening, roi_from_five, roi_from_landmarks
+from ..media.audio import read_wav
+from ..media.sync import envelope, measure
+from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage, StageRefused
+from . import track
+
+VERSION = "1"
+OUTPUTS = {"mesh": File("mesh.npz", "npz")}
+NO_MESH = "no_face_mesh"
+# The mesh points nearest the detector's five (eye centres, nose tip, mouth corners), image order:
+# the face's right eye (on the image's left) first, as RetinaFace's landmarks.
+FIVE = ((33, 133), (263, 362), (1,), (61,), (291,))
+
+
+def five_from_mesh(points: np.ndarray) -> np.ndarray:
+    """N x 468 x 3 -> N x 5 x 2: the mesh's counterparts of the detector's five landmarks."""
+    return np.stack([points[:, list(idx), :2].mean(1) for idx in FIVE], axis=1)
+
+
+@lru_cache(maxsize=2)
+def _mesh(threads: int) -> FaceMesh:
+    """One interpreter per worker process, reused for every clip."""
+    return FaceMesh(threads)
+
+
+def prepare(config: ConfigView, workspace: Path) -> dict:
+    """Refuse the run in seconds when the model file or its runtime is missing."""
+    try:
+        _mesh(1)
+    except MeshUnavailable as e:
+        raise StageRefused(f"mesh: {e}") from None
+    return {}
+
+
+def track_mesh(frames, first_rois: list[Roi], mesh: FaceMesh, min_presence: float):
+    """Landmarks and presence for each frame, each frame's region from the frame before."""
+    points, presence, roi = [], [], None
+    for rgb, first in zip(frames, first_rois):
+        p, s = mesh.landmarks(rgb, roi or first)
+        if s < min_presence and roi is not None:  # lost: start again from the crop
+            p, s = mesh.landmarks(rgb, first)
+        points.append(p)
+        presence.append(s)
+        roi = roi_from_landmarks(p) if s >= min_presence else None
+    return np.asarray(points, np.float32).reshape(-1, 468, 3), np.asarray(presence, np.float32)
+
+
+def _frames(path: Path):
+    try:
+        with av.open(str(path)) as container:
+            for frame in container.decode(video=0):
+                yield frame.to_ndarray(format="rgb24")
+    except av.error.FFmpegError as e:
+        raise ItemError("undecodable", f"{path}: {e}") from None
+
+
+def _median(x: np.ndarray) -> float | None:
+    return round(float(np.median(x)), 4) if len(x) else None
+
+
+def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
+    crop, cfg, fps = inputs["crop"], config.mesh, config.media.fps
+    size = crop.result["size"]
+    with np.load(crop.path("arrays")) as z:
+        five = z["landmarks"]
+        detected = z["detected"] if "detected" in z.files else None
+    firsts = [roi_from_five(m, ((size - 1) / 2, (size - 1) / 2), size * cfg.crop_margin) for m in five]
+    started = time.perf_counter()
+    points, presence = track_mesh(_frames(crop.path("video")), firsts, _mesh(max(1, min(cfg.threads, budget.threads))),
+                                  cfg.min_presence)
+    mesh_s = time.perf_counter() - started
+    n = len(points)
+    if n != len(five):
+        raise ItemError("crop_ended_early", f"{crop.path('video')}: {n} frames decoded, {crop.path('arrays')} "
+                                            f"has {len(five)}")
+    measured = presence >= cfg.min_presence
+    if n == 0 or 1 - measured.mean() > cfg.max_unmeasured_share:
+        raise ItemError(NO_MESH, f"{crop.path('video')}: Face Mesh finds no face (presence < {cfg.min_presence}) "
+                                 f"on {int((~measured).sum())} of {n} frames (more than mesh.max_unmeasured_share "
+                                 f"= {cfg.max_unmeasured_share})")
+    mouth = mouth_opening(points.astype(np.float64))
+    angles = head_angles(points)
+    samples, rate = read_wav(crop.path("audio"))
+    sync, lags, curve = measure(samples, rate, mouth, fps, config.sync, valid=measured)
+    if sync.flag and config.sync.action == "drop":
+        raise ItemError(sync.flag, f"{crop.path('audio')}: {sync.message} (sync.action = \"drop\")")
+
+    # How far the detector's five points (interpolated between its runs) are from the mesh's, in
+    # face sizes (outer eye corners' distance): the error issue 13 saw under fast motion.
+    eyes = np.linalg.norm(points[:, 263, :2] - points[:, 33, :2], axis=-1)
+    error = np.linalg.norm(five - five_from_mesh(points), axis=-1).mean(1) / np.maximum(eyes, 1e-6)
+    ok = measured & np.isfinite(error)
+    seen = detected if detected is not None else np.zeros(n, bool)
+    np.savez(out / OUTPUTS["mesh"].name, landmarks=points, presence=presence, measured=measured,
+             mouth=mouth.astype(np.float32), head_angles=angles.astype(np.float32),
+             envelope=envelope(samples, rate, np.arange(n) / fps, config.sync.envelope_s).astype(np.float32),
+             sync_lags=lags.astype(np.int32), sync_curve=curve.astype(np.float32))
+    return {
+        "frames": n, "fps": fps, "measured_share": round(float(measured.mean()), 4),
+        "presence_min": round(float(presence.min()), 4), "mesh_ms_per_frame": round(1000 * mesh_s / n, 3),
+        "detected_share": None if detected is None else round(float(detected.mean()), 4),
+        "five_point_error": {"detected": _median(error[ok & seen]), "interpolated": _median(error[ok & ~seen])},
+        "mouth": {"median": round(float(np.median(mouth)), 4), "p95": round(float(np.percentile(mouth, 95)), 4)},
+        "sync": sync.record(), "flags": [sync.flag] if sync.flag else [],
+    }
+
+
+STAGE = Stage(name="mesh", version=VERSION, run=run, config=("media", "mesh", "sync"), after=("crop",),
+              items=track.CLIPS, outputs=OUTPUTS, resources=Resources(threads=1, memory_mb=512), prepare=prepare)
