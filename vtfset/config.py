@@ -116,6 +116,41 @@ class CropConfig:
 
 
 @dataclass(frozen=True)
+class MeshConfig:
+    """Dense face landmarks (MediaPipe Face Mesh) on every crop frame and the mouth opening (the mesh stage)."""
+
+    crop_margin: float = _opt(1.2, "the first frame's mesh input is a square of the crop's side x this about its "
+                                   "centre (Face Mesh wants ~1.5 face boxes; the crop is 1.25)", min=0.5, max=3.0)
+    min_presence: float = _opt(0.5, "Face Mesh's face presence below which a frame's tracked region restarts from "
+                                    "the crop; still below: the frame counts as unmeasured", min=0.0, max=1.0)
+    max_unmeasured_share: float = _opt(0.5, "drop a clip (reason no_face_mesh) when more of its frames than this "
+                                            "have no face by Face Mesh", min=0.0, max=1.0)
+    threads: int = _opt(1, "LiteRT threads per worker (one 192x192 face is ~2 ms on one core)", min=1, max=64,
+                        speed=True)
+
+
+@dataclass(frozen=True)
+class SyncConfig:
+    """Audio-visual sync: mouth opening against the audio envelope (the mesh stage; docs/media.md)."""
+
+    max_lag_s: float = _opt(0.5, "lags searched, +- seconds", min=0.05, max=5.0)
+    envelope_s: float = _opt(0.02, "window of the audio's RMS envelope around each frame, seconds", min=0.005,
+                             max=1.0)
+    detrend_s: float = _opt(1.0, "moving mean removed from both signals first (slow drifts never correlate)",
+                            min=0.0, max=30.0)
+    min_overlap_s: float = _opt(1.0, "fewest seconds of overlap a lag's correlation needs", min=0.1, max=60.0)
+    min_correlation: float = _opt(0.45, "peak correlation below which the clip has no sync (flag no_av_sync; the "
+                                        "synthetic corpus: 0.51-0.59 in sync, 0.32 with another voice)",
+                                  min=-1.0, max=1.0)
+    min_confidence: float = _opt(1.5, "peak over the curve's median in robust spreads below which the clip has no "
+                                      "sync (flag no_av_sync)", min=0.0, max=100.0)
+    max_offset_s: float = _opt(0.1, "a best lag further from 0 flags av_offset (the synthetic corpus's mouth is "
+                                    "70 ms late by design)", min=0.0, max=5.0)
+    action: str = _opt("keep", "a flagged clip is kept with its flag, or dropped (ItemError with the flag as its "
+                               "reason)", choices=("keep", "drop"))
+
+
+@dataclass(frozen=True)
 class EncodeConfig:
     pack: str = _opt("standin", "model pack: 'standin' (bundled) or a pack folder, relative to the recipe file",
                      path_unless=("standin",))
@@ -242,6 +277,8 @@ class PipelineConfig:
     media: MediaConfig = field(default_factory=MediaConfig)
     track: TrackConfig = field(default_factory=TrackConfig)
     crop: CropConfig = field(default_factory=CropConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+    sync: SyncConfig = field(default_factory=SyncConfig)
     encode: EncodeConfig = field(default_factory=EncodeConfig)
     smooth: SmoothConfig = field(default_factory=SmoothConfig)
     identity: IdentityConfig = field(default_factory=IdentityConfig)

@@ -8,12 +8,13 @@ from pathlib import Path
 from ..runner import Result, Stage, done_items
 from ..runner.session import load_workspace
 from ..workspace import Workspace
-from . import crop, encode, probe, smooth, track
+from . import crop, encode, mesh, probe, smooth, track
 
 RECIPE: list[Stage] = [
     probe.STAGE,
     track.STAGE,
     crop.STAGE,
+    mesh.STAGE,      # per clip: dense landmarks, mouth opening, audio-visual sync
     encode.STAGE,
     smooth.STAGE,
 ]
