@@ -18,7 +18,7 @@ def astronaut_videos(tmp_path_factory):
 @pytest.fixture(scope="session")
 def cropped(tmp_path_factory):
     """Two short videos taken through probe..smooth once with a tiny named encoder; tests copy the
-    workspace."""
+    workspace (and run on with --until smooth)."""
     from encoder_fixtures import make_pack, named_encoder
     from pipeline_fixtures import RECIPE
     from vtfset.cli import main
@@ -32,5 +32,5 @@ def cropped(tmp_path_factory):
     pack = make_pack(root / "pack-named", named_encoder(root / "named.onnx"))
     (root / "recipe.toml").write_text(RECIPE.format(pack=pack))
     assert main(["run", "--pipeline", str(root / "recipe.toml"), "--manifest", str(root / "manifest.csv"),
-                 "--workdir", str(root / "work")]) == 0
+                 "--workdir", str(root / "work"), "--until", "smooth"]) == 0
     return root

@@ -20,7 +20,7 @@ def run_with(root: Path, tmp: Path, pack: Path) -> tuple[int, Workspace]:
     shutil.copytree(root / "work", work)
     recipe = tmp / "recipe.toml"
     recipe.write_text(RECIPE.format(pack=pack))
-    code = main(["run", "--pipeline", str(recipe), "--manifest", str(root / "manifest.csv"), "--workdir", str(work)])
+    code = main(["run", "--pipeline", str(recipe), "--manifest", str(root / "manifest.csv"), "--workdir", str(work), "--until", "smooth"])
     return code, Workspace(work)
 
 
@@ -87,7 +87,7 @@ def test_model_missing_the_contract_is_refused_before_any_clip(cropped, tmp_path
     shutil.rmtree(work / "encode")
     recipe = tmp_path / "recipe.toml"
     recipe.write_text(RECIPE.format(pack=pack))
-    code = main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work)])
+    code = main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work), "--until", "smooth"])
     err = capsys.readouterr().err
     assert code == 2
     assert "output 'exp': shape [2, 10], expected ['N', 50]" in err and "output 'detail': missing" in err
@@ -122,7 +122,7 @@ def test_crop_video_that_ends_early_fails_that_clip_only(cropped, tmp_path):
     video.write_bytes(video.read_bytes()[: video.stat().st_size // 3])
     recipe = tmp_path / "recipe.toml"
     recipe.write_text(RECIPE.format(pack=cropped / "pack-named"))
-    assert main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work)]) == 1
+    assert main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work), "--until", "smooth"]) == 1
     assert ws.failure("encode", first)["reason"] in ("crop_ended_early", "undecodable")
     assert ws.record("encode", second) is not None
 
@@ -144,7 +144,8 @@ def test_models_check_reports_good_and_bad_models(tmp_path, capsys):
 def test_status_reports_the_encode_stage(cropped, capsys):
     assert main(["status", str(cropped / "work"), "--json"]) == 0
     stages = json.loads(capsys.readouterr().out)["stages"]
-    assert list(stages) == stage_names()
+    names = stage_names()
+    assert list(stages) == names[:names.index("smooth") + 1]  # the stages the run asked for
     assert stages["encode"]["outputs"]["coefficients"]["kind"] == "npz"
     assert stages["smooth"]["done"] == stages["encode"]["done"] == stages["crop"]["done"] > 0
 
@@ -157,7 +158,7 @@ def test_int8_variant_is_calibrated_on_crops_and_selectable(cropped, tmp_path):
     shutil.copytree(cropped / "work", work)
     recipe = tmp_path / "recipe.toml"
     recipe.write_text(RECIPE.format(pack=pack).replace("batch_size = 16", "batch_size = 16\nprecision = \"int8\""))
-    assert main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work)]) == 0
+    assert main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work), "--until", "smooth"]) == 0
     ws, ref = Workspace(work), Workspace(cropped / "work")
     clip = clips(ws)[0]
     assert ws.record("encode", clip)["result"]["precision"] == "int8"

@@ -35,8 +35,7 @@ def model():
 
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory):
-    dirs = write_fixture_clip(tmp_path_factory.mktemp("clip"), FixtureClip(frames=10, size=SIZE))
-    return ClipFiles.from_stage_dirs("fixture-clip", dirs["crop"], dirs["encode"], dirs["smooth"], subject="s1")
+    return write_fixture_clip(tmp_path_factory.mktemp("clip"), FixtureClip(frames=10, size=SIZE), subject="s1")
 
 
 def copy_clip(clip: ClipFiles, folder, **changes) -> ClipFiles:

@@ -172,7 +172,7 @@ def test_smooth_runs_on_the_encoded_clips_and_reruns_alone(cropped, tmp_path):
     shutil.copytree(cropped / "work", work)
     recipe = tmp_path / "recipe.toml"
     recipe.write_text(RECIPE.format(pack=cropped / "pack-named") + "[smooth]\ncentred = true\n")
-    assert main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work)]) == 0
+    assert main(["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work), "--until", "smooth"]) == 0
     again = Workspace(work)
     rerun = {e["stage"] for e in again.events() if e["event"] == "start" and e["run"] == again.record("smooth", clip)["run"]}
     assert rerun == {"smooth"}

@@ -18,7 +18,7 @@ from .manifest import ManifestError, load_manifest
 from .recipes import recipe_path
 from .runner import Interrupted, RunRefused, StageRefused, cores, pipeline_status
 from .runner.session import load_workspace, run_recipe
-from .stages import RECIPE, finished_outputs, stage_names
+from .stages import RECIPE, finished, finished_outputs, stage_names
 from .bench import KINDS as BENCH_KINDS
 from .atomic import dumps
 from .workspace import Workspace, WorkspaceError
@@ -60,18 +60,32 @@ def _check_workers(workers: int | None) -> None:
                        f"({MAX_WORKERS_PER_CORE} x the {cores()} cores this process may use)")
 
 
+def _check_ray(workers: int | None) -> None:
+    """Before anything is read or written: Ray installed, and no local-pool option given with it."""
+    from .runner.ray import RayMissing, require_ray
+
+    try:
+        require_ray()
+    except RayMissing as e:
+        raise CliError(str(e)) from None
+    if workers is not None:
+        raise CliError(f"--workers {workers} sizes the local process pool; under --executor ray the cluster's "
+                       "CPUs and each stage's declared resources decide how many items run at once")
+
+
 def execute(pipeline: Path, manifest: Path, workdir: Path, workers: int | None, until: str | None,
-            claim: bool = True) -> dict:
+            claim: bool = True, executor: str = "local", address: str | None = None) -> dict:
+    if executor == "ray":
+        _check_ray(workers)
     config = load_config(pipeline)
     videos = load_manifest(manifest)  # refuses before the workspace is touched
     if until is not None and until not in stage_names():
         raise CliError(f"--until {until!r}: unknown stage, expected one of {', '.join(stage_names())}")
     _check_workers(workers)
-    if claim:
-        Workspace(workdir).check_claimable()
     ws = Workspace(workdir)
     try:
-        summary = run_recipe(RECIPE, config, videos, workdir, workers, until=until,
+        summary = run_recipe(RECIPE, config, videos, workdir, workers, until=until, claim=claim,
+                             executor=executor, address=address,
                              sources={"pipeline_file": str(pipeline), "manifest_file": str(manifest)},
                              announce=lambda text: _say(f"vtfset {__version__}: {text} (from {manifest}, {pipeline})"))
     except RunRefused as e:
@@ -86,7 +100,10 @@ def _failed(summary: dict) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    summary = execute(Path(args.pipeline), Path(args.manifest), Path(args.workdir), args.workers, args.until)
+    if args.address is not None and args.executor != "ray":
+        raise CliError("--address names a Ray cluster; it needs --executor ray")
+    summary = execute(Path(args.pipeline), Path(args.manifest), Path(args.workdir), args.workers, args.until,
+                      executor=args.executor, address=args.address)
     _say(f"status: vtfset status {args.workdir}")
     failed = _failed(summary)
     if failed and not args.allow_failures:
@@ -121,7 +138,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
         write_corpus(manifest.parent, CorpusConfig(subjects=3, utterances=2, seconds=(2.5, 3.5)),
                      progress=lambda vid, seconds: _say(f"  {vid}: {seconds:.1f} s"))
     execute(recipe_path("demo"), manifest, workdir, args.workers, None, claim=False)
-    _say(f"demo done. outputs: {workdir.resolve()}   status: vtfset status {workdir} --json")
+    datasets = finished_outputs(workdir, "stats", "table")
+    if datasets:
+        _say(f"\ndataset {datasets[0].parent} (vtfset shards validate {workdir}):\n{datasets[0].read_text()}")
+    _say(f"demo done. outputs: {workdir.resolve()}   status: vtfset status {workdir} --json\n"
+         f"review the clips: vtfset qa serve {workdir}   (then open http://127.0.0.1:8765/)")
     return 0
 
 
@@ -200,6 +221,75 @@ def cmd_models_quantize(args: argparse.Namespace) -> int:
     return 0
 
 
+def _dataset_root(path: str) -> Path:
+    """A dataset folder, or a workspace whose stats stage finished one."""
+    root = Path(path)
+    if Workspace(root).is_workspace():
+        folders = finished_outputs(root, "stats", "index")
+        if not folders:
+            raise CliError(f"{root}: the workspace has no finished dataset yet; run the pipeline through stats")
+        return folders[0].parent
+    if not (root / "index.json").is_file():
+        raise CliError(f"{root}: no index.json (expected a dataset folder, e.g. W/stats/dataset, or a workspace)")
+    return root
+
+
+def cmd_shards_validate(args: argparse.Namespace) -> int:
+    from .dataset.validate import iter_problems
+
+    root = _dataset_root(args.dir)
+    problems = 0
+    for problem in iter_problems(root):
+        problems += 1
+        _say(str(problem))
+    _say(f"{root}: {'no problems' if not problems else f'{problems} problem(s)'}")
+    return 1 if problems else 0
+
+
+def cmd_stats(args: argparse.Namespace) -> int:
+    from .dataset.stats import dataset_stats, to_markdown
+
+    root = _dataset_root(args.dir)
+    stats = dataset_stats(root, name=args.name)
+    print(dumps(stats, indent=2) if args.format == "json" else to_markdown(stats))
+    return 0
+
+
+def _clips_index(workdir: str) -> list[dict]:
+    from .qa.server import NoRenderRecords, clip_entry
+
+    renders = finished(workdir, "render")
+    if not renders:
+        raise NoRenderRecords(f"{workdir}: no finished render records; run the pipeline through the render stage "
+                              f"first (vtfset run ... --until render)")
+    return [clip_entry(clip, result.result, str(result.dir.relative_to(Path(workdir).resolve())),
+                       result.result.get("subject")) for clip, result in sorted(renders.items())]
+
+
+def cmd_qa_serve(args: argparse.Namespace) -> int:
+    import getpass
+
+    from .qa.server import serve
+
+    index = _clips_index(args.workdir)
+    reviewer = args.reviewer or getpass.getuser()
+    _say(f"reviewing {len(index)} clip(s) of {args.workdir} as {reviewer}: http://{args.host}:{args.port}/ "
+         "(Ctrl-C stops the server; decisions are saved as they are made)")
+    serve(Path(args.workdir), index, host=args.host, port=args.port, reviewer=reviewer)
+    return 0
+
+
+def cmd_qa_export(args: argparse.Namespace) -> int:
+    from .qa.decisions import decisions_path, export, load_decisions, write_export
+
+    index = _clips_index(args.workdir)
+    lists = export(load_decisions(decisions_path(args.workdir)), [e["clip"] for e in index])
+    out = write_export(Path(args.out) if args.out else Path(args.workdir) / "qa" / "export.json", lists)
+    _say(f"{out}: " + ", ".join(f"{len(v)} {k}" for k, v in lists.items()) +
+         "; the shard stage leaves rejected clips out on the next `vtfset run`")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
@@ -215,8 +305,11 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--pipeline", required=True, help="recipe TOML, e.g. pipelines/vtfset.toml")
     r.add_argument("--manifest", required=True, help="CSV or JSONL manifest (see manifests/README.md)")
     r.add_argument("--workdir", required=True, help="workspace folder (created if missing)")
-    r.add_argument("--executor", choices=["local"], default="local",
-                   help="where items run (only the local process pool is built; Ray is not yet)")
+    r.add_argument("--executor", choices=["local", "ray"], default="local",
+                   help="where items run: local process pool, or a Ray cluster (docs/distributed.md)")
+    r.add_argument("--address", default=None,
+                   help="Ray cluster address for --executor ray (host:6379, ray://host:10001, auto; "
+                        "default: RAY_ADDRESS, a cluster started on this machine, else a new local one)")
     r.add_argument("--workers", type=int, default=None, help="worker processes (default: the recipe's, 0 = cores)")
     r.add_argument("--until", default=None, help=f"last stage to run ({', '.join(stage_names())})")
     r.add_argument("--allow-failures", action="store_true",
@@ -267,6 +360,34 @@ def build_parser() -> argparse.ArgumentParser:
     mq.add_argument("--frames", type=int, default=256, help="calibration frames")
     mq.set_defaults(fn=cmd_models_quantize)
 
+    q = sub.add_parser("qa", help="the QA review browser and its decisions")
+    qa = q.add_subparsers(dest="qa_command", required=True)
+    qs = qa.add_parser("serve", help="serve the review page for a workspace (binds 127.0.0.1 unless --host)")
+    qs.add_argument("workdir")
+    qs.add_argument("--port", type=int, default=8765)
+    qs.add_argument("--host", default="127.0.0.1")
+    qs.add_argument("--reviewer", default=None, help="name saved with each decision (default: the OS user)")
+    qs.set_defaults(fn=cmd_qa_serve)
+    qe = qa.add_parser("export", help="write the accepted / rejected / unreviewed lists")
+    qe.add_argument("workdir")
+    qe.add_argument("--out", default=None, help="JSON file (default W/qa/export.json)")
+    qe.set_defaults(fn=cmd_qa_export)
+
+    sh = sub.add_parser("shards", help="check a dataset's shards")
+    shards = sh.add_subparsers(dest="shards_command", required=True)
+    sv = shards.add_parser("validate", help="checksums, schema, shapes, audio length, NaN, duplicates, leaks")
+    sv.add_argument("dir", help="a dataset folder (W/stats/dataset) or a workspace")
+    sv.set_defaults(fn=cmd_shards_validate)
+    st = sub.add_parser("stats", help="a dataset's Table 1 row, per-split counts and histograms")
+    st.add_argument("dir", help="a dataset folder (W/stats/dataset) or a workspace")
+    st.add_argument("--format", choices=["md", "json"], default="md")
+    st.add_argument("--name", default=None, help="the dataset's name in the table")
+    st.set_defaults(fn=cmd_stats)
+
+    from .trainer.commands import add_commands as add_trainer_commands
+
+    add_trainer_commands(sub)
+
     b = sub.add_parser("bench", help="speed and memory benchmarks (figures in docs/benchmarks.md)")
     b.add_argument("kind", choices=list(BENCH_KINDS), help="what to measure")
     b.add_argument("--json", action="store_true")
@@ -277,9 +398,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from .dataset.split import SplitError
+    from .qa.server import ClipsIndexError
+    from .trainer.errors import TrainerError
+
     args = build_parser().parse_args(argv)
     try:
-        return args.fn(args)
+        return (getattr(args, "fn", None) or args.func)(args)
     except ManifestError as e:
         print(f"error: manifest {e.path} has {len(e.problems)} problem(s); nothing was written", file=sys.stderr)
         for problem in e.problems:
@@ -288,7 +413,8 @@ def main(argv: list[str] | None = None) -> int:
     except StageRefused as e:
         print(f"error: {e}\nfinished work is kept; fix the cause and run again", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except (ConfigError, CliError, WorkspaceError, FileNotFoundError) as e:
+    except (ConfigError, CliError, WorkspaceError, FileNotFoundError, ClipsIndexError, TrainerError,
+            SplitError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (Interrupted, KeyboardInterrupt):

@@ -210,6 +210,58 @@ class SmoothConfig:
 
 
 @dataclass(frozen=True)
+class FlagThresholds:
+    """A QA metric past its threshold raises the flag of the same name (set on the demo corpus, where the
+    fit is known to be good, and on the failures review is meant to catch)."""
+
+    landmark_error: float = _opt(0.06, "mean over frames of the model's 5 points vs the detected ones, in face "
+                                       "sizes", min=0.0, max=10.0)
+    landmark_error_frame: float = _opt(0.12, "one frame's landmark error that counts as a bad frame", min=0.0,
+                                       max=10.0)
+    bad_frame_share: float = _opt(0.10, "share of bad frames that flags the clip", min=0.0, max=1.0)
+    jitter: float = _opt(0.004, "smoothed on-screen jitter of the model's 5 points, face sizes per frame^2",
+                         min=0.0, max=10.0)
+    face_size_px: float = _opt(96.0, "median face box side in source pixels (below: flagged)", min=0.0, max=8192.0)
+    detection_score: float = _opt(0.85, "mean detector score over the clip (below: flagged)", min=0.0, max=1.0)
+    interpolated_share: float = _opt(0.35, "share of frames in detection gaps longer than the detector's stride",
+                                     min=0.0, max=1.0)
+    identity_spread: float = _opt(0.25, "median absolute deviation of shape coefficients over the clip's frames",
+                                  min=0.0, max=100.0)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """QA renders: the fitted head over the crops on sampled frames, a contact sheet, a trajectory plot."""
+
+    sample_frames: int = _opt(8, "evenly spaced frames per clip on the contact sheet", min=0, max=1000)
+    worst_frames: int = _opt(4, "plus the worst frames by the per-frame QA score", min=0, max=1000)
+    worst_min_gap_s: float = _opt(0.25, "worst frames at least this far apart, so one bad moment is one frame",
+                                  min=0.0, max=60.0)
+    full_video: bool = _opt(False, "also render every frame into an H.264 overlay video with the clip's audio "
+                                   "(about 3x the stage's time)")
+    image_format: str = _opt("png", "frame panels and contact sheet", choices=("png", "jpeg"))
+    jpeg_quality: int = _opt(90, "JPEG quality", min=1, max=100)
+    frame_images: bool = _opt(True, "keep each sampled frame's three panels at full crop size")
+    keep_displacement: bool = _opt(False, "keep each sampled frame's UV displacement map as float EXR")
+    sheet_panel_px: int = _opt(224, "side of one panel on the contact sheet", min=16, max=2048)
+    sheet_columns: int = _opt(2, "sampled frames per row of the sheet (each three panels wide)", min=1, max=64)
+    overlay_alpha: float = _opt(0.6, "opacity of the rendered head over the crop", min=0.0, max=1.0)
+    detail_albedo: float = _opt(0.5, "grey of the detail render (DECA shows detail on a grey head)", min=0.0,
+                                max=1.0)
+    detail_gain: float = _opt(1.0, "displacement scale in the detail render (1 = the decoder's own metres)",
+                              min=0.0, max=100.0)
+    detail_subdivisions: int = _opt(2, "each level splits every triangle in four, so vertices sample the "
+                                       "displacement map finely", min=0, max=4)
+    video_crf: int = _opt(20, "H.264 quality of the overlay video", min=0, max=51)
+    plot_dpi: int = _opt(100, "resolution of the trajectory plot", min=20, max=600)
+    thresholds: FlagThresholds = field(default_factory=FlagThresholds)
+
+    def _check(self, where: str) -> None:
+        if self.sample_frames + self.worst_frames == 0:
+            raise ConfigError(f"{where}sample_frames, worst_frames: both 0, expected at least one frame to show")
+
+
+@dataclass(frozen=True)
 class IdentityConfig:
     """A subject's identity (shape, tex) from all its clips, and clips far from it flagged."""
 
@@ -281,6 +333,7 @@ class PipelineConfig:
     sync: SyncConfig = field(default_factory=SyncConfig)
     encode: EncodeConfig = field(default_factory=EncodeConfig)
     smooth: SmoothConfig = field(default_factory=SmoothConfig)
+    render: RenderConfig = field(default_factory=RenderConfig)
     identity: IdentityConfig = field(default_factory=IdentityConfig)
     split: SplitConfig = field(default_factory=SplitConfig)
     shard: ShardConfig = field(default_factory=ShardConfig)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-KINDS = ("media", "encoder", "accuracy")
+KINDS = ("media", "encoder", "accuracy", "render")
 
 
 def main(kind: str, as_json: bool, folder: Path, repeats: int) -> int:
@@ -18,6 +18,10 @@ def main(kind: str, as_json: bool, folder: Path, repeats: int) -> int:
         from .accuracy import accuracy_text, bench_accuracy
 
         result, text = bench_accuracy(folder), accuracy_text
+    elif kind == "render":
+        from ..qa.bench import bench_render, render_text
+
+        result, text = bench_render(), render_text
     elif kind == "encoder":
         from .encoder import bench_encoder, encoder_text
 

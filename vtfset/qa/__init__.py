@@ -2,7 +2,7 @@
 overlay videos) and the review browser's (decision log, local web server).
 
     model = RenderModel.from_pack(load_pack("standin"))
-    record = render_clip(ClipFiles.from_stage_dirs(clip, crop_dir, encode_dir, smooth_dir), model, RenderConfig(), out)
+    record = render_clip(ClipFiles(clip, crop_video, crop_arrays, raw, smoothed, audio), model, RenderConfig(), out)
     index = [clip_entry(clip, record, "render/" + clip)]
     serve(workspace_root, index, port=8765, reviewer="ana")
     lists = export(load_decisions(decisions_path(workspace_root)), clip_ids)

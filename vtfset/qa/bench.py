@@ -17,7 +17,7 @@ import numpy as np
 
 from .config import RenderConfig
 from .fixture import FixtureClip, write_fixture_clip
-from .inputs import ClipFiles, load_clip
+from .inputs import load_clip
 from .metrics import crop_view
 from .panels import PanelRenderer, RenderModel
 from .render import render_clip
@@ -33,8 +33,7 @@ def bench_render(model: RenderModel | None = None, size: int = 512, repeats: int
     config = config or RenderConfig()
     with tempfile.TemporaryDirectory(prefix="vtfset-bench-render-") as tmp:
         fixture = FixtureClip(frames=max(3, round(clip_seconds * 30)), size=size)
-        dirs = write_fixture_clip(Path(tmp) / "clip", fixture)
-        files = ClipFiles.from_stage_dirs("bench", dirs["crop"], dirs["encode"], dirs["smooth"])
+        files = write_fixture_clip(Path(tmp) / "clip", fixture, clip_id="bench")
         arrays = load_clip(files)
         crop = np.zeros((size, size, 3), dtype=np.uint8)
         sm = arrays.smoothed
@@ -65,3 +64,10 @@ def bench_render(model: RenderModel | None = None, size: int = 512, repeats: int
         "sampled_frames": len(record["sampled"]), "seconds_per_clip": round(clip_s, 2),
         "sample_frames": config.sample_frames, "worst_frames": config.worst_frames,
     }
+
+
+def render_text(result: dict) -> str:
+    return (f"renders at {result['size']}: overlay {result['overlay_renders_per_s']}/s, detail "
+            f"{result['detail_renders_per_s']}/s ({result['frames_per_s']} sampled frames/s); render stage: "
+            f"{result['seconds_per_clip']} s per {result['clip_seconds']} s clip at the default sampling "
+            f"({result['sampled_frames']} frames)")

@@ -22,6 +22,7 @@ from vtfset.heads.standin_detail import N_DETAIL
 from vtfset.media.audio import write_wav
 from vtfset.synth.scene import sample_light
 
+from .inputs import ClipFiles
 from .metrics import crop_view, model_landmarks, project
 
 
@@ -42,12 +43,14 @@ def _crop224_from_crop(size: int) -> np.ndarray:
     return np.array([[r, 0, 0.5 * r - 0.5], [0, r, 0.5 * r - 0.5], [0, 0, 1]])
 
 
-def write_fixture_clip(folder: str | Path, spec: FixtureClip = FixtureClip(), standin: Standin | None = None) -> dict[str, Path]:
-    """Write crop/, encode/, smooth/ item folders for one clip under folder; returns their paths."""
+def write_fixture_clip(folder: str | Path, spec: FixtureClip = FixtureClip(), standin: Standin | None = None,
+                       clip_id: str = "fixture-clip", subject: str | None = None) -> ClipFiles:
+    """Write one clip's inputs of the render stage (crop video and arrays, audio, raw and smoothed
+    coefficients, as those stages lay them out) into folder; returns them as ClipFiles."""
     folder = Path(folder)
-    dirs = {name: folder / name for name in ("crop", "encode", "smooth")}
-    for d in dirs.values():
-        d.mkdir(parents=True, exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
+    files = ClipFiles(clip_id, folder / "crop.mp4", folder / "crop.npz", folder / "raw.npz", folder / "smoothed.npz",
+                      folder / "audio.wav", subject=subject)
     standin = standin or load_standin()
     head = standin.head
     rng = np.random.default_rng(spec.seed)
@@ -81,7 +84,7 @@ def write_fixture_clip(folder: str | Path, spec: FixtureClip = FixtureClip(), st
 
     background = np.zeros((spec.size, spec.size, 3), dtype=np.uint8)
     background[..., 1] = np.linspace(60, 140, spec.size, dtype=np.uint8)[None]
-    with HeadRenderer(head.faces) as renderer, av.open(str(dirs["crop"] / "crop.mp4"), "w") as container:
+    with HeadRenderer(head.faces) as renderer, av.open(str(files.crop_video), "w") as container:
         stream = container.add_stream("libx264", rate=Fraction(spec.fps).limit_denominator(1001))
         stream.width = stream.height = spec.size
         stream.pix_fmt = "yuv420p"
@@ -97,13 +100,13 @@ def write_fixture_clip(folder: str | Path, spec: FixtureClip = FixtureClip(), st
                 container.mux(packet)
         for packet in stream.encode():
             container.mux(packet)
-    np.savez(dirs["crop"] / "crop.npz", transform=transform, landmarks=detected.astype(np.float32),
+    np.savez(files.crop_arrays, transform=transform, landmarks=detected.astype(np.float32),
              box=box.astype(np.float32), frame_index=np.arange(n, dtype=np.int32), time=t)
     samples = round(n / spec.fps * spec.sample_rate)
     tone = 0.2 * np.sin(2 * np.pi * 180 * np.arange(samples) / spec.sample_rate) * (np.arange(samples) % 4000 < 2500)
-    write_wav(dirs["crop"] / "audio.wav", tone.astype(np.float32), spec.sample_rate)
+    write_wav(files.audio, tone.astype(np.float32), spec.sample_rate)
     extra = {"crop224_from_crop": m224, "crop224_from_source": np.einsum("ij,njk->nik", m224, transform)}
-    np.savez(dirs["encode"] / "coefficients.npz", **raw, **extra)
-    np.savez(dirs["smooth"] / "smoothed.npz", **coefficients, **extra, identity_shape=coefficients["shape"][0],
+    np.savez(files.raw, **raw, **extra)
+    np.savez(files.smoothed, **coefficients, **extra, identity_shape=coefficients["shape"][0],
              identity_tex=coefficients["tex"][0])
-    return dirs
+    return files

@@ -35,23 +35,14 @@ class ClipFiles:
     """
 
     clip_id: str
-    crop_video: Path  # crop/<clip>/crop.mp4
-    crop_arrays: Path  # crop/<clip>/crop.npz
-    raw: Path  # encode/<clip>/coefficients.npz
-    smoothed: Path  # smooth/<clip>/smoothed.npz
-    audio: Path | None = None  # crop/<clip>/audio.wav
-    tracks: Path | None = None  # track/<video>/tracks.npz
+    crop_video: Path  # the crop stage's video
+    crop_arrays: Path  # its arrays (transform, landmarks, box, frame_index, time)
+    raw: Path  # the encode stage's coefficients
+    smoothed: Path  # the smooth stage's
+    audio: Path | None = None  # the crop stage's audio
+    tracks: Path | None = None  # the track stage's tracks
     track: int | None = None
     subject: str | None = None
-
-    @classmethod
-    def from_stage_dirs(cls, clip_id: str, crop: Path, encode: Path, smooth: Path, *,
-                        tracks: Path | None = None, track: int | None = None,
-                        subject: str | None = None) -> ClipFiles:
-        """The files under each stage's item folder, by the names those stages write."""
-        crop, encode, smooth = Path(crop), Path(encode), Path(smooth)
-        return cls(clip_id, crop / "crop.mp4", crop / "crop.npz", encode / "coefficients.npz",
-                   smooth / "smoothed.npz", crop / "audio.wav", tracks, track, subject)
 
 
 @dataclass(frozen=True)

@@ -2,7 +2,7 @@
 sheet, the trajectory plot and, optionally, a full overlay video.
 
     model = RenderModel.from_pack(load_pack("standin"))
-    result = render_clip(ClipFiles.from_stage_dirs(clip, crop_dir, encode_dir, smooth_dir), model,
+    result = render_clip(ClipFiles(clip, crop_video, crop_arrays, raw, smoothed, audio), model,
                          RenderConfig(), out_dir)
 
 Frames are chosen from the metrics before any pixel is decoded (evenly spaced, plus the worst by

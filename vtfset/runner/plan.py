@@ -19,7 +19,7 @@ from ..manifest import Video
 from ..manifest import SAFE_ID, SAFE_ID_TEXT
 from ..workspace import Workspace, WorkspaceError
 from .fingerprint import item_fingerprint
-from .stage import DATASET, FACT, FACTS, ConfigView, Item, Listed, PerClip, PerGroup, PerVideo, Result, Stage
+from .stage import DATASET, DIR, FACT, FACTS, ConfigView, Item, Listed, PerClip, PerGroup, PerVideo, Result, Stage
 
 DONE, FAILED, PENDING, BLOCKED = "done", "failed", "pending", "blocked"
 
@@ -203,7 +203,8 @@ class Planner:
 
     def _files_present(self, stage: Stage, item: Item) -> bool:
         folder = self.ws.item_dir(stage.name, item.id)
-        return all((folder / f.name).is_file() for f in stage.outputs.values() if f.required)
+        return all(((folder / f.name).is_dir() if f.kind == DIR else (folder / f.name).is_file())
+                   for f in stage.outputs.values() if f.required)
 
     def retire(self, plan: StagePlan, run: str) -> list[str]:
         """Move aside the finished items of `plan`'s stage that nothing lists any more: clips a video's

@@ -18,20 +18,36 @@ from .stage import Stage
 
 def run_recipe(stages: list[Stage], config: PipelineConfig, videos: list[Video], workdir: str | Path,
                workers: int | None = None, until: str | None = None, stream=None,
-               sources: dict | None = None, announce: Callable[[str], None] | None = None) -> dict:
-    """Run `stages` over `videos` into `workdir` on the local executor; returns run_stages' summary.
-    `sources` (recipe and manifest file names) go into the workspace snapshot."""
+               sources: dict | None = None, announce: Callable[[str], None] | None = None,
+               claim: bool = True, executor: str = "local", address: str | None = None) -> dict:
+    """Run `stages` over `videos` into `workdir` on the `executor` ("local" or "ray", see
+    make_executor); returns run_stages' summary.
+    `sources` (recipe and manifest file names) go into the workspace snapshot. `claim=False`: the
+    caller checked the folder itself before putting its own input into it (the demo)."""
     ws = Workspace(workdir)
-    ws.check_claimable()
+    if claim:
+        ws.check_claimable()
     with ws.lock():
         ws.save_snapshot({"vtfset_version": __version__, "config": config.to_dict(), "updated": time.time(),
                           "until": until, **(sources or {})},
                          [v.to_dict() for v in videos])
-        with LocalExecutor(workers if workers is not None else config.runner.workers) as executor:
+        with make_executor(executor, workers if workers is not None else config.runner.workers, address) as ex:
             if announce is not None:
-                announce(f"{len(videos)} video(s), recipe {config.name!r}, {executor.workers} worker(s), "
-                         f"workspace {ws.root}")
-            return run_stages(stages, config, videos, ws, executor, until=until, stream=stream)
+                where = ex.describe() if hasattr(ex, "describe") else f"{ex.workers} worker(s)"
+                announce(f"{len(videos)} video(s), recipe {config.name!r}, {where}, workspace {ws.root}")
+            return run_stages(stages, config, videos, ws, ex, until=until, stream=stream)
+
+
+def make_executor(kind: str, workers: int = 0, address: str | None = None):
+    """"local": a process pool of `workers` on this machine; "ray": the Ray cluster at `address`
+    (Ray is an optional extra, imported only here, so the local path never needs it)."""
+    if kind == "ray":
+        from .ray import RayExecutor
+
+        return RayExecutor(address)
+    if kind != "local":
+        raise ValueError(f"executor {kind!r}: expected local or ray")
+    return LocalExecutor(workers)
 
 
 def load_workspace(root: str | Path) -> tuple[Workspace, PipelineConfig, list[Video], dict]:

@@ -64,7 +64,7 @@ class File:
     """One file a stage writes into each item's folder. Downstream code asks for it by role."""
 
     name: str
-    kind: str  # what it holds: "video/mp4", "audio/wav", "npz", "image/png", "tar", "json", ...
+    kind: str  # what it holds: "video/mp4", "audio/wav", "npz", "image/png", "json", ..., or DIR (a folder)
     required: bool = True  # an optional file (a full overlay video) may be absent from finished work
 
 
@@ -127,6 +127,7 @@ class Listed:
 
 ItemKind = Union[PerVideo, PerClip, PerGroup, Listed]
 DATASET = "dataset"  # the id of the one item of a whole-dataset stage
+DIR = "dir"  # the kind of a declared output that is a folder (shards, frame images)
 FACTS, FACT = "facts", "fact"  # per-item inputs from `prepare` (see Stage.prepare)
 
 

@@ -8,15 +8,21 @@ from pathlib import Path
 from ..runner import Result, Stage, done_items
 from ..runner.session import load_workspace
 from ..workspace import Workspace
-from . import crop, encode, mesh, probe, smooth, track
+from . import crop, encode, identity, mesh, probe, render, review, shard, smooth, split, stats, track
 
 RECIPE: list[Stage] = [
-    probe.STAGE,
-    track.STAGE,
-    crop.STAGE,
+    probe.STAGE,     # per video: media facts
+    track.STAGE,     # per video: shot cuts, face tracks, clips
+    crop.STAGE,      # per clip: 512x512 30 fps crops, 16 kHz audio
     mesh.STAGE,      # per clip: dense landmarks, mouth opening, audio-visual sync
-    encode.STAGE,
-    smooth.STAGE,
+    encode.STAGE,    # per clip: raw FLAME/DECA coefficients
+    smooth.STAGE,    # per clip: the paper's weighted window
+    render.STAGE,    # per clip: QA renders, contact sheet, metrics, flags
+    identity.STAGE,  # per subject: identity over its clips, far clips flagged
+    review.STAGE,    # per clip: the reviewer's decision
+    split.STAGE,     # whole dataset: subject-disjoint train / val / test
+    shard.STAGE,     # per split: WebDataset shards
+    stats.STAGE,     # whole dataset: the dataset folder, index.json, Table 1, histograms
 ]
 
 

@@ -1,0 +1,135 @@
+"""The whole recipe on a tiny synthetic corpus, through identity, review, split, shard and stats:
+the dataset it writes validates, reads back as the stages left it, honours the reviewers'
+decisions, rebuilds byte for byte, and reruns only what a change touches."""
+
+import json
+import shutil
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pytest
+import webdataset as wds
+from vtfset.cli import main
+from vtfset.dataset import iter_samples, read_index
+from vtfset.qa.decisions import Decision, append_decision, decisions_path
+from vtfset.stages import finished, finished_outputs, output_path
+from vtfset.synth.corpus import CorpusConfig, write_corpus
+from vtfset.workspace import Workspace
+
+RECIPE = """
+name = "dataset-test"
+[track]
+min_face_px = 48.0
+min_clip_s = 1.0
+[crop]
+preset = "ultrafast"
+[render]
+sample_frames = 2
+worst_frames = 1
+frame_images = false
+detail_subdivisions = 1
+sheet_panel_px = 96
+[split]
+train = 0.5
+val = 0.25
+test = 0.25
+balance = "subjects"
+[shard]
+target_bytes = 200000
+"""
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    """Four stand-in subjects, one 1.3 s utterance each, through every stage."""
+    root = tmp_path_factory.mktemp("dataset-stages")
+    manifest = write_corpus(root / "corpus", CorpusConfig(subjects=4, utterances=1, seconds=(1.3, 1.3),
+                                                          size=(320, 180), seed=3))
+    (root / "recipe.toml").write_text(RECIPE)
+    args = ["run", "--pipeline", str(root / "recipe.toml"), "--manifest", str(manifest), "--workdir", str(root / "w")]
+    assert main(args) == 0
+    return root, args
+
+
+def dataset_of(workdir: Path) -> Path:
+    (index,) = finished_outputs(workdir, "stats", "index")
+    return index.parent
+
+
+def started(ws: Workspace, run: str) -> Counter:
+    return Counter(e["stage"] for e in ws.events() if e["run"] == run and e["event"] == "start")
+
+
+def last_run(ws: Workspace) -> str:
+    return ws.events()[-1]["run"]
+
+
+def test_the_dataset_validates_and_has_every_clip_once_in_one_split(built, capsys):
+    root, _ = built
+    dataset = dataset_of(root / "w")
+    assert main(["shards", "validate", str(root / "w")]) == 0
+    assert main(["stats", str(dataset)]) == 0
+    assert "| Subjects |" in capsys.readouterr().out
+    index = read_index(dataset)
+    splits = {s: e["subject_ids"] for s, e in index["splits"].items()}
+    assert sorted(sum(splits.values(), [])) == sorted(set(sum(splits.values(), [])))  # subject-disjoint
+    assert sum(e["samples"] for e in index["splits"].values()) == len(finished(root / "w", "crop")) == 4
+
+
+def test_webdataset_and_tarfile_readers_give_the_stages_arrays(built):
+    root, _ = built
+    dataset = dataset_of(root / "w")
+    samples = {s["__key__"]: s for s in iter_samples(dataset)}
+    urls = [str(dataset / entry["path"]) for entry in read_index(dataset)["shards"]]
+    read_by_webdataset = {s["__key__"]: s for s in wds.WebDataset(urls, shardshuffle=False).decode()}
+    assert set(read_by_webdataset) == set(samples)
+    for key, sample in samples.items():
+        with np.load(output_path(root / "w", "smooth", key, "coefficients")) as z:
+            assert np.array_equal(sample["npz"]["exp"], z["exp"]) and np.array_equal(sample["npz"]["pose"], z["pose"])
+        assert np.array_equal(read_by_webdataset[key]["npz"]["pose"], sample["npz"]["pose"])
+        assert sample["json"]["qa"]["verdict"] == "unreviewed" and sample["json"]["synthetic"] is True
+        assert len(sample["audio"]) == round(sample["json"]["frames"] * 16000 / 30)
+
+
+def test_a_rebuild_gives_the_same_bytes(built, tmp_path):
+    root, args = built
+    copy = tmp_path / "w"
+    shutil.copytree(root / "w", copy)
+    for stage in ("shard", "stats"):
+        shutil.rmtree(copy / stage)
+    assert main(args[:-1] + [str(copy)]) == 0
+    assert read_index(dataset_of(copy))["shards"] == read_index(dataset_of(root / "w"))["shards"]
+
+
+def test_a_rejected_clip_leaves_the_shards_and_only_its_split_reruns(built, tmp_path):
+    root, args = built
+    work = tmp_path / "w"
+    shutil.copytree(root / "w", work)
+    ws = Workspace(work)
+    clip = sorted(finished(work, "review"))[0]
+    append_decision(decisions_path(work), Decision(clip, "reject", "lips off the face", "2026-12-14T00:00:00Z", "t"))
+    assert main(args[:-1] + [str(work)]) == 0
+    run = last_run(ws)
+    assert started(ws, run) == Counter({"review": 1, "shard": 1, "stats": 1})
+    keys = {s["__key__"] for s in iter_samples(dataset_of(work))}
+    assert clip not in keys and len(keys) == 3
+    qa = read_index(dataset_of(work))["stats"]["qa"]
+    assert qa["rejected"] == 1
+
+
+def test_a_changed_smoothing_weight_reruns_smooth_and_what_follows_only(built, tmp_path):
+    root, args = built
+    work = tmp_path / "w"
+    shutil.copytree(root / "w", work)
+    recipe = tmp_path / "recipe.toml"
+    recipe.write_text(RECIPE + "[smooth]\nweights = [0.25, 0.25, 0.25, 0.25]\n")
+    code = main(["run", "--pipeline", str(recipe), "--manifest", args[4], "--workdir", str(work)])
+    assert code == 0
+    ws = Workspace(work)
+    ran = started(ws, last_run(ws))
+    assert set(ran) == {"smooth", "render", "identity", "review", "split", "shard", "stats"}
+    assert not {"probe", "track", "crop", "encode"} & set(ran)
+    meta = next(iter_samples(dataset_of(work)))["json"]
+    assert set(meta["fingerprints"]) == {"crop", "encode", "smooth", "identity", "review"}
+    assert json.dumps(meta["pack"]).count("sha256") == 1

@@ -1,0 +1,54 @@
+"""The render stage: each clip's fitted head drawn back over its crops, for a human to judge.
+
+The paper re-renders every sequence to check its quality. Per clip: the head model of the clip's
+pack, posed by the smoothed coefficients, projected with its DECA camera into the 512 crop, shaded
+with its SH light and albedo and blended over the crop, beside a detail render; on sampled frames
+(evenly spaced, plus the worst by the QA metrics), laid out on a contact sheet; a trajectory plot
+of head rotation and jaw, raw against smoothed, over the audio envelope; QA metrics, flags and one
+suspicion score in the record. The drawing is in vtfset/qa/ (render.py, panels.py, metrics.py).
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+
+from ..encoder.packs import load_pack
+from ..qa.inputs import ClipFiles, ClipInputError
+from ..qa.panels import RenderModel
+from ..qa.render import FRAMES_DIR, METRICS, PLOT, SHEET, VIDEO, render_clip
+from ..runner import DIR, Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage
+from . import track
+
+VERSION = "1"
+OUTPUTS = {
+    "sheet": File(f"{SHEET}.png", "image/png", required=False),
+    "sheet_jpeg": File(f"{SHEET}.jpg", "image/jpeg", required=False),  # render.image_format = "jpeg"
+    "plot": File(PLOT, "image/png"),
+    "metrics": File(METRICS, "json"),
+    "frames": File(FRAMES_DIR, DIR, required=False),  # each sampled frame's panels at crop size
+    "video": File(VIDEO, "video/mp4", required=False),  # render.full_video
+}
+
+
+@lru_cache(maxsize=2)
+def _model(pack: str, threads: int) -> RenderModel:
+    """The pack's head model and detail decoder, loaded once per worker process."""
+    return RenderModel.from_pack(load_pack(pack, verify=False), threads=threads)
+
+
+def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
+    crop, encoded, smoothed, tracks = inputs["crop"], inputs["encode"], inputs["smooth"], inputs["track"]
+    files = ClipFiles(item.id, crop.path("video"), crop.path("arrays"), encoded.path("coefficients"),
+                      smoothed.path("coefficients"), crop.path("audio"), tracks.path("tracks"), item.data["track"],
+                      item.video.subject_id)
+    try:
+        return render_clip(files, _model(config.encode.pack, budget.threads), config.render, out,
+                           crop_size=crop.result["size"])
+    except ClipInputError as e:
+        raise ItemError(e.reason, str(e)) from None
+
+
+STAGE = Stage(name="render", version=VERSION, run=run, config=("render", "encode"),
+              after=("track", "crop", "encode", "smooth"), items=track.CLIPS, outputs=OUTPUTS,
+              resources=Resources(threads=1, memory_mb=1536))

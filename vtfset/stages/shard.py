@@ -1,0 +1,84 @@
+"""The shard stage: one split's clips as WebDataset shards (format: docs/data-format.md).
+
+One sample per clip: metadata and provenance (.json), its 16 kHz audio (.flac), its per-frame
+arrays (.npz: smoothed and raw coefficients, the subject's identity, crop transforms, landmarks),
+optionally its 512 crops (.mp4). QA decides what enters: rejected clips never do, unreviewed ones
+per `shard.include_unreviewed`. Shards are byte-reproducible (sorted members, fixed mtime and
+owner), written under temporary names and renamed whole, so an interrupted stage leaves no
+partial shard under a final name.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..dataset.config import SampleConfig
+from ..dataset.format import SampleError, build_sample
+from ..dataset.shards import ShardWriter, admit_clips, shard_order
+from ..runner import DIR, Budget, ConfigView, File, Item, Listed, Result, Stage
+from .identity import FLAG as IDENTITY_FLAG
+
+VERSION = "2"  # 2: samples say whether they are synthetic
+OUTPUTS = {"shards": File("shards", DIR)}
+SYNTHETIC_LICENCE = "synthetic"
+UPSTREAM = ("crop", "encode", "smooth", "identity", "review", "split")
+
+
+def _arrays(path: Path) -> dict[str, np.ndarray]:
+    with np.load(path) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _sample(clip: Item, split: str, inputs: dict[str, dict[str, Result]], config: ConfigView) -> dict[str, bytes]:
+    crop, encoded, smoothed = inputs["crop"][clip.id], inputs["encode"][clip.id], inputs["smooth"][clip.id]
+    identity, review = inputs["identity"][clip.video.subject_id], inputs["review"][clip.id]
+    flags = list(review.result["flags"])
+    if identity.result["clips"].get(clip.id, {}).get("flagged"):
+        flags.append(IDENTITY_FLAG)
+    meta = {
+        "key": clip.id, "video_id": clip.video.video_id, "clip_id": clip.id, "subject": clip.video.subject_id,
+        "split": split, "fps": crop.result["fps"], "sample_rate": crop.result["sample_rate"],
+        "start_s": crop.result["start_s"], "end_s": crop.result["start_s"] + crop.result["seconds"],
+        "source": clip.video.path, "source_url": clip.video.source_url, "license": clip.video.license,
+        "pack": encoded.result["pack"], "coefficients": "smoothed",
+        # Generated video (vtfset synth) says so in its manifest licence; Table 1's in-the-wild column reads it.
+        "synthetic": (clip.video.license or "").lower().startswith(SYNTHETIC_LICENCE),
+        "fingerprints": {name: inputs[name][key].fingerprint for name, key in
+                         (("crop", clip.id), ("encode", clip.id), ("smooth", clip.id),
+                          ("identity", clip.video.subject_id), ("review", clip.id))},
+        "qa": {"verdict": review.result["verdict"], "flags": sorted(flags),
+               "suspicion": review.result["suspicion"]},
+    }
+    c, raw, smooth, ident = (_arrays(crop.path("arrays")), _arrays(encoded.path("coefficients")),
+                             _arrays(smoothed.path("coefficients")), _arrays(identity.path("identity")))
+    mp4 = crop.path("video").read_bytes() if config.shard.include_video else None
+    return build_sample(meta, crop.path("audio"), smooth, raw, ident["shape"], ident["tex"], c["transform"],
+                        c["landmarks"], mp4, SampleConfig(audio_format=config.shard.audio_format))
+
+
+def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, out: Path, budget: Budget) -> dict:
+    split = item.id
+    members = {clip.id: clip for clip in item.members}
+    verdicts = {clip: inputs["review"][clip].result["verdict"] for clip in members}
+    admitted, qa = admit_clips(verdicts, config.shard.include_unreviewed)
+    dropped = []
+    folder = out / OUTPUTS["shards"].name
+    with ShardWriter(folder, split, config.shard, paths_relative_to=out) as writer:
+        for key in shard_order(admitted, config.shard.order_seed):
+            try:
+                sample = _sample(members[key], split, inputs, config)
+            except SampleError as e:  # one clip's bad arrays never stop its split
+                dropped.append({"clip": key, "reason": str(e)})
+                continue
+            writer.write(key, sample)
+    shards = [{"path": f"{split}/{s.name}", "file": s.name, "split": split, "samples": s.samples, "bytes": s.bytes,
+               "sha256": s.sha256, "subjects": s.subjects, "seconds": s.seconds, "frames": s.frames}
+              for s in writer.shards]
+    return {"split": split, "shards": shards, "samples": sum(s["samples"] for s in shards), "qa": qa,
+            "dropped": dropped}
+
+
+STAGE = Stage(name="shard", version=VERSION, run=run, config=("shard",), after=UPSTREAM,
+              items=Listed("split", "splits"), outputs=OUTPUTS)
