@@ -58,9 +58,10 @@ def plain_json(obj: Any) -> Any:
     return obj
 
 
-def dumps(obj: Any, **kwargs: Any) -> str:
-    """JSON text of obj as vtfset writes every record: strict (no NaN), keys sorted."""
-    return json.dumps(plain_json(obj), sort_keys=True, allow_nan=False, default=str, **kwargs)
+def dumps(obj: Any, sort_keys: bool = True, **kwargs: Any) -> str:
+    """JSON text of obj as vtfset writes every record: strict (no NaN), keys sorted unless their
+    order means something (the stages of `status --json`)."""
+    return json.dumps(plain_json(obj), sort_keys=sort_keys, allow_nan=False, default=str, **kwargs)
 
 
 def atomic_write_json(path: Path, obj: Any) -> None:

@@ -117,7 +117,7 @@ def cmd_status(args: argparse.Namespace) -> int:
     stages = pipeline_status(RECIPE, config, videos, ws, until=snapshot.get("until"))
     if args.json:
         print(dumps({"workspace": str(ws.root), "recipe": config.name, "videos": len(videos),
-                     "stages": stages}, indent=2))
+                     "stages": stages}, sort_keys=False, indent=2))
     else:
         _say(f"workspace {ws.root}: recipe {config.name!r}, {len(videos)} video(s)")
         _print_summary(ws, stages)
