@@ -1,0 +1,289 @@
+"""The Ray executor on a local Ray cluster (127.0.0.1, 2 CPUs, no dashboard), started once for the
+module: the same outputs as the local executor, byte for byte, for the toy stages and for the real
+recipe; a worker killed mid-item is retried and its item done exactly once; a killed driver's run
+resumes under the local executor; a node that cannot see the workspace refuses the run."""
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import Counter
+from pathlib import Path
+
+import pytest
+import ray
+import toystages
+from vtfset.cli import main
+from vtfset.config import PipelineConfig
+from vtfset.dataset import read_index
+from vtfset.runner import LocalExecutor, Resources, run_stages
+from vtfset.runner.ray import ClusterRefused, RayExecutor, probe_workspace
+from vtfset.stages import RECIPE, finished_outputs
+from vtfset.synth.corpus import CorpusConfig, write_corpus
+from vtfset.workspace import Workspace
+
+TESTS = Path(__file__).parent
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    # Ray's workers inherit the driver's environment: they must import the toy stages (this folder)
+    # and this module's kill-once stages by name, as they import vtfset's own.
+    old = os.environ.get("PYTHONPATH")
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(TESTS), old) if p)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1",
+             logging_level=logging.ERROR, log_to_driver=False)
+    try:
+        yield ray.get_runtime_context().gcs_address
+    finally:
+        ray.shutdown()
+        if old is None:
+            os.environ.pop("PYTHONPATH", None)
+        else:
+            os.environ["PYTHONPATH"] = old
+
+
+# The toy recipe, with its second stage declared a GPU stage so the actor pool runs it (the cluster
+# has no GPU: the actors ask for CPUs), and its first wanting 2 threads.
+def toy_stages(first=toystages.first, second=toystages.second):
+    stages = list(toystages.STAGES)
+    stages[0] = dataclasses.replace(stages[0], run=first, resources=Resources(threads=2, memory_mb=256))
+    stages[1] = dataclasses.replace(stages[1], run=second, resources=Resources(threads=1, memory_mb=256, gpu=True))
+    return stages
+
+
+def _kill_once(item, stage: str) -> None:
+    """SIGKILL this worker the first time `stage` runs an item the test marked (the mark is renamed
+    to say it happened; a file, since Ray's workers started before the test could set a variable)."""
+    mark = Path(item.video.path).parent / f"kill-{stage}-{item.id}"
+    if mark.exists():
+        mark.rename(mark.with_name(f"killed-{stage}-{item.id}"))
+        os.kill(os.getpid(), signal.SIGKILL)
+
+
+def first_killed_once(item, inputs, config, out, budget):
+    _kill_once(item, "first")
+    return toystages.first(item, inputs, config, out, budget)
+
+
+def second_killed_once(item, inputs, config, out, budget):
+    _kill_once(item, "second")
+    return toystages.second(item, inputs, config, out, budget)
+
+
+def run_toys(workdir: Path, videos, executor, stages=None) -> dict:
+    ws = Workspace(workdir)
+    with ws.lock(), executor as ex:
+        return run_stages(stages or toy_stages(), PipelineConfig(), videos, ws, ex, stream=sys.stderr)
+
+
+def outputs(root: Path, stages=("first", "second", "third", "subject", "dataset")) -> dict[str, bytes]:
+    """Every finished item's files except records (which carry times and run ids)."""
+    out = {}
+    for stage in stages:
+        for p in sorted((root / stage).rglob("*")):
+            rel = p.relative_to(root)
+            if p.is_file() and p.name != "record.json" and not rel.parts[1].startswith((".", "_")):
+                out[str(rel)] = p.read_bytes()
+    return out
+
+
+def done_counts(ws: Workspace) -> Counter:
+    return Counter((e["stage"], e["item"]) for e in ws.events() if e["event"] == "done")
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """The toy recipe under the local executor: what the Ray runs must reproduce."""
+    root = tmp_path_factory.mktemp("toy-local")
+    videos = toystages.make_videos(root / "in", 4)
+    summary = run_toys(root / "w", videos, LocalExecutor(2))
+    return root, videos, outputs(root / "w"), summary
+
+
+def test_toy_recipe_gives_the_local_executors_outputs(cluster, reference, tmp_path):
+    root, videos, expected, local = reference
+    summary = run_toys(tmp_path / "w", videos, RayExecutor())
+    assert {s: c["done"] for s, c in summary["stages"].items()} == {s: c["done"] for s, c in local["stages"].items()}
+    assert summary["stages"]["third"]["done"] == 8 and not any(c["failed"] for c in summary["stages"].values())
+    assert outputs(tmp_path / "w") == expected
+    assert max(done_counts(Workspace(tmp_path / "w")).values()) == 1
+    # A second run finds everything fresh and schedules nothing.
+    again = run_toys(tmp_path / "w", videos, RayExecutor())
+    assert all(c["ran"] == 0 for c in again["stages"].values())
+
+
+def test_killed_workers_are_retried_and_each_item_is_done_once(cluster, reference, tmp_path):
+    root, videos, expected, _ = reference
+    inputs = tmp_path / "in"
+    videos = toystages.make_videos(inputs, len(videos))
+    # v01's first stage dies in a Ray task, v02's second stage kills its actor.
+    (inputs / "kill-first-v01").touch()
+    (inputs / "kill-second-v02").touch()
+    stages = toy_stages(first_killed_once, second_killed_once)
+    ws = Workspace(tmp_path / "w")
+    summary = run_toys(ws.root, videos, RayExecutor(), stages)
+    assert (inputs / "killed-first-v01").is_file() and (inputs / "killed-second-v02").is_file()
+    assert not any(c["failed"] for c in summary["stages"].values()), summary
+    starts = Counter((e["stage"], e["item"]) for e in ws.events() if e["event"] == "start")
+    assert starts[("first", "v01")] == 2 and starts[("second", "v02")] == 2  # the lost attempt and the retry
+    assert max(done_counts(ws).values()) == 1 and len(done_counts(ws)) == 4 + 4 + 8 + 3 + 1
+    assert outputs(ws.root) == expected
+    assert sorted(p.name for p in ws.stage_dir("first").iterdir() if not p.name.startswith(".")) == \
+        ["v00", "v01", "v02", "v03"]
+
+
+DRIVER = """
+import json, sys
+import toystages, test_ray
+from vtfset.config import PipelineConfig
+from vtfset.runner.ray import RayExecutor
+address, workdir, inputs, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
+summary = test_ray.run_toys(test_ray.Path(workdir), toystages.make_videos(test_ray.Path(inputs), n),
+                            RayExecutor(address))
+print(json.dumps(summary))
+"""
+
+
+def test_a_killed_driver_resumes_under_the_local_executor(cluster, tmp_path):
+    n = 6
+    ws = Workspace(tmp_path / "w")
+    env = dict(os.environ, TOY_DELAY="0.3")
+    proc = subprocess.Popen([sys.executable, "-c", DRIVER, cluster, str(ws.root), str(tmp_path / "in"), str(n)],
+                            env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while sum(e["event"] == "done" and e["stage"] == "second" for e in ws.events()) < 2:
+        assert proc.poll() is None, proc.communicate()[1].decode()[-2000:]
+        assert time.time() < deadline, "the Ray driver never finished two items of the second stage"
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    # Ray stops a dead driver's tasks; wait until nothing writes any more before resuming.
+    before, still = ws.events(), 0
+    while still < 4:
+        time.sleep(0.5)
+        now = ws.events()
+        still = still + 1 if now == before else 0
+        before = now
+    done_before = {(e["stage"], e["item"]) for e in before if e["event"] == "done"}
+    assert 2 <= len([d for d in done_before if d[0] == "second"]) < n, "the kill did not land mid-stage"
+
+    videos = toystages.make_videos(tmp_path / "in", n)
+    resumed = run_toys(ws.root, videos, LocalExecutor(2))
+    restarted = {(e["stage"], e["item"]) for e in ws.events() if e["run"] == resumed["run"] and e["event"] == "start"}
+    assert not restarted & done_before, "a finished item ran again"
+    assert max(done_counts(ws).values()) == 1
+    clean = tmp_path / "clean"
+    run_toys(clean, videos, LocalExecutor(2))
+    assert outputs(ws.root) == outputs(clean)
+
+
+def blind_probe(root, token_file, token, node_id):
+    """A node whose folder at the workspace's path is not the driver's: the driver's file is not there."""
+    return probe_workspace(root, token_file + "-not-here", token, node_id)
+
+
+def test_a_node_that_cannot_see_the_workspace_refuses_the_run(cluster, tmp_path):
+    (tmp_path / "w").mkdir()
+    with RayExecutor() as ex:
+        facts = ex.check_workspace(tmp_path / "w")
+        assert [f["problem"] for f in facts] == [""] and len(facts) == len([n for n in ray.nodes() if n["Alive"]])
+        with pytest.raises(ClusterRefused) as refused:
+            ex.check_workspace(tmp_path / "w", blind_probe)
+    message = str(refused.value)
+    node = ray.nodes()[0]
+    assert str(tmp_path / "w") in message and node["NodeID"][:12] in message and "not the same shared folder" in message
+    assert not (tmp_path / "w" / ".tmp").exists(), "the probe left its files behind"
+
+
+def test_the_probe_names_what_a_node_cannot_do(tmp_path):
+    token_file = tmp_path / ".tmp" / "p" / "driver"
+    token_file.parent.mkdir(parents=True)
+    token_file.write_text("abc")
+    assert probe_workspace(str(tmp_path), str(token_file), "abc", "n1")["problem"] == ""
+    assert "different folder" in probe_workspace(str(tmp_path), str(token_file), "xyz", "n1")["problem"]
+    # Something in the way of the node's own file (root may write anywhere, so no permission trick).
+    (token_file.parent / "node-n1").mkdir()
+    assert "cannot write, read and delete" in probe_workspace(str(tmp_path), str(token_file), "abc", "n1")["problem"]
+
+
+def test_executor_ray_without_ray_says_how_to_install_it(monkeypatch, capsys, tmp_path):
+    monkeypatch.setitem(sys.modules, "ray", None)  # `import ray` now fails as it does without the extra
+    code = main(["run", "--executor", "ray", "--pipeline", str(tmp_path / "r.toml"), "--manifest",
+                 str(tmp_path / "m.csv"), "--workdir", str(tmp_path / "w")])
+    err = capsys.readouterr().err
+    assert code == 2 and "pip install 'vtfset[ray]'" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "w").exists()
+
+
+RECIPE_TOML = """
+name = "ray-test"
+[track]
+min_face_px = 48.0
+min_clip_s = 1.0
+[crop]
+preset = "ultrafast"
+[render]
+sample_frames = 2
+worst_frames = 1
+frame_images = false
+detail_subdivisions = 1
+sheet_panel_px = 96
+[split]
+train = 0.5
+val = 0.5
+test = 0.0
+balance = "subjects"
+[shard]
+target_bytes = 200000
+"""
+
+
+def _timeless(stage: str, path: Path) -> bytes:
+    """The file's bytes; the render stage's QA report keeps its own wall time ("seconds"), which no
+    two runs share under any executor, so that one key is left out of the comparison."""
+    data = path.read_bytes()
+    if stage == "render" and path.suffix == ".json":
+        report = json.loads(data)
+        report.pop("seconds", None)
+        return json.dumps(report, sort_keys=True).encode()
+    return data
+
+
+def declared_outputs(workdir: Path) -> dict[str, str]:
+    """sha256 of every declared output file of every finished item of the recipe (records aside)."""
+    ws = Workspace(workdir)
+    out = {}
+    for stage in RECIPE:
+        for item_dir in sorted(ws.stage_dir(stage.name).glob("*/")):
+            if item_dir.name.startswith((".", "_")) or not (item_dir / "record.json").is_file():
+                continue
+            for f in stage.outputs.values():
+                target = item_dir / f.name
+                for p in sorted([target] if target.is_file() else target.rglob("*")):
+                    if p.is_file():
+                        out[str(p.relative_to(workdir))] = hashlib.sha256(_timeless(stage.name, p)).hexdigest()
+    return out
+
+
+def test_the_recipe_on_ray_gives_the_local_executors_bytes(cluster, tmp_path, capsys):
+    manifest = write_corpus(tmp_path / "corpus", CorpusConfig(subjects=2, utterances=1, seconds=(1.3, 1.3),
+                                                              size=(320, 180), seed=5))
+    (tmp_path / "recipe.toml").write_text(RECIPE_TOML)
+    args = ["run", "--pipeline", str(tmp_path / "recipe.toml"), "--manifest", str(manifest)]
+    assert main(args + ["--workdir", str(tmp_path / "local")]) == 0
+    assert main(args + ["--workdir", str(tmp_path / "ray"), "--executor", "ray"]) == 0
+    assert "Ray cluster of 1 node(s), 2 CPU(s), no GPU" in capsys.readouterr().out
+    local, on_ray = declared_outputs(tmp_path / "local"), declared_outputs(tmp_path / "ray")
+    assert len([k for k in local if k.startswith("encode/")]) == 2  # both clips went all the way
+    assert on_ray == local
+    (index_local,) = finished_outputs(tmp_path / "local", "stats", "index")
+    (index_ray,) = finished_outputs(tmp_path / "ray", "stats", "index")
+    shards = read_index(index_ray.parent)["shards"]
+    assert shards and shards == read_index(index_local.parent)["shards"]
+    assert all(len(s["sha256"]) == 64 for s in shards)
