@@ -181,7 +181,7 @@ def test_status_into_a_closed_pipe_exits_quietly(tmp_path):
           "--until", "probe", "--allow-failures"])
     out = subprocess.run(f"'{VTFSET}' status '{tmp_path / 'w'}' --json | head -c 10", shell=True,
                          capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and out.stderr == "" and out.stdout == "{\n  \"recipe"[:10]
+    assert out.returncode == 0 and out.stderr == "" and out.stdout == '{\n  "workspace"'[:10]
 
 
 def test_models_check_refuses_a_batch_below_one(tmp_path, capsys):
