@@ -151,6 +151,21 @@ class SyncConfig:
 
 
 @dataclass(frozen=True)
+class AgreeConfig:
+    """The encoder against Face Mesh: jaw vs mouth opening, yaw/pitch vs the mesh's head pose (the agree stage)."""
+
+    min_jaw_correlation: float = _opt(0.5, "the smoothed jaw's correlation with the mesh's mouth opening below which "
+                                           "the clip is flagged encoder_jaw_disagrees", min=-1.0, max=1.0)
+    min_pose_correlation: float = _opt(0.5, "yaw's or pitch's correlation with the mesh's head pose below which the "
+                                            "clip is flagged encoder_pose_disagrees", min=-1.0, max=1.0)
+    min_mouth_spread: float = _opt(0.01, "the mesh's mouth opening must vary this much (std, in eye distances) for "
+                                         "the jaw to be judged", min=0.0, max=1.0)
+    min_angle_spread_deg: float = _opt(3.0, "the mesh's yaw / pitch must vary this much (std, degrees) to be judged "
+                                            "(its pitch wanders ~2.5 degrees on a still synthetic head)",
+                                       min=0.0, max=90.0)
+
+
+@dataclass(frozen=True)
 class EncodeConfig:
     pack: str = _opt("standin", "model pack: 'standin' (bundled) or a pack folder, relative to the recipe file",
                      path_unless=("standin",))
@@ -333,6 +348,7 @@ class PipelineConfig:
     sync: SyncConfig = field(default_factory=SyncConfig)
     encode: EncodeConfig = field(default_factory=EncodeConfig)
     smooth: SmoothConfig = field(default_factory=SmoothConfig)
+    agree: AgreeConfig = field(default_factory=AgreeConfig)
     render: RenderConfig = field(default_factory=RenderConfig)
     identity: IdentityConfig = field(default_factory=IdentityConfig)
     split: SplitConfig = field(default_factory=SplitConfig)

@@ -8,7 +8,7 @@ from pathlib import Path
 from ..runner import Result, Stage, done_items
 from ..runner.session import load_workspace
 from ..workspace import Workspace
-from . import crop, encode, identity, mesh, probe, render, review, shard, smooth, split, stats, track
+from . import agree, crop, encode, identity, mesh, probe, render, review, shard, smooth, split, stats, track
 
 RECIPE: list[Stage] = [
     probe.STAGE,     # per video: media facts
@@ -17,6 +17,7 @@ RECIPE: list[Stage] = [
     mesh.STAGE,      # per clip: dense landmarks, mouth opening, audio-visual sync
     encode.STAGE,    # per clip: raw FLAME/DECA coefficients
     smooth.STAGE,    # per clip: the paper's weighted window
+    agree.STAGE,     # per clip: the encoder's jaw and head pose against the mesh's
     render.STAGE,    # per clip: QA renders, contact sheet, metrics, flags
     identity.STAGE,  # per subject: identity over its clips, far clips flagged
     review.STAGE,    # per clip: the reviewer's decision
