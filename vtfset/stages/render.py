@@ -6,10 +6,13 @@ with its SH light and albedo and blended over the crop, beside a detail render; 
 (evenly spaced, plus the worst by the QA metrics), laid out on a contact sheet; a trajectory plot
 of head rotation and jaw, raw against smoothed, over the audio envelope; QA metrics, flags and one
 suspicion score in the record. The drawing is in vtfset/qa/ (render.py, panels.py, metrics.py).
+The mesh stage's audio-visual sync and the agree stage's encoder agreement join the record: their
+figures among the metrics (so `vtfset qa` shows them), their flags among the clip's flags.
 """
 
 from __future__ import annotations
 
+import json
 from functools import lru_cache
 from pathlib import Path
 
@@ -20,7 +23,7 @@ from ..qa.render import FRAMES_DIR, METRICS, PLOT, SHEET, VIDEO, render_clip
 from ..runner import DIR, Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage
 from . import track
 
-VERSION = "1"
+VERSION = "2"  # 2: sync and encoder agreement in the record
 OUTPUTS = {
     "sheet": File(f"{SHEET}.png", "image/png", required=False),
     "sheet_jpeg": File(f"{SHEET}.jpg", "image/jpeg", required=False),  # render.image_format = "jpeg"
@@ -43,12 +46,26 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
                       smoothed.path("coefficients"), crop.path("audio"), tracks.path("tracks"), item.data["track"],
                       item.video.subject_id)
     try:
-        return render_clip(files, _model(config.encode.pack, budget.threads), config.render, out,
-                           crop_size=crop.result["size"])
+        result = render_clip(files, _model(config.encode.pack, budget.threads), config.render, out,
+                             crop_size=crop.result["size"])
     except ClipInputError as e:
         raise ItemError(e.reason, str(e)) from None
+    return with_face_checks(result, inputs["mesh"].result, inputs["agree"].result, out / OUTPUTS["metrics"].name)
+
+
+def with_face_checks(result: dict, mesh: dict, agree: dict, metrics_file: Path) -> dict:
+    """Add the sync and agreement figures to the QA metrics and their flags to the clip's flags
+    (the suspicion stays the QA metrics' own), in the record and in its metrics file alike."""
+    sync = mesh.get("sync") or {}
+    result["metrics"].update({"sync_lag_ms": None if sync.get("lag_s") is None else round(1000 * sync["lag_s"], 1),
+                              "sync_correlation": sync.get("correlation"), "sync_confidence": sync.get("confidence"),
+                              **{f"encoder_{k}_r": agree.get(k) for k in ("jaw", "yaw", "pitch")}})
+    result["flags"] = list(result["flags"]) + [f for f in mesh.get("flags", []) + agree.get("flags", [])
+                                               if f not in result["flags"]]
+    metrics_file.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n", encoding="utf-8")
+    return result
 
 
 STAGE = Stage(name="render", version=VERSION, run=run, config=("render", "encode"),
-              after=("track", "crop", "encode", "smooth"), items=track.CLIPS, outputs=OUTPUTS,
+              after=("track", "crop", "encode", "smooth", "mesh", "agree"), items=track.CLIPS, outputs=OUTPUTS,
               resources=Resources(threads=1, memory_mb=1536))

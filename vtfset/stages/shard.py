@@ -20,10 +20,10 @@ from ..dataset.shards import ShardWriter, admit_clips, shard_order
 from ..runner import DIR, Budget, ConfigView, File, Item, Listed, Result, Stage
 from .identity import FLAG as IDENTITY_FLAG
 
-VERSION = "2"  # 2: samples say whether they are synthetic
+VERSION = "3"  # 2: samples say whether they are synthetic; 3: audio-visual sync and encoder agreement
 OUTPUTS = {"shards": File("shards", DIR)}
 SYNTHETIC_LICENCE = "synthetic"
-UPSTREAM = ("crop", "encode", "smooth", "identity", "review", "split")
+UPSTREAM = ("crop", "mesh", "encode", "smooth", "agree", "identity", "review", "split")
 
 
 def _arrays(path: Path) -> dict[str, np.ndarray]:
@@ -50,6 +50,9 @@ def _sample(clip: Item, split: str, inputs: dict[str, dict[str, Result]], config
                           ("identity", clip.video.subject_id), ("review", clip.id))},
         "qa": {"verdict": review.result["verdict"], "flags": sorted(flags),
                "suspicion": review.result["suspicion"]},
+        # The mesh stage's audio-visual sync and the encoder's agreement with the mesh (docs/media.md).
+        "sync": inputs["mesh"][clip.id].result["sync"],
+        "agreement": {k: inputs["agree"][clip.id].result.get(k) for k in ("jaw", "yaw", "pitch")},
     }
     c, raw, smooth, ident = (_arrays(crop.path("arrays")), _arrays(encoded.path("coefficients")),
                              _arrays(smoothed.path("coefficients")), _arrays(identity.path("identity")))
