@@ -6,13 +6,17 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.vtfset-installed
 
-.PHONY: demo test setup system-libs clean
+.PHONY: demo test quick setup system-libs clean
 
 demo: setup
 	$(BIN)/vtfset demo --workdir vtfset-demo
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# The tests not marked slow (the whole-pipeline, browser, cluster and training runs): a minute or two.
+quick: setup
+	$(BIN)/python -m pytest -q -m "not slow"
 
 setup: system-libs $(STAMP)
 

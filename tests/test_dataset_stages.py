@@ -17,6 +17,8 @@ from vtfset.stages import finished, finished_outputs, output_path
 from vtfset.synth.corpus import CorpusConfig, write_corpus
 from vtfset.workspace import Workspace
 
+pytestmark = pytest.mark.slow
+
 RECIPE = """
 name = "dataset-test"
 [track]

@@ -27,6 +27,8 @@ from vtfset.encoder.deca_arch import CHECKPOINT_KEYS, build_deca
 from vtfset.encoder.deca_export import DecaExportError, export_deca, random_deca_checkpoint
 from vtfset.encoder.packs import load_pack
 
+pytestmark = pytest.mark.slow
+
 StateDicts = dict[str, dict[str, torch.Tensor]]
 
 

@@ -6,6 +6,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from encoder_fixtures import bad_encoder, make_pack, named_encoder, packed_encoder
 from pipeline_fixtures import RECIPE
@@ -13,6 +14,8 @@ from vtfset.cli import main
 from vtfset.encoder.contract import OUTPUTS, PACKED_ORDER, Encoder
 from vtfset.stages import finished, output_path, stage_names
 from vtfset.workspace import Workspace
+
+pytestmark = pytest.mark.slow  # most tests here share the probe..smooth workspace (conftest `cropped`)
 
 
 def run_with(root: Path, tmp: Path, pack: Path) -> tuple[int, Workspace]:

@@ -17,6 +17,8 @@ from vtfset.synth.astronaut import AstronautVideo, chirp_phase, mux_audio, write
 from vtfset.stages import output_path
 from vtfset.workspace import Workspace
 
+pytestmark = pytest.mark.slow
+
 RECIPE = """
 name = "media-test"
 [track]

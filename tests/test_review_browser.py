@@ -20,6 +20,8 @@ from vtfset.qa import RenderConfig, RenderModel, clip_entry, load_decisions, mak
 from vtfset.qa.fixture import FixtureClip, write_fixture_clip
 from vtfset.qa.server import MAX_BODY
 
+pytestmark = pytest.mark.slow
+
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
                  "--disable-component-update", "--disable-sync", "--no-first-run"]

@@ -160,6 +160,7 @@ def test_each_group_can_have_its_own_weights():
     assert figures["jaw"]["lag_frames"] == 0.0  # the recipe leaves the jaw raw
 
 
+@pytest.mark.slow
 def test_smooth_runs_on_the_encoded_clips_and_reruns_alone(cropped, tmp_path):
     ws = Workspace(cropped / "work")
     clip = sorted(finished(ws.root, "smooth"))[0]
