@@ -53,7 +53,8 @@ def corpus(tmp_path_factory):
     shifted(videos / f"{A}.mp4", 0.2, root / "shifted.mp4")
     replaced(videos / f"{A}.mp4", videos / f"{B}.mp4", root / "replaced.mp4")
     rows = [Video(A, str(videos / f"{A}.mp4"), "s1"), Video(B, str(videos / f"{B}.mp4"), "s1"),
-            Video("shifted", str(root / "shifted.mp4"), "s2"), Video("replaced", str(root / "replaced.mp4"), "s3")]
+            Video("shifted", str(root / "shifted.mp4"), "s2"), Video("replaced", str(root / "replaced.mp4"), "s3"),
+            Video("short", str(videos / f"{A}.mp4"), "s4", start=0.0, end=0.6)]  # shorter than a clip
     write_manifest_csv(root / "manifest.csv", rows)
     assert _run(root, "keep", "agree") == 0
     return root, Workspace(root / "work")
@@ -161,6 +162,17 @@ def test_a_missing_model_says_how_to_get_it(tmp_path, monkeypatch):
             mesh.prepare(ConfigView(PipelineConfig(), ("mesh",)), tmp_path)
     finally:
         mesh._mesh.cache_clear()
+
+
+def test_status_counts_a_video_without_clips_and_why(corpus, capsys):
+    root, ws = corpus
+    assert ws.record("track", "short")["result"]["clips"] == []
+    capsys.readouterr()
+    assert main(["status", str(root / "work"), "--json"]) == 0
+    track = json.loads(capsys.readouterr().out)["stages"]["track"]
+    assert track["done"] == 5 and track["empty"] == 1 and track["empty_reasons"] == [["no_clips: short_run", 1]]
+    assert main(["status", str(root / "work")]) == 0
+    assert "1 done with nothing to show: no_clips: short_run" in capsys.readouterr().out
 
 
 def test_drop_turns_flags_into_failures_with_reasons(corpus):

@@ -49,6 +49,8 @@ def _print_summary(ws: Workspace, stages: dict) -> None:
         _say(f"{name:<10}{c['done']:>7}{c['failed']:>8}{c['pending']:>9}{c['blocked']:>9}  {ws.stage_dir(name)}")
         for reason, n in c["failure_reasons"]:
             _say(f"{'':<10}  {n} failed: {reason}  (details: {ws.stage_dir(name) / '_failed'})")
+        for reason, n in c.get("empty_reasons", []):
+            _say(f"{'':<10}  {n} done with nothing to show: {reason}")
 
 
 def _check_workers(workers: int | None) -> None:
@@ -293,7 +295,7 @@ def cmd_qa_export(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
-    return bench_main(args.kind, args.json, Path(args.workdir), args.repeats)
+    return bench_main(args.kind, args.json, Path(args.workdir), args.repeats, args.encoder, args.precision)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -393,6 +395,9 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--json", action="store_true")
     b.add_argument("--workdir", default="vtfset-bench", help="where the generated inputs are kept")
     b.add_argument("--repeats", type=int, default=3)
+    b.add_argument("--encoder", choices=["standin", "deca-sized"], default="standin",
+                   help="pipeline bench: the bundled encoder, or a DECA-sized one (random weights)")
+    b.add_argument("--precision", choices=["fp32", "int8"], default="fp32", help="pipeline bench: encoder precision")
     b.set_defaults(fn=cmd_bench)
     return p
 

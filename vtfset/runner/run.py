@@ -18,7 +18,7 @@ from ..workspace import Workspace
 from .execute import Outcome, Task
 from .plan import BLOCKED, DONE, FAILED, PENDING, Planner, StagePlan, prepare
 from .progress import StageProgress
-from .stage import ConfigView, Stage, StageRefused
+from .stage import EMPTY, ConfigView, Stage, StageRefused
 
 
 class Executor(Protocol):
@@ -96,13 +96,19 @@ def run_stages(stages: list[Stage], config: Any, videos: list[Video], ws: Worksp
 
 def counts(plan: StagePlan, ws: Workspace) -> dict:
     reasons: Counter[str] = Counter()
+    empty: Counter[str] = Counter()  # done items that yielded nothing, by the reason they give
     for p in plan.items:
         if p.state == FAILED:
             reasons[(ws.failure(plan.stage.name, p.item.id) or {}).get("reason", "unknown")] += 1
+        elif p.state == DONE:
+            why = ((ws.record(plan.stage.name, p.item.id) or {}).get("result") or {}).get(EMPTY)
+            if why:
+                empty[str(why)] += 1
     return {
         "total": len(plan.items), DONE: plan.count(DONE), FAILED: plan.count(FAILED),
         PENDING: plan.count(PENDING), BLOCKED: plan.count(BLOCKED),
         "failure_reasons": [[r, n] for r, n in reasons.most_common(5)],
+        EMPTY: sum(empty.values()), "empty_reasons": [[r, n] for r, n in empty.most_common(5)],
     }
 
 

@@ -129,6 +129,9 @@ ItemKind = Union[PerVideo, PerClip, PerGroup, Listed]
 DATASET = "dataset"  # the id of the one item of a whole-dataset stage
 DIR = "dir"  # the kind of a declared output that is a folder (shards, frame images)
 FACTS, FACT = "facts", "fact"  # per-item inputs from `prepare` (see Stage.prepare)
+# A finished item that yielded nothing (a video with no usable clip) says why under this key of its
+# result; `status` counts such items by that reason, beside done and failed.
+EMPTY = "empty"
 
 
 class ConfigView:

@@ -25,9 +25,9 @@ from ..geometry import face_side
 from ..media.clips import NO_FACE, NOT_DOMINANT, TIMESTAMP_GAP, SegmentRules, count_drops, split_run, usable_runs
 from ..media.decode import DecodeError, frames_at_rate, to_rgb, upright_size, video_origin
 from ..media.shots import ShotDetector
-from ..runner import Budget, ConfigView, File, Item, ItemError, PerClip, Resources, Result, Stage
+from ..runner import EMPTY, Budget, ConfigView, File, Item, ItemError, PerClip, Resources, Result, Stage
 
-VERSION = "2"  # 2: timestamp gaps end tracks
+VERSION = "3"  # 2: timestamp gaps end tracks; 3: a video with no clip says why (status counts it)
 OUTPUTS = {"tracks": File("tracks.npz", "npz")}
 CLIPS = PerClip("track", "clips")  # the item kind of every per-clip stage: the clips this stage lists
 
@@ -142,6 +142,8 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     np.savez_compressed(out / OUTPUTS["tracks"].name, **arrays)
     frame_drops = count_drops(n, [(c["start_frame"] - first, c["stop_frame"] - first) for c in clips], labels)
     short_tracks = sum(1 for s in range(len(kept)) if not any(c["track"] == s for c in clips))
+    # A video that yields no clip is done, not failed; its commonest frame drop reason says why.
+    empty = {EMPTY: f"no_clips: {frame_drops.most_common(1)[0][0]}"} if not clips and frame_drops else {}
     return {
         "fps": fps, "origin_s": origin, "first_frame": first, "frames": n, "size": list(size),
         "cuts": cuts, "gap_frames": len(gaps), "tracks": summaries, "clips": clips,
@@ -150,6 +152,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             "tracks": dict(Counter({NOT_DOMINANT: len(others), "no_clip": short_tracks})),
             "clips": dict(clip_drops),
         },
+        **empty,
     }
 
 
