@@ -10,11 +10,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-KINDS = ("media", "encoder", "accuracy", "render")
+KINDS = ("media", "encoder", "accuracy", "render", "pipeline")
 
 
-def main(kind: str, as_json: bool, folder: Path, repeats: int) -> int:
-    if kind == "accuracy":
+def main(kind: str, as_json: bool, folder: Path, repeats: int, encoder: str = "standin",
+         precision: str = "fp32") -> int:
+    if kind == "pipeline":
+        from .pipeline import bench_pipeline, pipeline_text
+
+        result, text = bench_pipeline(folder, encoder, precision, repeats=repeats), pipeline_text
+    elif kind == "accuracy":
         from .accuracy import accuracy_text, bench_accuracy
 
         result, text = bench_accuracy(folder), accuracy_text

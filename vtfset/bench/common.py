@@ -74,6 +74,28 @@ def bench_video(folder: Path, seconds: int) -> Path:
     return path
 
 
+def bare_encoder_rates(encoder, batches: tuple[int, ...], repeats: int, frames: int = 64) -> dict[int, float]:
+    """Frames/s of an encoder session alone (random images, no decode) at each batch size: the
+    limit the encode stage is measured against."""
+    import numpy as np
+
+    from ..encoder.contract import INPUT_SIZE
+
+    rates = {}
+    for b in batches:
+        x = np.random.default_rng(0).random((b, 3, INPUT_SIZE, INPUT_SIZE), dtype=np.float32)
+        encoder(x)  # warm-up: the first run allocates
+        steps = max(1, frames // b)
+
+        def bare() -> int:
+            for _ in range(steps):
+                encoder(x)
+            return steps * b
+
+        rates[b] = median_rate(repeats, bare)
+    return rates
+
+
 def run_workspace(config: PipelineConfig, videos: list[Video], workdir: Path, workers: int,
                   until: str | None = None) -> float:
     """Run the recipe's stages (up to `until`) into `workdir`, quietly; returns the wall seconds."""

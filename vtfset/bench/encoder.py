@@ -12,13 +12,13 @@ from pathlib import Path
 import numpy as np
 
 from ..config import EncodeConfig, PipelineConfig
-from ..encoder.contract import INPUT_SIZE, Encoder
+from ..encoder.contract import Encoder
 from ..encoder.frames import frames_224
 from ..manifest import Video
 from ..runner import Budget, ConfigView, Item, Result, cores
 from ..stages import encode, finished, finished_outputs
 from ..synth.astronaut import AstronautVideo, write_video
-from .common import machine, median_rate, run_media
+from .common import bare_encoder_rates, machine, median_rate, run_media
 
 
 def _encoder_pack(folder: Path, name: str, encoder: Path) -> Path:
@@ -45,18 +45,7 @@ def _encode_figures(name: str, model: Path, crop: Result, folder: Path, repeats:
                     batches=(1, 4, 8, 16, 32)) -> dict:
     threads = cores()
     encoder = Encoder.load(model, threads=threads)
-    limit = {}
-    for b in batches:
-        x = np.random.default_rng(0).random((b, 3, INPUT_SIZE, INPUT_SIZE), dtype=np.float32)
-        encoder(x)  # warm-up
-        steps = max(1, 64 // b)
-
-        def bare() -> int:
-            for _ in range(steps):
-                encoder(x)
-            return steps * b
-
-        limit[b] = median_rate(repeats, bare)
+    limit = bare_encoder_rates(encoder, batches, repeats)
     best = max(limit, key=limit.get)
 
     pack = _encoder_pack(folder, name, model)

@@ -72,7 +72,7 @@ def _parts(video: Path, repeats: int) -> dict:
 
 def _peak_memory_mb(video: Path, workdir: Path) -> float:
     """Peak RSS of a fresh process running probe, track and crop in-process on one video."""
-    code = ("import sys; from pathlib import Path; from vtfset.bench import _run_stages; "
+    code = ("import sys; from pathlib import Path; from vtfset.bench.common import run_media; "
             "run_media(Path(sys.argv[1]), Path(sys.argv[2]), 1); import resource; "
             "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
     out = subprocess.run([sys.executable, "-c", code, str(video), str(workdir)], check=True, capture_output=True,
