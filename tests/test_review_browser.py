@@ -180,14 +180,10 @@ def test_a_reviewer_rejects_by_keyboard_notes_and_sees_both_after_reload(server,
     assert CLIPS[0] not in decisions
 
 
-def test_the_index_is_built_from_render_records_or_says_what_to_run(tmp_path, workspace):
-    from vtfset.qa import NoRenderRecords, clips_index_from_workspace
+def test_qa_on_a_workspace_without_renders_says_what_to_run_first(tmp_path, capsys):
+    from vtfset.cli import main
+    from vtfset.workspace import Workspace
 
-    with pytest.raises(NoRenderRecords, match="--until render"):
-        clips_index_from_workspace(tmp_path)
-    root, index = workspace
-    record = json.loads((root / "render" / CLIPS[0] / "qa.json").read_text())
-    (tmp_path / "render" / CLIPS[0]).mkdir(parents=True)
-    (tmp_path / "render" / CLIPS[0] / "record.json").write_text(json.dumps({"item": CLIPS[0], "result": record}))
-    built = clips_index_from_workspace(tmp_path)
-    assert built[0]["sheet"] == f"render/{CLIPS[0]}/sheet.png" and built[0]["frames"] == index[0]["frames"]
+    Workspace(tmp_path / "w").save_snapshot({"config": {}}, [])
+    assert main(["qa", "export", str(tmp_path / "w")]) == 2
+    assert "--until render" in capsys.readouterr().err

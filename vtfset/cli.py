@@ -19,6 +19,7 @@ from .recipes import recipe_path
 from .runner import Interrupted, RunRefused, StageRefused, cores, pipeline_status
 from .runner.session import load_workspace, run_recipe
 from .stages import RECIPE, finished, finished_outputs, stage_names
+from .stages.identity import FLAG as IDENTITY_FLAG
 from .bench import KINDS as BENCH_KINDS
 from .atomic import dumps
 from .workspace import Workspace, WorkspaceError
@@ -264,8 +265,16 @@ def _clips_index(workdir: str) -> list[dict]:
     if not renders:
         raise NoRenderRecords(f"{workdir}: no finished render records; run the pipeline through the render stage "
                               f"first (vtfset run ... --until render)")
-    return [clip_entry(clip, result.result, str(result.dir.relative_to(Path(workdir).resolve())),
-                       result.result.get("subject")) for clip, result in sorted(renders.items())]
+    far = {clip for subject in finished(workdir, "identity").values()
+           for clip, figures in subject.result["clips"].items() if figures["flagged"]}
+    index = []
+    for clip, result in sorted(renders.items()):
+        entry = clip_entry(clip, result.result, str(result.dir.relative_to(Path(workdir).resolve())),
+                           result.result.get("subject"))
+        if clip in far:  # the subject's other clips say this one is someone else
+            entry["flags"] = sorted(set(entry.get("flags", [])) | {IDENTITY_FLAG})
+        index.append(entry)
+    return index
 
 
 def cmd_qa_serve(args: argparse.Namespace) -> int:

@@ -17,11 +17,11 @@ from .decisions import (VERDICTS, Decision, DecisionError, DecisionLogWarning, a
 from .inputs import ClipFiles, ClipInputError
 from .panels import RenderModel
 from .render import render_clip
-from .server import ClipsIndexError, NoRenderRecords, clip_entry, clips_index_from_workspace, make_server, serve
+from .server import ClipsIndexError, NoRenderRecords, clip_entry, make_server, serve
 
 __all__ = [
     "VERDICTS", "ClipFiles", "ClipInputError", "ClipsIndexError", "Decision", "DecisionError", "DecisionLogWarning",
     "FlagThresholds", "RenderConfig", "RenderModel", "append_decision", "bench_render", "clip_entry",
     "decisions_path", "export", "load_decisions", "make_server", "render_clip", "serve", "write_export",
-    "NoRenderRecords", "clips_index_from_workspace",
+    "NoRenderRecords",
 ]

@@ -66,24 +66,6 @@ class NoRenderRecords(ClipsIndexError):
     """The workspace has no render records yet: nothing to review."""
 
 
-def clips_index_from_workspace(workspace_root: str | Path, stage: str = "render") -> list[dict]:
-    """The clips index from the render stage's records, <root>/<stage>/<clip>/record.json, each
-    holding {"item": clip, "result": render_clip's dict}; raises NoRenderRecords when there are none."""
-    root = Path(workspace_root)
-    index = []
-    for record_path in sorted((root / stage).glob("*/record.json")):
-        try:
-            record = json.loads(record_path.read_text(encoding="utf-8"))
-            clip, result = record["item"], record["result"]
-        except (OSError, ValueError, KeyError, TypeError) as e:
-            raise ClipsIndexError(f"{record_path}: not a render record ({e})") from None
-        index.append(clip_entry(clip, result, f"{stage}/{record_path.parent.name}"))
-    if not index:
-        raise NoRenderRecords(f"{root / stage}: no render records; run the pipeline through the render stage "
-                              f"first (vtfset run ... --until render)")
-    return index
-
-
 def clip_entry(clip: str, record: dict, render_dir: str, subject: str | None = None) -> dict:
     """One clips-index entry from a render_clip result, whose files lie in render_dir (a path
     relative to the workspace root, e.g. "render/<clip>")."""
