@@ -92,6 +92,8 @@ class TrackConfig:
     min_face_px: float = _opt(128.0, "smallest face (mean box side, source pixels) a clip frame may have",
                               min=0.0, max=8192.0)
     min_score: float = _opt(0.8, "lowest detection score a clip frame may have", min=0.0, max=1.0)
+    follow_camera: bool = _opt(True, "add the camera's shake (phase correlation between frames) to the boxes "
+                                     "interpolated between detections (vtfset/media/motion.py)")
     min_clip_s: float = _opt(2.0, "shortest clip (the paper's sentences)", min=0.1, max=600.0)
     max_clip_s: float = _opt(20.0, "longest clip; longer runs are split evenly", min=0.1, max=600.0)
 
@@ -108,6 +110,9 @@ class CropConfig:
     centre_shift: float = _opt(0.12, "crop centre moved down by this x the mean side (DECA)", min=-1.0, max=1.0)
     smooth_s: float = _opt(0.2, "Gaussian sigma (seconds) smoothing the crop centre and size over time",
                            min=0.0, max=5.0)
+    follow: float = _opt(0.012, "high-frequency box motion (crop sides) above which the crop's smoothing narrows, "
+                                "so it follows camera shake; 0 = always crop.smooth_s (docs/media.md)", min=0.0,
+                         max=1.0)
     interpolation: str = _opt("linear", "warp interpolation (DECA crops bilinearly; OpenCV's cubic warp is "
                                         "about 10x slower)", choices=("linear", "cubic", "lanczos"))
     crf: int = _opt(18, "H.264 quality of the crop video (lower is better)", min=0, max=51)

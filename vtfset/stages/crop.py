@@ -3,7 +3,8 @@
 
 The crop box follows DECA's bbox mode: side = mean face-box side x 1.25, centre moved down by 0.12 x
 the mean side. Centre and side are smoothed over the clip (zero-phase Gaussian), so the crop glides
-instead of shaking with the detector's noise, then each frame is warped into the crop with
+instead of shaking with the detector's noise, narrower where the face shakes (camera shake, which
+the crop follows: vtfset/media/motion.py), then each frame is warped into the crop with
 replicated borders. The 3x3 transform from source pixels (of the upright frame) to crop pixels is
 kept per frame, so anything found in the crop maps back to the source.
 
@@ -23,11 +24,12 @@ import numpy as np
 from ..geometry import apply_transforms, crop_transforms, deca_squares
 from ..media.audio import AudioError, read_span, sample_range, write_wav
 from ..media.decode import DecodeError, frames_at_rate, to_rgb
+from ..media.motion import follow_smooth
 from ..media.warp import warp
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
 from . import track
 
-VERSION = "3"  # 2: repeated frames and padded audio checked; 3: `detected` mask
+VERSION = "4"  # 2: repeated frames and padded audio checked; 3: `detected` mask; 4: smoothing follows shake
 OUTPUTS = {
     "video": File("crop.mp4", "video/mp4"),
     "arrays": File("crop.npz", "npz"),
@@ -44,7 +46,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
         sel = slice(int(a - frames[0]), int(b - frames[0]))
         boxes, marks = arrays[f"t{ti}_boxes"][sel], arrays[f"t{ti}_landmarks"][sel]
         detected = arrays[f"t{ti}_detected"][sel]
-    square = deca_squares(boxes, cfg.box_scale, cfg.centre_shift, cfg.smooth_s * fps)
+    square = follow_smooth(deca_squares(boxes, cfg.box_scale, cfg.centre_shift), cfg.smooth_s * fps, cfg.follow)
     m = crop_transforms(square, size)
     origin = tracks.result["origin_s"]
 

@@ -24,10 +24,11 @@ from ..face.tracker import Track, Tracker
 from ..geometry import face_side
 from ..media.clips import NO_FACE, NOT_DOMINANT, TIMESTAMP_GAP, SegmentRules, count_drops, split_run, usable_runs
 from ..media.decode import DecodeError, frames_at_rate, to_rgb, upright_size, video_origin
+from ..media.motion import CameraMotion, off_line
 from ..media.shots import ShotDetector
 from ..runner import EMPTY, Budget, ConfigView, File, Item, ItemError, PerClip, Resources, Result, Stage
 
-VERSION = "3"  # 2: timestamp gaps end tracks; 3: a video with no clip says why (status counts it)
+VERSION = "4"  # 2: timestamp gaps end tracks; 3: a video with no clip says why (status counts it); 4: camera shake
 OUTPUTS = {"tracks": File("tracks.npz", "npz")}
 CLIPS = PerClip("track", "clips")  # the item kind of every per-clip stage: the clips this stage lists
 
@@ -66,6 +67,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     shots = ShotDetector(cfg.shot_threshold, max(1, round(cfg.min_shot_s * fps)))
     tracker = Tracker(cfg.link_iou, cfg.link_landmarks, max(cfg.detect_stride, round(cfg.max_gap_s * fps)))
     cuts, n, shot_start, size = [], 0, first, None
+    camera, shake = CameraMotion(), []  # the camera's cumulative path, source pixels, per grid frame
     cached_source, small, scale = None, None, 1.0
     last: tuple[int, np.ndarray, float] | None = None  # the previous frame, if not yet detected on
 
@@ -90,10 +92,18 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
                 gaps.append(gf.index)
                 shot_start = gf.index + 1
                 continue
+            moved = (0.0, 0.0)
             if gf.frame is not cached_source:  # a repeated source frame is converted once
                 small, scale = to_rgb(gf.frame, cfg.detect_max_side)
                 cached_source, size = gf.frame, upright_size(gf.frame)
+                if cfg.follow_camera:
+                    moved = camera.update(small)
             is_cut, _ = shots.update(small)
+            if is_cut:
+                moved = (0.0, 0.0)
+            at = shake[-1] if shake else (0.0, 0.0)
+            shake.extend([at] * (gf.index - first - len(shake)))  # frames skipped in a timestamp gap
+            shake.append((at[0] + moved[0] / scale, at[1] + moved[1] / scale))
             if is_cut:
                 # Detect on the shot's last frame too, so its tracks reach the cut instead of
                 # stopping up to a stride short of it.
@@ -123,8 +133,14 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     for t in others:
         labels[t.first - first:t.last + 1 - first] = NOT_DOMINANT
     clips, arrays, summaries, clip_drops = [], {}, [], Counter()
+    path = np.asarray(shake, dtype=np.float64).reshape(-1, 2)
     for ti, t in enumerate(kept):
         d = t.dense()
+        if cfg.follow_camera and len(path):
+            # Between two detections the boxes are a straight line; the camera's shake is not.
+            off = off_line(path[t.first - first:t.last + 1 - first], d["detected"]).astype(np.float32)
+            d["boxes"] += np.concatenate([off, off], axis=1)
+            d["landmarks"] += off[:, None, :]
         sides = face_side(d["boxes"])
         reason, runs = usable_runs(sides, d["scores"], rules)
         labels[t.first - first:t.last + 1 - first] = reason

@@ -1,0 +1,66 @@
+"""Hand-held-like shaky video (test_mesh.py's shake tests): the astronaut video of
+vtfset.synth.astronaut moved by a camera shake, a damped random walk with jerks of up to
+`max_step` pixels per frame, and where the face truly is in every frame."""
+
+from __future__ import annotations
+
+from fractions import Fraction
+from pathlib import Path
+
+import av
+import cv2
+import numpy as np
+from skimage import data
+
+from vtfset.synth.astronaut import FACE_CENTRE_XY, FACE_SIDE, AstronautVideo, _camera, audio, frame_at, mux_audio
+
+
+def shake_path(n: int, seed: int, step: float, jerk: float, max_step: float) -> np.ndarray:
+    """N x 2 camera offsets: a random walk (std `step` px a frame) pulled back to the centre, with
+    a jerk of `jerk` px in a random direction on about one frame in ten, each step at most `max_step`."""
+    rng = np.random.default_rng(seed)
+    pos, out = np.zeros(2), []
+    for _ in range(n):
+        move = rng.normal(0, step, 2) - 0.15 * pos
+        if rng.random() < 0.1:
+            angle = rng.uniform(0, 2 * np.pi)
+            move += jerk * np.array([np.cos(angle), np.sin(angle)])
+        length = np.linalg.norm(move)
+        if length > max_step:
+            move *= max_step / length
+        pos = pos + move
+        out.append(pos.copy())
+    return np.asarray(out)
+
+
+def write_shaky(path: Path, spec: AstronautVideo, shake: np.ndarray | None) -> np.ndarray:
+    """Write the video (H.264 + AAC) and return the face's true centre per frame (source pixels)."""
+    photo = data.astronaut()
+    phase = np.random.default_rng(spec.seed).uniform(0, 2 * np.pi, 3)
+    w, h = spec.size
+    times = spec.frame_times()
+    centres = []
+    with av.open(str(path), "w") as out:
+        vs = out.add_stream("libx264", rate=Fraction(spec.fps).limit_denominator(1001))
+        vs.width, vs.height, vs.pix_fmt = w, h, "yuv420p"
+        vs.options = {"crf": "20", "preset": "ultrafast"}
+        aus = out.add_stream("aac", rate=spec.sample_rate, layout="mono")
+        for i, t in enumerate(times):
+            img = frame_at(spec, float(t), photo, phase)
+            dx, dy, zoom = _camera(float(t), phase)
+            scale = spec.face_height * h / FACE_SIDE * zoom
+            # frame_at puts the photo's point FACE_CENTRE + (dx, dy) at the frame's centre.
+            centre = np.array([w / 2 - scale * dx, h / 2 - scale * dy])
+            if shake is not None:
+                m = np.float32([[1, 0, shake[i, 0]], [0, 1, shake[i, 1]]])
+                img = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                centre = centre + shake[i]
+            centres.append(centre)
+            frame = av.VideoFrame.from_ndarray(img, format="rgb24")
+            frame.pts = i
+            for packet in vs.encode(frame):
+                out.mux(packet)
+        for packet in vs.encode():
+            out.mux(packet)
+        mux_audio(out, aus, audio(spec))
+    return np.asarray(centres)
