@@ -3,7 +3,6 @@ module: the same outputs as the local executor, byte for byte, for the toy stage
 recipe; a worker killed mid-item is retried and its item done exactly once; a killed driver's run
 resumes under the local executor; a node that cannot see the workspace refuses the run."""
 
-import dataclasses
 import hashlib
 import json
 import logging
@@ -18,10 +17,10 @@ from pathlib import Path
 import pytest
 import ray
 import toystages
+from raytoys import first_killed_once, run_toys, second_killed_once, toy_stages
 from vtfset.cli import main
-from vtfset.config import PipelineConfig
 from vtfset.dataset import read_index
-from vtfset.runner import LocalExecutor, Resources, run_stages
+from vtfset.runner import LocalExecutor
 from vtfset.runner.ray import ClusterRefused, RayExecutor, probe_workspace
 from vtfset.stages import RECIPE, finished_outputs
 from vtfset.synth.corpus import CorpusConfig, write_corpus
@@ -33,11 +32,12 @@ TESTS = Path(__file__).parent
 @pytest.fixture(scope="module")
 def cluster():
     # Ray's workers inherit the driver's environment: they must import the toy stages (this folder)
-    # and this module's kill-once stages by name, as they import vtfset's own.
+    # by name, as they import vtfset's own.
     old = os.environ.get("PYTHONPATH")
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(TESTS), old) if p)
-    ray.init(address="local", num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1",
-             logging_level=logging.ERROR, log_to_driver=False)
+    # address="local": always a new single-machine cluster, never one found through RAY_ADDRESS. (Ray
+    # 2.61 replaces a 127.0.0.1 node address by the machine's own, by design, so none is given.)
+    ray.init(address="local", num_cpus=2, include_dashboard=False, logging_level=logging.ERROR, log_to_driver=False)
     try:
         yield ray.get_runtime_context().gcs_address
     finally:
@@ -46,40 +46,6 @@ def cluster():
             os.environ.pop("PYTHONPATH", None)
         else:
             os.environ["PYTHONPATH"] = old
-
-
-# The toy recipe, with its second stage declared a GPU stage so the actor pool runs it (the cluster
-# has no GPU: the actors ask for CPUs), and its first wanting 2 threads.
-def toy_stages(first=toystages.first, second=toystages.second):
-    stages = list(toystages.STAGES)
-    stages[0] = dataclasses.replace(stages[0], run=first, resources=Resources(threads=2, memory_mb=256))
-    stages[1] = dataclasses.replace(stages[1], run=second, resources=Resources(threads=1, memory_mb=256, gpu=True))
-    return stages
-
-
-def _kill_once(item, stage: str) -> None:
-    """SIGKILL this worker the first time `stage` runs an item the test marked (the mark is renamed
-    to say it happened; a file, since Ray's workers started before the test could set a variable)."""
-    mark = Path(item.video.path).parent / f"kill-{stage}-{item.id}"
-    if mark.exists():
-        mark.rename(mark.with_name(f"killed-{stage}-{item.id}"))
-        os.kill(os.getpid(), signal.SIGKILL)
-
-
-def first_killed_once(item, inputs, config, out, budget):
-    _kill_once(item, "first")
-    return toystages.first(item, inputs, config, out, budget)
-
-
-def second_killed_once(item, inputs, config, out, budget):
-    _kill_once(item, "second")
-    return toystages.second(item, inputs, config, out, budget)
-
-
-def run_toys(workdir: Path, videos, executor, stages=None) -> dict:
-    ws = Workspace(workdir)
-    with ws.lock(), executor as ex:
-        return run_stages(stages or toy_stages(), PipelineConfig(), videos, ws, ex, stream=sys.stderr)
 
 
 def outputs(root: Path, stages=("first", "second", "third", "subject", "dataset")) -> dict[str, bytes]:
@@ -106,6 +72,7 @@ def reference(tmp_path_factory):
     return root, videos, outputs(root / "w"), summary
 
 
+@pytest.mark.slow  # a Ray cluster
 def test_toy_recipe_gives_the_local_executors_outputs(cluster, reference, tmp_path):
     root, videos, expected, local = reference
     summary = run_toys(tmp_path / "w", videos, RayExecutor())
@@ -118,6 +85,7 @@ def test_toy_recipe_gives_the_local_executors_outputs(cluster, reference, tmp_pa
     assert all(c["ran"] == 0 for c in again["stages"].values())
 
 
+@pytest.mark.slow  # a Ray cluster
 def test_killed_workers_are_retried_and_each_item_is_done_once(cluster, reference, tmp_path):
     root, videos, expected, _ = reference
     inputs = tmp_path / "in"
@@ -140,16 +108,16 @@ def test_killed_workers_are_retried_and_each_item_is_done_once(cluster, referenc
 
 DRIVER = """
 import json, sys
-import toystages, test_ray
-from vtfset.config import PipelineConfig
+from pathlib import Path
+import raytoys, toystages
 from vtfset.runner.ray import RayExecutor
 address, workdir, inputs, n = sys.argv[1], sys.argv[2], sys.argv[3], int(sys.argv[4])
-summary = test_ray.run_toys(test_ray.Path(workdir), toystages.make_videos(test_ray.Path(inputs), n),
-                            RayExecutor(address))
+summary = raytoys.run_toys(Path(workdir), toystages.make_videos(Path(inputs), n), RayExecutor(address))
 print(json.dumps(summary))
 """
 
 
+@pytest.mark.slow  # a Ray cluster
 def test_a_killed_driver_resumes_under_the_local_executor(cluster, tmp_path):
     n = 6
     ws = Workspace(tmp_path / "w")
@@ -188,6 +156,7 @@ def blind_probe(root, token_file, token, node_id):
     return probe_workspace(root, token_file + "-not-here", token, node_id)
 
 
+@pytest.mark.slow  # a Ray cluster
 def test_a_node_that_cannot_see_the_workspace_refuses_the_run(cluster, tmp_path):
     (tmp_path / "w").mkdir()
     with RayExecutor() as ex:
@@ -271,6 +240,7 @@ def declared_outputs(workdir: Path) -> dict[str, str]:
     return out
 
 
+@pytest.mark.slow  # a Ray cluster
 def test_the_recipe_on_ray_gives_the_local_executors_bytes(cluster, tmp_path, capsys):
     manifest = write_corpus(tmp_path / "corpus", CorpusConfig(subjects=2, utterances=1, seconds=(1.3, 1.3),
                                                               size=(320, 180), seed=5))
