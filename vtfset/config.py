@@ -147,7 +147,7 @@ class SyncConfig:
     min_correlation: float = _opt(0.45, "peak correlation below which the clip has no sync (flag no_av_sync; the "
                                         "synthetic corpus: 0.51-0.59 in sync, 0.32 with another voice)",
                                   min=-1.0, max=1.0)
-    min_confidence: float = _opt(1.5, "peak over the curve's median in robust spreads below which the clip has no "
+    min_confidence: float = _opt(1.2, "peak over the curve's median in robust spreads below which the clip has no "
                                       "sync (flag no_av_sync)", min=0.0, max=100.0)
     max_offset_s: float = _opt(0.1, "a best lag further from 0 flags av_offset (the synthetic corpus's mouth is "
                                     "70 ms late by design)", min=0.0, max=5.0)
