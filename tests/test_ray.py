@@ -19,6 +19,7 @@ import ray
 import toystages
 from raytoys import first_killed_once, run_toys, second_killed_once, toy_stages
 from vtfset.cli import main
+from vtfset.config import PipelineConfig
 from vtfset.dataset import read_index
 from vtfset.runner import LocalExecutor
 from vtfset.runner.ray import ClusterRefused, RayExecutor, probe_workspace
@@ -187,6 +188,43 @@ def test_executor_ray_without_ray_says_how_to_install_it(monkeypatch, capsys, tm
                  str(tmp_path / "m.csv"), "--workdir", str(tmp_path / "w")])
     err = capsys.readouterr().err
     assert code == 2 and "pip install 'vtfset[ray]'" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "w").exists()
+
+
+def test_ray_options_follow_the_declared_resources_and_the_cluster():
+    from vtfset.runner.execute import Task
+    from vtfset.runner.ray import Cluster
+    from vtfset.runner.stage import ConfigView, Item
+
+    stages = {s.name: s for s in RECIPE}
+
+    def task(name):
+        return Task("/w", stages[name], Item("x", None), {}, ConfigView(PipelineConfig(), ()), "fp", "run")
+
+    ex = RayExecutor()
+    gpus = Cluster(nodes=(), cpus=32.0, gpus=2.0, node_cpus=16.0, node_memory=64 * 2 ** 30)
+    options, budget = ex.plan(task("encode"), gpus)
+    assert options == {"num_cpus": 2, "memory": 2048 * 2 ** 20, "num_gpus": 1.0} and budget.gpu and budget.threads == 2
+    assert ex.pool_size(options, gpus, 100) == 2 and ex.pool_size(options, gpus, 1) == 1
+    assert RayExecutor(actors_per_gpu=3).plan(task("encode"), gpus)[0]["num_gpus"] == pytest.approx(1 / 3)
+    assert RayExecutor(actors_per_gpu=3).pool_size({"num_gpus": 1 / 3}, gpus, 100) == 6
+    options, budget = ex.plan(task("track"), gpus)
+    assert options == {"num_cpus": 2, "memory": 1024 * 2 ** 20} and not budget.gpu
+    # No GPU: the encoder's actors ask for CPUs, as many as the cluster holds; a small node caps a
+    # task's CPUs and memory so that it can be scheduled at all.
+    small = Cluster(nodes=(), cpus=3.0, gpus=0.0, node_cpus=1.0, node_memory=512 * 2 ** 20)
+    options, budget = ex.plan(task("encode"), small)
+    assert options == {"num_cpus": 1, "memory": 512 * 2 ** 20} and not budget.gpu and budget.threads == 1
+    assert ex.pool_size(options, small, 100) == 3
+
+
+def test_executor_ray_refuses_local_pool_options(capsys, tmp_path):
+    base = ["run", "--pipeline", str(tmp_path / "r.toml"), "--manifest", str(tmp_path / "m.csv"),
+            "--workdir", str(tmp_path / "w")]
+    assert main(base + ["--executor", "ray", "--workers", "2"]) == 2
+    assert "--workers 2 sizes the local process pool" in capsys.readouterr().err
+    assert main(base + ["--address", "auto"]) == 2
+    assert "--address names a Ray cluster; it needs --executor ray" in capsys.readouterr().err
     assert not (tmp_path / "w").exists()
 
 

@@ -228,6 +228,15 @@ class RayExecutor:
             options["num_gpus"] = 1.0 / self.actors_per_gpu
         return options, Budget(threads=cpus, gpu=gpu)
 
+    def pool_size(self, options: dict, cluster: Cluster, tasks: int) -> int:
+        """Actors for a GPU stage: `actors_per_gpu` per GPU, or on a cluster without GPUs as many as
+        its CPUs hold at the stage's threads each; never more than there are items."""
+        if "num_gpus" in options:
+            size = int(round(cluster.gpus * self.actors_per_gpu))
+        else:
+            size = int(cluster.cpus // options["num_cpus"])
+        return max(1, min(size, tasks))
+
     def run(self, tasks: Iterable[Task], on_outcome: Callable[[Outcome], None]) -> None:
         tasks = list(tasks)
         if not tasks:
@@ -245,11 +254,7 @@ class RayExecutor:
 
     def _run_on_actors(self, tasks: list[Task], options: dict, budget: Budget, cluster: Cluster,
                        on_outcome: Callable[[Outcome], None]) -> None:
-        if "num_gpus" in options:
-            size = int(round(cluster.gpus * self.actors_per_gpu))
-        else:
-            size = int(cluster.cpus // options["num_cpus"])
-        size = max(1, min(size, len(tasks)))
+        size = self.pool_size(options, cluster, len(tasks))
         # Restarted without limit (a lost node moves its actors elsewhere); each item is retried at most
         # `retries` times, so an item that kills its actor every time is given up on, not looped on.
         actor_class = self.ray.remote(StageActor).options(max_restarts=-1, max_task_retries=self.retries, **options)
