@@ -130,8 +130,8 @@ def test_a_changed_smoothing_weight_reruns_smooth_and_what_follows_only(built, t
     assert code == 0
     ws = Workspace(work)
     ran = started(ws, last_run(ws))
-    assert set(ran) == {"smooth", "render", "identity", "review", "split", "shard", "stats"}
-    assert not {"probe", "track", "crop", "encode"} & set(ran)
+    assert set(ran) == {"smooth", "agree", "render", "identity", "review", "split", "shard", "stats"}
+    assert not {"probe", "track", "crop", "mesh", "encode"} & set(ran)
     meta = next(iter_samples(dataset_of(work)))["json"]
     assert set(meta["fingerprints"]) == {"crop", "encode", "smooth", "identity", "review"}
     assert json.dumps(meta["pack"]).count("sha256") == 1
