@@ -295,3 +295,37 @@ def test_the_recipe_on_ray_gives_the_local_executors_bytes(cluster, tmp_path, ca
     shards = read_index(index_ray.parent)["shards"]
     assert shards and shards == read_index(index_local.parent)["shards"]
     assert all(len(s["sha256"]) == 64 for s in shards)
+
+
+def _can_unshare_mounts() -> bool:
+    probe = subprocess.run(["unshare", "-m", "sh", "-c", "mount -t tmpfs tmpfs /mnt"], capture_output=True)
+    return probe.returncode == 0
+
+
+@pytest.mark.slow  # a Ray cluster, and a second node joining it
+def test_a_real_node_with_its_own_folder_at_the_workspace_path_is_named(cluster, tmp_path):
+    """A second Ray node on this machine, in a mount namespace where the workspace's path is a private
+    tmpfs: a folder at the same path that is not the shared one, as on a node whose mount is missing.
+    Last in the module: the node leaves again, and the other tests assume a 1-node cluster."""
+    if not _can_unshare_mounts():
+        pytest.skip("needs `unshare -m` and mount (root or CAP_SYS_ADMIN) to give a node its own view")
+    work = tmp_path / "w"
+    work.mkdir()
+    ray_bin = Path(sys.executable).with_name("ray")
+    node = subprocess.Popen(["unshare", "-m", "sh", "-c", f"mount -t tmpfs tmpfs {work} && exec {ray_bin} start "
+                             f"--address={cluster} --num-cpus=1 --block"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.time() + 60
+        while len([n for n in ray.nodes() if n["Alive"]]) < 2:
+            assert node.poll() is None and time.time() < deadline, "the second node never joined"
+            time.sleep(0.2)
+        (joined,) = [n for n in ray.nodes() if n["Alive"] and n["NodeID"] != ray.get_runtime_context().get_node_id()]
+        with RayExecutor() as ex, pytest.raises(ClusterRefused) as refused:
+            ex.check_workspace(work)
+    finally:
+        node.terminate()
+        node.wait(timeout=60)
+    message = str(refused.value)
+    assert "1 of 2 node(s)" in message and joined["NodeID"][:12] in message
+    assert "not the same shared folder on this node" in message and str(work) in message
