@@ -18,7 +18,7 @@ from vtfset.stages import crop
 from vtfset.synth.astronaut import AstronautVideo
 from vtfset.workspace import Workspace
 
-SPEC = AstronautVideo(seconds=2.5, size=(640, 360))
+SPEC = AstronautVideo(seconds=2.0, size=(640, 360))
 RECIPE = """
 name = "shake-{name}"
 [track]
