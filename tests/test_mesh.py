@@ -180,3 +180,16 @@ def test_drop_turns_flags_into_failures_with_reasons(corpus):
     assert _run(root, "drop", "mesh") == 0
     failed = {p.stem: json.loads(p.read_text())["reason"] for p in (root / "work" / "mesh" / "_failed").glob("*.json")}
     assert failed == {_clip(ws, "shifted"): "av_offset", _clip(ws, "replaced"): "no_av_sync"}
+
+
+def test_dataset_stats_carry_the_sync_and_agreement_medians():
+    from vtfset.dataset.stats import TABLE1_COLUMNS, _checks, to_markdown
+
+    meta = {"sync": {"lag_s": 0.064, "correlation": 0.58}, "agreement": {"jaw": 0.87, "yaw": 0.97, "pitch": None}}
+    assert _checks(meta) == {"sync_lag_ms": 64.0, "sync_correlation": 0.58, "encoder_jaw_r": 0.87,
+                             "encoder_yaw_r": 0.97, "encoder_pitch_r": None}
+    assert set(_checks({}).values()) == {None}  # a sample from before the mesh stage
+    stats = {"table1": {c: 0 for c in TABLE1_COLUMNS},
+             "splits": {}, "qa": {"verdicts": {}, "flags": {}}, "histograms": {},
+             "checks": {"sync_lag_ms_median": 64.0, "encoder_jaw_r_median": 0.87, "encoder_pitch_r_median": None}}
+    assert "sync_lag_ms 64, encoder_jaw_r 0.87." in to_markdown(stats)

@@ -45,6 +45,17 @@ def clip_motion(arrays: dict[str, np.ndarray]) -> dict[str, float]:
             "detail_std": float(np.asarray(arrays["detail"], dtype=np.float64).std(axis=0).mean())}
 
 
+CHECKS = ("sync_lag_ms", "sync_correlation", "encoder_jaw_r", "encoder_yaw_r", "encoder_pitch_r")
+
+
+def _checks(meta: dict) -> dict:
+    """A sample's sync and encoder-agreement figures (None where it has none)."""
+    sync, agree = meta.get("sync") or {}, meta.get("agreement") or {}
+    lag = sync.get("lag_s")
+    return {"sync_lag_ms": None if lag is None else 1000 * lag, "sync_correlation": sync.get("correlation"),
+            **{f"encoder_{k}_r": agree.get(k) for k in ("jaw", "yaw", "pitch")}}
+
+
 def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: str | None = None) -> dict:
     """Statistics of the dataset at root (json-ready). Streams the shards; keeps a few numbers per clip."""
     root = Path(root)
@@ -66,7 +77,7 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
                 except (KeyError, ValueError, TypeError, OSError) as e:
                     raise ValueError(f"{entry['path']}:{key}: not a valid sample ({type(e).__name__}: {e}); "
                                      f"`vtfset shards validate {root}` lists every problem") from None
-                per_clip.append({"seconds": seconds, **figures})
+                per_clip.append({"seconds": seconds, **figures, **_checks(meta)})
                 split = splits.setdefault(meta["split"], {"clips": 0, "subjects": set(), "seconds": 0.0,
                                                           "frames": 0})
                 split["clips"] += 1
@@ -113,6 +124,10 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
                        "frames": v["frames"]} for s, v in sorted(splits.items(), key=lambda kv: _split_rank(kv[0]))},
         "qa": {"verdicts": dict(sorted(verdicts.items())), "flags": dict(sorted(flags.items()))},
         "coefficients": {str(k): v for k, v in sorted(coefficients.items(), key=lambda kv: str(kv[0]))},
+        # The mesh stage's sync and the encoder's agreement with it, over the clips that carry them
+        # (docs/media.md): a mismatched encoder shows here on the first clips.
+        "checks": {f"{name}_median": _median([c for c in per_clip if c.get(name) is not None], name)
+                   for name in CHECKS},
         "motion": {"jaw_range_deg_median": _median(per_clip, "jaw_range_deg"),
                    "pose_range_deg_median": _median(per_clip, "pose_range_deg"),
                    "detail_std_median": _median(per_clip, "detail_std")},
@@ -168,6 +183,10 @@ def to_markdown(stats: dict) -> str:
     verdicts = ", ".join(f"{k} {v}" for k, v in stats["qa"]["verdicts"].items()) or "none"
     flags = ", ".join(f"{k} {v}" for k, v in stats["qa"]["flags"].items()) or "none"
     lines += ["", f"QA verdicts: {verdicts}. QA flags: {flags}."]
+    checks = {k: v for k, v in (stats.get("checks") or {}).items() if v is not None}
+    if checks:
+        lines.append("Sync and encoder agreement (medians over clips): "
+                     + ", ".join(f"{k.removesuffix('_median')} {v:.3g}" for k, v in checks.items()) + ".")
     for field, (filename, label) in PLOTS.items():
         h = stats["histograms"].get(field)
         if h:
