@@ -251,17 +251,6 @@ target_bytes = 200000
 """
 
 
-def _timeless(stage: str, path: Path) -> bytes:
-    """The file's bytes; the render stage's QA report keeps its own wall time ("seconds"), which no
-    two runs share under any executor, so that one key is left out of the comparison."""
-    data = path.read_bytes()
-    if stage == "render" and path.suffix == ".json":
-        report = json.loads(data)
-        report.pop("seconds", None)
-        return json.dumps(report, sort_keys=True).encode()
-    return data
-
-
 def declared_outputs(workdir: Path) -> dict[str, str]:
     """sha256 of every declared output file of every finished item of the recipe (records aside)."""
     ws = Workspace(workdir)
@@ -274,7 +263,7 @@ def declared_outputs(workdir: Path) -> dict[str, str]:
                 target = item_dir / f.name
                 for p in sorted([target] if target.is_file() else target.rglob("*")):
                     if p.is_file():
-                        out[str(p.relative_to(workdir))] = hashlib.sha256(_timeless(stage.name, p)).hexdigest()
+                        out[str(p.relative_to(workdir))] = hashlib.sha256(p.read_bytes()).hexdigest()
     return out
 
 

@@ -14,7 +14,6 @@ Mesa's software rasteriser), so by default only the sampled frames are rendered.
 from __future__ import annotations
 
 import json
-import time
 from fractions import Fraction
 from pathlib import Path
 from typing import Iterator
@@ -86,7 +85,6 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
     Raises ClipInputError (with .reason) for a missing or unreadable crop, NaN coefficients or
     arrays that disagree; the message names the file.
     """
-    started = time.perf_counter()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     arrays = load_clip(files)
@@ -161,7 +159,6 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
         "detail": _detail_note(model, renderer),
         "sheet": f"{SHEET}.{ext}", "plot": PLOT, "video": VIDEO if config.full_video else None,
         "files": sorted(written + [METRICS]), "renders": renders,
-        "seconds": time.perf_counter() - started,
         "thresholds": {name: getattr(config.thresholds, name) for name in THRESHOLD_NAMES},
     })
     tmp = out / f".{METRICS}.partial"
