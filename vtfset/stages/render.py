@@ -23,7 +23,7 @@ from ..qa.render import FRAMES_DIR, METRICS, PLOT, SHEET, VIDEO, render_clip
 from ..runner import DIR, Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage
 from . import track
 
-VERSION = "2"  # 2: sync and encoder agreement in the record
+VERSION = "3"  # 2: sync and encoder agreement in the record; 3: no wall time in qa.json
 OUTPUTS = {
     "sheet": File(f"{SHEET}.png", "image/png", required=False),
     "sheet_jpeg": File(f"{SHEET}.jpg", "image/jpeg", required=False),  # render.image_format = "jpeg"
