@@ -17,6 +17,7 @@ are only every few frames.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import os
 import shutil
@@ -26,6 +27,7 @@ import tempfile
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -123,6 +125,22 @@ def roi_from_five(marks: np.ndarray, centre: tuple[float, float], side: float) -
     return Roi(centre[0], centre[1], side, float(np.arctan2(-(ry - ly), rx - lx)))
 
 
+@contextlib.contextmanager
+def _native_stderr_silenced() -> Iterator[None]:
+    """File descriptor 2 pointed at /dev/null for a moment: native code's own log lines cannot be
+    turned off from Python. Python-level errors still raise as usual."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
 class FaceMesh:
     """One LiteRT interpreter; `landmarks` runs one ROI of one frame."""
 
@@ -137,8 +155,9 @@ class FaceMesh:
         except ImportError as e:
             raise MeshUnavailable(f"the LiteRT runtime is missing ({e}): pip install ai-edge-litert "
                                   "(`make setup` does)") from None
-        self.interpreter = Interpreter(model_path=str(path), num_threads=max(1, threads))
-        self.interpreter.allocate_tensors()
+        with _native_stderr_silenced():  # LiteRT's C++ prints an INFO line per interpreter it makes
+            self.interpreter = Interpreter(model_path=str(path), num_threads=max(1, threads))
+            self.interpreter.allocate_tensors()
         (inp,) = self.interpreter.get_input_details()
         if tuple(inp["shape"]) != (1, INPUT, INPUT, 3):
             raise MeshUnavailable(f"{path}: input shape {tuple(inp['shape'])}, expected (1, {INPUT}, {INPUT}, 3)")
