@@ -86,6 +86,20 @@ def test_group_windows_pads_the_last_window():
     assert group_windows(x, W, pad_value=-1.0)[2, -1, 0] == -1.0
 
 
+def test_detail_identity_removal_keeps_the_detail_motion(samples):
+    from vtfset.trainer.data import GROUPS, load_clips, without_detail_identity
+
+    clips = load_clips(samples, "train", FeatureConfig())
+    moved = without_detail_identity(clips)
+    detail = GROUPS["detail"]
+    overall = np.concatenate([c.motion[:, detail] for c in clips]).mean(0)
+    for before, after in zip(clips, moved):
+        assert np.allclose(after.motion[:, detail].mean(0), overall, atol=1e-5)
+        centred = before.motion[:, detail] - before.motion[:, detail].mean(0)
+        assert np.allclose(after.motion[:, detail] - after.motion[:, detail].mean(0), centred, atol=1e-5)
+        assert np.array_equal(after.motion[:, :detail.start], before.motion[:, :detail.start])
+
+
 # ---- the VQ-VAE ----
 
 def test_quantizer_straight_through_passes_the_gradient_unchanged():

@@ -79,6 +79,10 @@ class TrainConfig:
     disentangled: bool = True  # two VQ-VAEs (pose, mouth); False: one over all 184 channels (w/o Dis.)
     model: str = "window"  # "window" (the paper) or "frame" (frame-by-frame causal, w/o WinT.)
     frame_context: int = 24  # frames of context of the frame-causal ablation
+    # The detail code's per-clip mean is identity (static wrinkles), not motion: the audio cannot
+    # tell it. True: training sees each clip's detail with its own mean replaced by the training
+    # mean, so the mouth codebook spends no codes on identities; predictions vary around the mean.
+    detail_identity_removed: bool = True
     features: FeatureConfig = field(default_factory=FeatureConfig)
     vqvae: VQConfig = field(default_factory=VQConfig)
     transformer: TransformerConfig = field(default_factory=TransformerConfig)

@@ -126,6 +126,20 @@ def load_clips(samples_or_shards: str | Path | Iterable[dict], split: str, featu
     return sorted(clips, key=lambda c: c.key)
 
 
+def without_detail_identity(clips: list[Clip]) -> list[Clip]:
+    """Clips whose detail channels have their own per-clip mean replaced by the mean over all the
+    clips' frames: the detail's motion, without whose face it is."""
+    detail = GROUPS["detail"]
+    overall = np.concatenate([c.motion[:, detail] for c in clips]).mean(0)
+    out = []
+    for clip in clips:
+        motion = clip.motion.copy()
+        motion[:, detail] += overall - motion[:, detail].mean(0)
+        out.append(Clip(key=clip.key, subject=clip.subject, split=clip.split, motion=motion, audio=clip.audio,
+                        mel=clip.mel))
+    return out
+
+
 @dataclass
 class Normaliser:
     """Training-set statistics: motion per-channel mean and per-group scale, log-mel mean and std."""

@@ -22,7 +22,7 @@ from torch import nn
 
 from vtfset.trainer import checkpoint
 from vtfset.trainer.config import OptimConfig, TrainConfig
-from vtfset.trainer.data import Normaliser, group_balanced, load_clips, stream_groups
+from vtfset.trainer.data import Normaliser, group_balanced, load_clips, stream_groups, without_detail_identity
 from vtfset.trainer.errors import TrainerError
 from vtfset.trainer.model import Talker
 
@@ -48,6 +48,8 @@ def train(samples_or_shards: str | Path | Iterable[dict], config: TrainConfig, o
     checkpoint.write_run_config(run, config)
     dev = pick_device(device)
     clips = load_clips(samples_or_shards, "train", config.features)
+    if config.detail_identity_removed:
+        clips = without_detail_identity(clips)
     normaliser = Normaliser.fit(clips)
     prepared = [(normaliser.motion(c.motion), normaliser.mel(c.mel)) for c in clips]
     torch.manual_seed(config.seed)
