@@ -46,7 +46,7 @@ def samples():
 @pytest.fixture(scope="module")
 def run(samples, tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    train(samples, tiny(epochs=4), out, log=lambda line: None)
+    train(samples, tiny(epochs=8), out, log=lambda line: None)
     return out
 
 
@@ -216,14 +216,14 @@ def test_tiny_training_reduces_both_losses(run):
     records = _log_records(run)
     vq = [r for r in records if r["stage"] == "vqvae"]
     tr = [r for r in records if r["stage"] == "transformer"]
-    assert len(vq) == 4 and len(tr) == 4
+    assert len(vq) == 8 and len(tr) == 8
     for key in ("pose_rec", "mouth_rec"):
         assert vq[-1][key] < vq[0][key], key
     for key in ("pose_coef", "mouth_coef", "mouth_latent"):
         assert tr[-1][key] < tr[0][key], key
     assert vq[-1]["mouth_codes_used"] > 1 and vq[-1]["windows_per_s"] > 0 and vq[-1]["peak_memory_mb"] > 0
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == [
-        *(f"transformer-epoch-{e:04d}.pt" for e in range(1, 5)), *(f"vqvae-epoch-{e:04d}.pt" for e in range(1, 5))]
+        *(f"transformer-epoch-{e:04d}.pt" for e in range(1, 9)), *(f"vqvae-epoch-{e:04d}.pt" for e in range(1, 9))]
 
 
 class Killed(Exception):
