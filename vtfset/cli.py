@@ -142,11 +142,40 @@ def cmd_demo(args: argparse.Namespace) -> int:
                      progress=lambda vid, seconds: _say(f"  {vid}: {seconds:.1f} s"))
     execute(recipe_path("demo"), manifest, workdir, args.workers, None, claim=False)
     datasets = finished_outputs(workdir, "stats", "table")
-    if datasets:
-        _say(f"\ndataset {datasets[0].parent} (vtfset shards validate {workdir}):\n{datasets[0].read_text()}")
+    if not datasets:
+        raise CliError(f"{workdir}: the demo's pipeline did not finish its dataset; see vtfset status {workdir}")
+    dataset = datasets[0].parent
+    _say(f"\ndataset {dataset} (vtfset shards validate {workdir}):\n{datasets[0].read_text()}")
+    _demo_trainer(workdir, dataset)
     _say(f"demo done. outputs: {workdir.resolve()}   status: vtfset status {workdir} --json\n"
          f"review the clips: vtfset qa serve {workdir}   (then open http://127.0.0.1:8765/)")
     return 0
+
+
+DEMO_TRAIN_EPOCHS = 8  # a brief run: the demo shows the trainer working, docs/trainer.md measures it
+
+
+def _demo_trainer(workdir: Path, dataset: Path) -> None:
+    """Train the tiny model briefly on the demo's shards, evaluate it, animate one test utterance."""
+    import dataclasses
+
+    from .trainer import animate, evaluate, format_report, load_config, train
+
+    tiny = load_config("tiny")
+    config = dataclasses.replace(
+        tiny, vqvae_optim=dataclasses.replace(tiny.vqvae_optim, epochs=DEMO_TRAIN_EPOCHS),
+        transformer_optim=dataclasses.replace(tiny.transformer_optim, epochs=DEMO_TRAIN_EPOCHS))
+    run = workdir / "train" / "tiny"
+    _say(f"training the tiny VividTalker model for {DEMO_TRAIN_EPOCHS} + {DEMO_TRAIN_EPOCHS} epochs on {dataset}")
+    lines: list[str] = []
+    train(dataset, config, run, log=lines.append)
+    _say(f"  {lines[-1] if lines else ''}\n  run: {run}")
+    _say(format_report(evaluate(run, dataset, split="test")))
+    (split,) = finished(workdir, "split").values()
+    test_clip = next(s["members"][0] for s in split.result["splits"] if s["id"] == "test" and s["members"])
+    audio = finished(workdir, "crop")[test_clip].path("audio")
+    video, _ = animate(run, audio, workdir / "train" / f"animate-{test_clip}.mp4")
+    _say(f"animated the test utterance {test_clip}: {video}")
 
 
 def cmd_synth(args: argparse.Namespace) -> int:

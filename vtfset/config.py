@@ -147,8 +147,9 @@ class SyncConfig:
     min_correlation: float = _opt(0.45, "peak correlation below which the clip has no sync (flag no_av_sync; the "
                                         "synthetic corpus: 0.51-0.59 in sync, 0.32 with another voice)",
                                   min=-1.0, max=1.0)
-    min_confidence: float = _opt(1.2, "peak over the curve's median in robust spreads below which the clip has no "
-                                      "sync (flag no_av_sync)", min=0.0, max=100.0)
+    min_confidence: float = _opt(0.8, "peak over the curve's median in robust spreads below which the clip has no "
+                                      "sync (flag no_av_sync; in-sync demo clips reach down to 1.1)",
+                                 min=0.0, max=100.0)
     max_offset_s: float = _opt(0.1, "a best lag further from 0 flags av_offset (the synthetic corpus's mouth is "
                                     "70 ms late by design)", min=0.0, max=5.0)
     action: str = _opt("keep", "a flagged clip is kept with its flag, or dropped (ItemError with the flag as its "
@@ -161,8 +162,10 @@ class AgreeConfig:
 
     min_jaw_correlation: float = _opt(0.5, "the smoothed jaw's correlation with the mesh's mouth opening below which "
                                            "the clip is flagged encoder_jaw_disagrees", min=-1.0, max=1.0)
-    min_pose_correlation: float = _opt(0.5, "yaw's or pitch's correlation with the mesh's head pose below which the "
-                                            "clip is flagged encoder_pose_disagrees", min=-1.0, max=1.0)
+    min_yaw_correlation: float = _opt(0.5, "yaw's correlation with the mesh's head pose below which the clip is "
+                                           "flagged encoder_pose_disagrees", min=-1.0, max=1.0)
+    min_pitch_correlation: float = _opt(0.2, "the same for pitch, lower because the mesh's pitch rests on its depth "
+                                             "estimate (r 0.33-0.91 on genuine synthetic clips)", min=-1.0, max=1.0)
     min_mouth_spread: float = _opt(0.01, "the mesh's mouth opening must vary this much (std, in eye distances) for "
                                          "the jaw to be judged", min=0.0, max=1.0)
     min_angle_spread_deg: float = _opt(3.0, "the mesh's yaw / pitch must vary this much (std, degrees) to be judged "

@@ -59,7 +59,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     flags = []
     if figures["jaw"] is not None and figures["jaw"] < cfg.min_jaw_correlation:
         flags.append(JAW_FLAG)
-    if any(figures[n] is not None and figures[n] < cfg.min_pose_correlation for n in ANGLES):
+    if any(figures[n] is not None and figures[n] < getattr(cfg, f"min_{n}_correlation") for n in ANGLES):
         flags.append(POSE_FLAG)
     figures["flags"] = flags
     (out / OUTPUTS["agreement"].name).write_text(json.dumps(figures, indent=2) + "\n")
