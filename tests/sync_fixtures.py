@@ -8,7 +8,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from vtfset.synth.astronaut import mux_audio
+from vtfset.media.audio import mux_audio
 
 
 def read_audio(path: Path) -> tuple[np.ndarray, int]:

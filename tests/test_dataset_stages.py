@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import webdataset as wds
+from pipeline_fixtures import tiny_recipe
 from vtfset.cli import main
 from vtfset.dataset import iter_samples, read_index
 from vtfset.qa.decisions import Decision, append_decision, decisions_path
@@ -19,27 +20,7 @@ from vtfset.workspace import Workspace
 
 pytestmark = pytest.mark.slow
 
-RECIPE = """
-name = "dataset-test"
-[track]
-min_face_px = 48.0
-min_clip_s = 1.0
-[crop]
-preset = "ultrafast"
-[render]
-sample_frames = 2
-worst_frames = 1
-frame_images = false
-detail_subdivisions = 1
-sheet_panel_px = 96
-[split]
-train = 0.5
-val = 0.25
-test = 0.25
-balance = "subjects"
-[shard]
-target_bytes = 200000
-"""
+RECIPE = tiny_recipe("dataset-test", train=0.5, val=0.25, test=0.25)
 
 
 @pytest.fixture(scope="module")

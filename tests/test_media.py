@@ -13,7 +13,8 @@ from vtfset.face.retinaface import RetinaFace
 from vtfset.manifest import Video, write_manifest_csv
 from vtfset.media.audio import read_wav, sample_range
 from vtfset.media.decode import frames_at_rate, video_origin
-from vtfset.synth.astronaut import AstronautVideo, chirp_phase, mux_audio, write_video
+from vtfset.media.audio import mux_audio
+from vtfset.synth.astronaut import AstronautVideo, chirp_phase, write_video
 from vtfset.stages import output_path
 from vtfset.workspace import Workspace
 

@@ -9,7 +9,7 @@ import numpy as np
 from vtfset.cli import main
 from vtfset.stages import finished
 from vtfset.stages.probe import probe_file
-from vtfset.synth.astronaut import mux_audio
+from vtfset.media.audio import mux_audio
 from vtfset.workspace import Workspace
 
 DEMO_RECIPE = str(__import__("vtfset.recipes", fromlist=["x"]).recipe_path("demo"))

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 import ray
 import toystages
+from pipeline_fixtures import tiny_recipe
 from raytoys import first_killed_once, run_toys, second_killed_once, toy_stages
 from vtfset.cli import main
 from vtfset.config import PipelineConfig
@@ -228,27 +229,7 @@ def test_executor_ray_refuses_local_pool_options(capsys, tmp_path):
     assert not (tmp_path / "w").exists()
 
 
-RECIPE_TOML = """
-name = "ray-test"
-[track]
-min_face_px = 48.0
-min_clip_s = 1.0
-[crop]
-preset = "ultrafast"
-[render]
-sample_frames = 2
-worst_frames = 1
-frame_images = false
-detail_subdivisions = 1
-sheet_panel_px = 96
-[split]
-train = 0.5
-val = 0.5
-test = 0.0
-balance = "subjects"
-[shard]
-target_bytes = 200000
-"""
+RECIPE_TOML = tiny_recipe("ray-test", train=0.5, val=0.5, test=0.0)
 
 
 def declared_outputs(workdir: Path) -> dict[str, str]:

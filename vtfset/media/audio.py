@@ -87,3 +87,17 @@ def read_wav(path: str | Path) -> tuple[np.ndarray, int]:
     with wave.open(str(path), "rb") as w:
         data = np.frombuffer(w.readframes(w.getnframes()), dtype="<i2")
         return data.astype(np.float32) / 32767.0, w.getframerate()
+
+
+def mux_audio(out: av.container.OutputContainer, stream: av.audio.stream.AudioStream, samples: np.ndarray) -> None:
+    """Encode mono float32 samples into an audio stream of `out` (every generated video's audio: the
+    synthetic corpus, animations, test fixtures), in AAC-sized frames."""
+    block = 1024  # AAC's frame size
+    for start in range(0, len(samples), block):
+        frame = av.AudioFrame.from_ndarray(np.ascontiguousarray(samples[None, start:start + block], dtype=np.float32),
+                                           format="flt", layout="mono")
+        frame.sample_rate, frame.pts = stream.rate, start
+        for packet in stream.encode(frame):
+            out.mux(packet)
+    for packet in stream.encode():
+        out.mux(packet)

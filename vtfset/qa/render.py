@@ -22,7 +22,7 @@ import av
 import numpy as np
 
 from vtfset.media.audio import read_wav
-from vtfset.synth.astronaut import mux_audio
+from vtfset.media.audio import mux_audio
 
 from .config import RenderConfig, image_extension
 from .inputs import ClipArrays, ClipFiles, ClipInputError, load_clip

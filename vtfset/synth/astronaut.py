@@ -19,6 +19,8 @@ import cv2
 import numpy as np
 from skimage import data
 
+from ..media.audio import mux_audio
+
 FACE_CENTRE_XY = (225.0, 117.0)  # the astronaut's face box centre in the 512x512 photograph
 FACE_SIDE = 108.0  # its mean box side there (RetinaFace)
 TIME_BASE = Fraction(1, 90000)  # fine enough for any frame rate and for variable-rate timestamps
@@ -132,15 +134,3 @@ def write_video(path: str | Path, spec: AstronautVideo = AstronautVideo()) -> Pa
         if aus is not None:
             mux_audio(out, aus, audio(spec))
     return path
-
-
-def mux_audio(out: av.container.OutputContainer, stream: av.audio.stream.AudioStream, samples: np.ndarray) -> None:
-    """Encode mono float32 samples into an audio stream of `out`, in AAC-sized frames."""
-    block = 1024  # AAC's frame size
-    for start in range(0, len(samples), block):
-        frame = av.AudioFrame.from_ndarray(samples[None, start:start + block], format="flt", layout="mono")
-        frame.sample_rate, frame.pts = stream.rate, start
-        for packet in stream.encode(frame):
-            out.mux(packet)
-    for packet in stream.encode():
-        out.mux(packet)

@@ -18,12 +18,12 @@ from pathlib import Path
 import av
 import numpy as np
 
+from vtfset.media.audio import mux_audio
 from vtfset.trainer import checkpoint
 from vtfset.trainer.data import motion_to_arrays
 from vtfset.trainer.errors import TrainerError
 from vtfset.trainer.eval import predict_clip
 
-AAC_FRAME = 1024  # samples per AAC frame
 
 
 @dataclass(frozen=True)
@@ -115,13 +115,6 @@ def render_video(arrays: dict[str, np.ndarray], audio: np.ndarray, fps: float, r
                 container.mux(packet)
         for packet in video.encode():
             container.mux(packet)
-        for start in range(0, len(audio), AAC_FRAME):
-            chunk = np.ascontiguousarray(audio[start:start + AAC_FRAME][None, :], dtype=np.float32)
-            frame = av.AudioFrame.from_ndarray(chunk, format="flt", layout="mono")
-            frame.sample_rate, frame.pts = rate, start
-            for packet in sound.encode(frame):
-                container.mux(packet)
-        for packet in sound.encode():
-            container.mux(packet)
+        mux_audio(container, sound, audio)
     os.replace(partial, out)
     return out
