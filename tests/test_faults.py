@@ -63,11 +63,20 @@ def test_one_worker_finishes_the_running_item_on_ctrl_c(tmp_path):
     assert started == done and len(done) >= 1, "the running item was abandoned instead of finished"
 
 
+def _loading(pid: int, library: str) -> bool:
+    try:
+        return library in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return True  # it has exited already
+
+
 def test_ctrl_c_while_the_command_starts_exits_130_with_one_line(tmp_path):
-    videos = toystages.make_videos(tmp_path / "in", 1)
-    del videos
+    """Interrupted while vtfset's libraries load (once numpy is mapped: past the interpreter's own
+    start-up, which no program can guard, and inside vtfset's imports)."""
     proc = subprocess.Popen([str(VTFSET), "status", str(tmp_path)], stderr=subprocess.PIPE, stdout=subprocess.PIPE)
-    time.sleep(0.05)  # still importing
+    deadline = time.time() + 30
+    while not _loading(proc.pid, "numpy") and time.time() < deadline:
+        time.sleep(0.001)
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
     if proc.returncode == 130:

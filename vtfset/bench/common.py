@@ -105,10 +105,13 @@ def run_workspace(config: PipelineConfig, videos: list[Video], workdir: Path, wo
         return time.perf_counter() - t0
 
 
+MEDIA_UNTIL = "mesh"  # the media stages: probe, track, crop and the dense landmarks
+
+
 def run_media(video: Path, workdir: Path, workers: int, copies: int = 1) -> dict:
-    """Probe, track and crop `copies` videos (the same file under different ids) with `workers`."""
+    """The media stages on `copies` videos (the same file under different ids) with `workers`."""
     videos = [Video(f"bench-{i}", str(video), f"bench-{i}") for i in range(copies)]
-    seconds = run_workspace(PipelineConfig(), videos, workdir, workers, until="crop")
+    seconds = run_workspace(PipelineConfig(), videos, workdir, workers, until=MEDIA_UNTIL)
     ws = Workspace(workdir)
     frames = sum(ws.record("track", v.video_id)["result"]["frames"] for v in videos)
     return {"frames": frames, "seconds": seconds}

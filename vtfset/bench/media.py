@@ -1,4 +1,4 @@
-"""`vtfset bench media`: the media stages (probe, track, crop) end to end, their parts, and their
+"""`vtfset bench media`: the media stages (probe, track, crop, mesh) end to end, their parts, and their
 peak memory on a 60 s and a long video (memory must be bounded by the item, not the video)."""
 
 from __future__ import annotations
@@ -96,12 +96,12 @@ def bench_media(folder: Path, repeats: int = 3, long_seconds: int = 600) -> dict
     mem_long = _peak_memory_mb(long, folder / "mem-long")
     return {
         "machine": machine(), "input": "60 s 1280x720 30 fps H.264 talking face (astronaut)", "repeats": repeats,
-        "track_crop_fps": round(statistics.median(e2e), 1), "workers": workers, "videos_in_parallel": workers,
-        "track_crop_fps_one_process": round(statistics.median(e2e_one), 1),
+        "media_fps": round(statistics.median(e2e), 1), "workers": workers, "videos_in_parallel": workers,
+        "media_fps_one_process": round(statistics.median(e2e_one), 1), "stages": "probe, track, crop, mesh",
         "parts_fps": parts,
         "peak_memory_mb": {"60s": round(mem_short, 1), f"{long_seconds}s": round(mem_long, 1),
                            "ratio": round(mem_long / mem_short, 3)},
-        "targets": {"track_crop_fps": ">= 60", "peak_memory_ratio": "<= 1.2"},
+        "targets": {"media_fps": ">= 60 (100 by the throughput issue)", "peak_memory_ratio": "<= 1.2"},
     }
 
 
@@ -109,8 +109,8 @@ def media_text(result: dict) -> str:
     mem = result["peak_memory_mb"]
     return "\n".join([
         f"machine: {result['machine']}",
-        f"track+crop end to end: {result['track_crop_fps']} frames/s with {result['workers']} workers on "
-        f"{result['workers']} videos, {result['track_crop_fps_one_process']} frames/s for one video in one "
+        f"media stages ({result['stages']}) end to end: {result['media_fps']} frames/s with {result['workers']} "
+        f"workers on {result['workers']} videos, {result['media_fps_one_process']} frames/s for one video in one "
         "process (target >= 60)",
         "parts (frames/s): " + ", ".join(f"{k} {v}" for k, v in result["parts_fps"].items()),
         f"peak memory: {mem} (target ratio <= 1.2)",
