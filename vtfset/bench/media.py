@@ -10,7 +10,6 @@ import sys
 from pathlib import Path
 
 import av
-import cv2
 import numpy as np
 
 from ..config import PipelineConfig
@@ -50,7 +49,7 @@ def _parts(video: Path, repeats: int) -> dict:
                 warp_frame(img, m, cfg.media.crop_size, cfg.crop.interpolation)
         return 5 * len(full)
 
-    crops = [cv2.warpAffine(img, m, (512, 512)) for img in full]
+    crops = [warp_frame(img, m, cfg.media.crop_size, cfg.crop.interpolation) for img in full]
 
     def encode() -> int:
         with av.open(os.devnull, "w", format="mp4") as out:
