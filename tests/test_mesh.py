@@ -23,6 +23,8 @@ from vtfset.synth.corpus import CorpusConfig, write_corpus
 from vtfset.synth.truth import load_truth
 from vtfset.workspace import Workspace
 
+pytestmark = pytest.mark.slow  # runs the media stages on generated videos
+
 RECIPE = """
 name = "mesh-test"
 [track]

@@ -18,6 +18,8 @@ from vtfset.stages import crop
 from vtfset.synth.astronaut import AstronautVideo
 from vtfset.workspace import Workspace
 
+pytestmark = pytest.mark.slow  # runs the media stages on generated videos
+
 SPEC = AstronautVideo(seconds=2.0, size=(640, 360))
 RECIPE = """
 name = "shake-{name}"

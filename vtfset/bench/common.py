@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import platform
+import shutil
 import statistics
 import time
 from pathlib import Path
@@ -111,6 +112,7 @@ MEDIA_UNTIL = "mesh"  # the media stages: probe, track, crop and the dense landm
 def run_media(video: Path, workdir: Path, workers: int, copies: int = 1) -> dict:
     """The media stages on `copies` videos (the same file under different ids) with `workers`."""
     videos = [Video(f"bench-{i}", str(video), f"bench-{i}") for i in range(copies)]
+    shutil.rmtree(workdir, ignore_errors=True)  # a timing of finished work would measure nothing
     seconds = run_workspace(PipelineConfig(), videos, workdir, workers, until=MEDIA_UNTIL)
     ws = Workspace(workdir)
     frames = sum(ws.record("track", v.video_id)["result"]["frames"] for v in videos)
