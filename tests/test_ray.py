@@ -121,7 +121,9 @@ print(json.dumps(summary))
 
 @pytest.mark.slow  # a Ray cluster
 def test_a_killed_driver_resumes_under_the_local_executor(cluster, tmp_path):
-    n = 6
+    # Ray finishes the tasks a dead driver had in flight (2 per CPU): enough items that the kill
+    # still lands mid-stage.
+    n = 12
     ws = Workspace(tmp_path / "w")
     env = dict(os.environ, TOY_DELAY="0.3")
     proc = subprocess.Popen([sys.executable, "-c", DRIVER, cluster, str(ws.root), str(tmp_path / "in"), str(n)],
