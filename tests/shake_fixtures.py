@@ -13,7 +13,7 @@ import numpy as np
 from skimage import data
 
 from vtfset.media.audio import mux_audio
-from vtfset.synth.astronaut import FACE_CENTRE_XY, FACE_SIDE, AstronautVideo, _camera, audio, frame_at
+from vtfset.synth.astronaut import FACE_SIDE, AstronautVideo, _camera, audio, frame_at
 
 
 def shake_path(n: int, seed: int, step: float, jerk: float, max_step: float) -> np.ndarray:

@@ -1,7 +1,6 @@
 """The track and crop stages on generated real-face videos: frame rates, cuts, crops, audio, and the
 awkward inputs of in-the-wild corpora."""
 
-from fractions import Fraction
 from pathlib import Path
 
 import av

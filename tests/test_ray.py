@@ -4,7 +4,6 @@ recipe; a worker killed mid-item is retried and its item done exactly once; a ki
 resumes under the local executor; a node that cannot see the workspace refuses the run."""
 
 import hashlib
-import json
 import logging
 import os
 import signal

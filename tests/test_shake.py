@@ -3,7 +3,6 @@ the astronaut video with and without a shake of up to 15 px a frame at 640x360 (
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import cv2
 import numpy as np

@@ -7,7 +7,6 @@ Exit codes: 0 done; 1 some items failed (their reasons are printed; `--allow-fai
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -312,10 +311,10 @@ def cmd_qa_serve(args: argparse.Namespace) -> int:
     from .qa.server import serve
 
     index = _clips_index(args.workdir)
-    reviewer = args.reviewer or getpass.getuser()
-    _say(f"reviewing {len(index)} clip(s) of {args.workdir} as {reviewer}: http://{args.host}:{args.port}/ "
-         "(Ctrl-C stops the server; decisions are saved as they are made)")
-    serve(Path(args.workdir), index, host=args.host, port=args.port, reviewer=reviewer)
+    try:
+        serve(Path(args.workdir), index, host=args.host, port=args.port, reviewer=args.reviewer or getpass.getuser())
+    except OSError as e:  # the port is taken, or the host is not this machine's
+        raise CliError(f"cannot serve on {args.host}:{args.port} ({e.strerror or e}); choose another with --port") from None
     return 0
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from vtfset.heads.layout import N_EXPRESSION, N_JOINTS, N_SHAPE, Joint
-from vtfset.heads.standin import EXPRESSION_NAMES, N_ALBEDO, STANDIN_ASSET, Part
+from vtfset.heads.standin import N_ALBEDO, STANDIN_ASSET, Part
 
 FLAME_PARENTS = (-1, 0, 1, 1, 1)  # root, neck (child of root), jaw and eyes (children of the neck)
 SHAPE_ASYMMETRIC_EVERY = 5  # one identity component in five is left asymmetric

@@ -56,7 +56,13 @@ def load_workspace(root: str | Path) -> tuple[Workspace, PipelineConfig, list[Vi
     snapshot, rows = ws.load_snapshot()
     try:
         config = parse_config(snapshot["config"], str(ws.snapshot_path))
+    except ConfigError as e:
+        # Usually a workspace last run by another vtfset version, whose recipe keys differ.
+        made_by = snapshot.get("vtfset_version", "an unknown version")
+        raise WorkspaceError(f"{e}; the workspace was last run by vtfset {made_by}: run `vtfset run` on it again "
+                             "with your recipe") from None
+    try:
         videos = [Video(**row) for row in rows]
-    except (ConfigError, TypeError) as e:
-        raise WorkspaceError(f"damaged workspace: {ws.snapshot_path} or {ws.manifest_path}: {e}") from None
+    except TypeError as e:
+        raise WorkspaceError(f"damaged workspace: {ws.manifest_path}: {e}") from None
     return ws, config, videos, snapshot

@@ -10,7 +10,6 @@ depend on whether the process was restarted before it.
 from __future__ import annotations
 
 import json
-import math
 import resource
 import time
 from collections.abc import Callable, Iterable
