@@ -12,7 +12,7 @@ from torch import nn
 
 from vtfset.encoder.contract import OUTPUTS, PACKED_ORDER, PACKED_WIDTH
 from vtfset.encoder.packs import write_pack
-from vtfset.heads.standin import ASSET_DIR
+from vtfset.heads.standin import ASSET_DIR, STANDIN_ASSET
 
 
 class TinyEncoder(nn.Module):
@@ -76,7 +76,7 @@ def make_pack(folder: Path, encoder: Path) -> Path:
     folder.mkdir(parents=True, exist_ok=True)
     shutil.copy(encoder, folder / "encoder.onnx")
     shutil.copy(ASSET_DIR / "standin_detail_v1.onnx", folder / "detail.onnx")
-    shutil.copy(ASSET_DIR / "standin_head_v1.npz", folder / "head.npz")
+    shutil.copy(STANDIN_ASSET, folder / "head.npz")
     write_pack(folder, "standin", "test-pack", "0", {"encoder": "encoder.onnx", "detail_decoder": "detail.onnx",
                                                      "head": "head.npz"})
     return folder

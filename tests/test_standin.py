@@ -9,7 +9,7 @@ import pytest
 from vtfset.heads import HeadModel
 from vtfset.heads.layout import JAW_ROTATION, N_EXPRESSION, N_POSE, N_SHAPE, Joint
 from vtfset.heads.standin import EXPRESSION_NAMES, STANDIN_ASSET, Part, load_standin
-from vtfset.heads.standin_build import FLAME_SCALED_EXPRESSION, StandinConfig, generate_standin
+from vtfset.heads.standin_build import V1_EXPRESSION, StandinConfig, generate_standin
 from vtfset.heads.standin_detail import (
     DETAIL_DECODER_ASSET,
     DISPLACEMENT_LIMIT,
@@ -52,17 +52,17 @@ def test_another_seed_gives_another_identity_basis():
 
 
 def test_the_flame_scaled_expression_ranges_change_only_the_expression_basis_as_documented():
-    scaled = generate_standin(StandinConfig(**FLAME_SCALED_EXPRESSION))
+    v1 = generate_standin(StandinConfig(**V1_EXPRESSION))
     with np.load(STANDIN_ASSET) as shipped:
-        assert all(np.array_equal(shipped[k], scaled[k]) for k in shipped.files if k != "expression_basis")
-        v1_peak = np.linalg.norm(shipped["expression_basis"], axis=1).max(0)
-    peak = np.linalg.norm(scaled["expression_basis"], axis=1).max(0)
-    gains = dict(FLAME_SCALED_EXPRESSION["expression_gains"])
+        assert all(np.array_equal(shipped[k], v1[k]) for k in shipped.files if k != "expression_basis")
+        peak = np.linalg.norm(shipped["expression_basis"], axis=1).max(0)
+    v1_peak = np.linalg.norm(v1["expression_basis"], axis=1).max(0)
+    gains = dict(StandinConfig().expression_gains)
     for k, name in enumerate(EXPRESSION_NAMES):
         assert peak[k] == pytest.approx(v1_peak[k] * gains.get(name, 1.0), rel=2e-3), name
     # The random components' furthest vertex: 4 mm x (1 + j)^-0.3 at coefficient 1 (docs/models.md).
     j = np.arange(N_EXPRESSION - len(EXPRESSION_NAMES))
-    tail = FLAME_SCALED_EXPRESSION["expression_tail_peak_mm"] * MM * (1 + j) ** -0.3
+    tail = StandinConfig().expression_tail_peak_mm * MM * (1 + j) ** -0.3
     assert np.allclose(peak[len(EXPRESSION_NAMES):], tail, rtol=2e-3)
     assert peak.min() * 2 >= 2.5 * MM  # every component moves the skin by at least ~3 crop pixels at 2 sigma
     with pytest.raises(ValueError, match="not_a_movement"):

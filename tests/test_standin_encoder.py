@@ -72,3 +72,62 @@ def test_the_reference_figures_score_a_perfect_and_a_blind_encoder():
     assert all(abs(value) < 0.05 for value in blind.values()), blind
     constant = constant_mean_figures(truth)
     assert constant["exp_mae_constant"] == pytest.approx(np.sqrt(2 / np.pi), rel=0.03)
+
+
+def test_face_align_puts_the_head_anchor_at_the_centre_at_a_fixed_size():
+    """Stage 2's input: wherever the crop's jitter put the face, the anchor lands mid-square, and
+    the square's side follows the camera's scale."""
+    import torch
+
+    from vtfset.encoder.standin_train import face_align
+
+    config = replace(StandinTrainConfig(), refine_size=64)
+    align = face_align(config)
+    pose = torch.tensor([[0.1, -0.3, 0.05, 0.2, 0.0, 0.0]])
+    for cam in ([8.0, 0.01, 0.02], [10.0, -0.02, 0.0]):
+        cam = torch.tensor([cam])
+        # Where the anchor lands in the 224 crop, by the head's own skinning of one vertex-like point.
+        anchor = (torch.linalg.matrix_exp(_skew(pose[0, :3])) @ align.arm)[:, 0] + align.root[0]
+        x = cam[0, 0] * (anchor[0] + cam[0, 1])
+        y = -cam[0, 0] * (anchor[1] + cam[0, 2])
+        image = torch.zeros(1, 3, 224, 224)
+        column, row = int((x + 1) * 112), int((y + 1) * 112)
+        image[0, :, row - 1:row + 2, column - 1:column + 2] = 1.0
+        face = align(image, pose, cam)[0, 0]
+        peak = np.unravel_index(int(face.argmax()), face.shape)
+        assert abs(peak[0] - 31.5) <= 2 and abs(peak[1] - 31.5) <= 2, (cam, peak)
+        # The square spans s x half_extent x 2 crop units: the dot's footprint shrinks as s grows.
+        assert face.sum() > 0
+
+
+def _skew(r):
+    import torch
+
+    zero = torch.zeros(())
+    return torch.stack([torch.stack([zero, -r[2], r[1]]), torch.stack([r[2], zero, -r[0]]),
+                        torch.stack([-r[1], r[0], zero])])
+
+
+def test_the_cascade_exports_to_onnx_and_matches_torch(tmp_path):
+    """The v2 encoder's graph (stage 1, the resampling, stage 2) runs in onnxruntime as in torch."""
+    import torch
+
+    from vtfset.encoder.standin_net import CascadeEncoder, ExportedEncoder, RefineNet, StandinNet
+    from vtfset.encoder.standin_train import _group_slices, export_onnx, face_align
+
+    torch.manual_seed(0)
+    n = sum(OUTPUTS.values())
+    stage1 = ExportedEncoder(StandinNet(), torch.zeros(n), torch.ones(n) * 0.01).eval()
+    config = StandinTrainConfig()
+    refine = RefineNet(config.refine_size, 156)
+    cascade = CascadeEncoder(stage1, face_align(config), refine, ("shape", "exp", "pose"), torch.zeros(156),
+                             torch.ones(156), torch.zeros(6), torch.ones(6)).eval()
+    with torch.no_grad():  # a camera that frames the head, so the aligned square lies inside the crop
+        stage1.mean[0, _group_slices()["cam"]] = torch.tensor([9.0, 0.0, 0.02])
+    path = export_onnx(cascade, tmp_path / "cascade.onnx")
+    images = np.random.default_rng(1).random((3, 3, 224, 224), dtype=np.float32)
+    out = Encoder.load(path)(images)
+    with torch.no_grad():
+        expected = dict(zip(OUTPUTS, cascade(torch.from_numpy(images))))
+    for name in OUTPUTS:
+        assert np.allclose(out[name], expected[name].numpy(), atol=1e-4), name

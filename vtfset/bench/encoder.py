@@ -24,13 +24,13 @@ from .common import bare_encoder_rates, machine, median_rate, run_media
 def _encoder_pack(folder: Path, name: str, encoder: Path) -> Path:
     """A pack named `name` around an encoder, borrowing the stand-in's detail decoder and head."""
     from ..encoder.packs import write_pack
-    from ..heads.standin import ASSET_DIR
+    from ..heads.standin import ASSET_DIR, STANDIN_ASSET
 
     pack = folder / f"pack-{name}"
     shutil.rmtree(pack, ignore_errors=True)
     pack.mkdir(parents=True)
     for src, dst in ((encoder, "encoder.onnx"), (ASSET_DIR / "standin_detail_v1.onnx", "detail.onnx"),
-                     (ASSET_DIR / "standin_head_v1.npz", "head.npz")):
+                     (STANDIN_ASSET, "head.npz")):
         # A DECA-sized encoder is 200 MB: a hard link, not a copy (a pack holds no symlinks out of it).
         try:
             os.link(src.resolve(), pack / dst)

@@ -2,9 +2,9 @@
 
     kind = "standin"            # or "deca"
     name = "standin"
-    version = "1"
+    version = "2"
     [files.encoder]             # the DECA-compatible encoder (ONNX)
-    path = "standin_encoder_v1.onnx"
+    path = "standin_encoder_v2.onnx"
     sha256 = "..."
     [files.detail_decoder]      # (jaw 3, exp 50, detail 128) -> UV displacement (ONNX)
     [files.head]                # the head model: the stand-in asset (.npz) or FLAME's generic_model.pkl

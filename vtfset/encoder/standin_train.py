@@ -49,9 +49,11 @@ from vtfset.synth.scene import LightRange, background_texture, frame_background,
 # (evaluate_encoder) needs only onnxruntime.
 
 RENDER_VERSION = 1  # bump when the renders change, so stale caches are not reused
-ENCODER_FILE = "standin_encoder_v1.onnx"
-PACK_FILES = {"encoder": ENCODER_FILE, "detail_decoder": "standin_detail_v1.onnx", "head": "standin_head_v1.npz"}
+PACK_VERSION = "2"
+ENCODER_FILE = "standin_encoder_v2.onnx"
+PACK_FILES = {"encoder": ENCODER_FILE, "detail_decoder": "standin_detail_v1.onnx", "head": STANDIN_ASSET.name}
 N_NAMED_EXPRESSIONS = 20  # the stand-in's first 20 expression components are named movements
+INNER_FACE_LANDMARKS = slice(17, 68)  # brows, nose, eyes and mouth of the 68: FaceAlign's anchor, not the jaw line
 # The measured relation of RetinaFace's box to the 68 landmarks' box (module docstring), metres.
 FACE_BOX_RAISE_M = 0.0198
 FACE_BOX_SIDE_RATIO = 1.12
@@ -69,8 +71,8 @@ class StandinTrainConfig:
     epochs: int = 8
     # Parameter distributions (wider than the synthetic corpus's, so that its frames lie inside).
     identity_std: float = 1.0  # shape and tex coefficients
-    named_expression_std: float = 0.7  # the 20 named movements
-    other_expression_std: float = 0.3
+    named_expression_std: float = 1.0  # the 20 named movements: FLAME's prior, in sigma units
+    other_expression_std: float = 0.5
     detail_std: float = 0.6
     yaw_deg: float = 30.0  # uniform in +-yaw; pitch and roll likewise
     pitch_deg: float = 15.0
@@ -101,6 +103,15 @@ class StandinTrainConfig:
     # differentiable skinning, projected with the predicted camera) against the true ones, in pixels
     # of the 224 crop (smooth L1, beta 1 px), weighted against the coefficient loss by this.
     landmark_weight: float = 0.0
+    # Stage 2 (the v2 cascade, vtfset/encoder/standin_net.py): RefineNet on the face as FaceAlign
+    # frames it from stage 1's pose and camera, predicting these groups again; 0 epochs: stage 1 alone.
+    refine_epochs: int = 10
+    refine_size: int = 192  # the aligned face's side in pixels (a multiple of 32)
+    refine_margin: float = 1.25  # the aligned square's side, x the neutral landmarks' extent
+    refine_group_weights: tuple[tuple[str, float], ...] = (("shape", 2.0), ("exp", 4.0), ("pose", 2.0))
+    # Training moves the aligned square as stage 1's errors move it on unseen crops (median 3 pixels of
+    # 224 and 2% of scale, docs/models.md): centre std in crop units, then log-scale std.
+    refine_jitter: tuple[float, float] = (0.02, 0.025)
     threads: int = 2
     workers: int = 2  # rendering processes
     validation: int = 256  # held-out renders measured after each epoch (seed + 1)
@@ -243,7 +254,8 @@ def cached_render_set(n: int, seed: int, config: StandinTrainConfig, workers: in
     render_keys = {k: v for k, v in asdict(config).items()
                    if k not in ("seed", "samples", "epochs", "batch", "learning_rate", "weight_decay",
                                 "warmup_fraction", "group_weights", "threads", "workers", "validation", "cache_dir",
-                                "net_widths", "net_hidden", "net_residual", "landmark_weight")}
+                                "net_widths", "net_hidden", "net_residual", "landmark_weight")
+                   and not k.startswith("refine_")}
     # The head's arrays are part of what a render depends on.
     render_keys["head_asset"] = hashlib.sha256(Path(config.head_asset).read_bytes()).hexdigest()
     key = hashlib.sha256(json.dumps([RENDER_VERSION, n, seed, render_keys], sort_keys=True).encode()).hexdigest()[:16]
@@ -289,10 +301,59 @@ def seed_torch(seed: int, threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+def _fit(parameters: object, n: int, config: StandinTrainConfig, epochs: int,
+         batch_loss: Callable[[np.ndarray], object], evaluate: Callable[[], dict] | None,
+         train_mode: Callable[[bool], None], log: Callable[[str], None]) -> list[dict]:
+    """The optimisation both stages share: AdamW, one-cycle learning rate, seeded shuffles of n
+    samples in batches of config.batch; batch_loss(indices) is one batch's loss."""
+    import torch
+
+    optimiser = torch.optim.AdamW(parameters, lr=config.learning_rate, weight_decay=config.weight_decay)
+    steps_per_epoch = max(1, n // config.batch)
+    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, config.learning_rate,
+                                                   total_steps=steps_per_epoch * epochs,
+                                                   pct_start=config.warmup_fraction)
+    order_rng = torch.Generator().manual_seed(config.seed)
+    history = []
+    for epoch in range(epochs):
+        train_mode(True)
+        started, total = time.perf_counter(), 0.0
+        order = torch.randperm(n, generator=order_rng)
+        for step in range(steps_per_epoch):
+            # Sorted indices read the (memory-mapped) cache in order; the batch's content is what matters.
+            loss = batch_loss(torch.sort(order[step * config.batch:(step + 1) * config.batch]).values.numpy())
+            optimiser.zero_grad()
+            loss.backward()
+            optimiser.step()
+            schedule.step()
+            total += loss.item()
+        entry = {"epoch": epoch + 1, "loss": total / steps_per_epoch, "seconds": time.perf_counter() - started}
+        if evaluate is not None:
+            train_mode(False)
+            entry.update(evaluate())
+        history.append(entry)
+        log(" ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in entry.items()))
+    train_mode(False)
+    return history
+
+
+def _batch_images(images: np.ndarray, index: np.ndarray) -> object:
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(images[index])).permute(0, 3, 1, 2).float() / 255
+
+
+def _standardised_weights(groups: tuple[tuple[str, float], ...], columns: list[slice]) -> object:
+    """Per output dimension: its group's weight shared by the group's dimensions."""
+    import torch
+
+    return torch.cat([torch.full((c.stop - c.start,), w / (c.stop - c.start)) for (_, w), c in zip(groups, columns)])
+
+
 def train_net(images: np.ndarray, labels: np.ndarray, config: StandinTrainConfig,
               validate: Callable[[object], dict] | None = None,
               log: Callable[[str], None] = print) -> tuple[object, list[dict]]:
-    """Train StandinNet on (images, labels); returns the ExportedEncoder (eval mode) and the history."""
+    """Train StandinNet (stage 1) on (images, labels); returns the ExportedEncoder (eval mode) and the history."""
     import torch
 
     from vtfset.encoder.standin_net import ExportedEncoder, StandinNet
@@ -305,41 +366,76 @@ def train_net(images: np.ndarray, labels: np.ndarray, config: StandinTrainConfig
         part = _group_slices()[name]
         weights[part] = weight / (part.stop - part.start)  # a group's weight is shared by its dimensions
     net = StandinNet(config.net_widths, config.net_hidden, config.net_residual)
+    model = ExportedEncoder(net, mean, std)
     landmarks = _landmark_loss(mean, std, config.head_asset) if config.landmark_weight > 0 else None
-    optimiser = torch.optim.AdamW(net.parameters(), lr=config.learning_rate, weight_decay=config.weight_decay)
-    steps_per_epoch = max(1, len(images) // config.batch)
-    schedule = torch.optim.lr_scheduler.OneCycleLR(optimiser, config.learning_rate,
-                                                   total_steps=steps_per_epoch * config.epochs,
-                                                   pct_start=config.warmup_fraction)
-    order_rng = torch.Generator().manual_seed(config.seed)
-    history = []
-    for epoch in range(config.epochs):
-        net.train()
-        started, total = time.perf_counter(), 0.0
-        order = torch.randperm(len(images), generator=order_rng)
-        for step in range(steps_per_epoch):
-            # Sorted indices read the (memory-mapped) cache in order; the batch's content is what matters.
-            index = torch.sort(order[step * config.batch:(step + 1) * config.batch]).values.numpy()
-            batch = torch.from_numpy(np.ascontiguousarray(images[index])).permute(0, 3, 1, 2).float() / 255
-            z = (target[index] - mean) / std
-            predicted = net(batch)
-            # Smooth L1 on standardised values: close to L1 (the medians we report) without its kink at 0.
-            errors = torch.nn.functional.smooth_l1_loss(predicted, z, reduction="none", beta=0.5)
-            loss = (errors * weights).sum(1).mean()
-            if landmarks is not None:
-                loss = loss + config.landmark_weight * landmarks(predicted, target[index])
-            optimiser.zero_grad()
-            loss.backward()
-            optimiser.step()
-            schedule.step()
-            total += loss.item()
-        entry = {"epoch": epoch + 1, "loss": total / steps_per_epoch, "seconds": time.perf_counter() - started}
-        if validate is not None:
-            net.eval()
-            entry.update(validate(ExportedEncoder(net, mean, std).eval()))
-        history.append(entry)
-        log(" ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}" for k, v in entry.items()))
-    return ExportedEncoder(net, mean, std).eval(), history
+
+    def batch_loss(index: np.ndarray) -> torch.Tensor:
+        predicted = net(_batch_images(images, index))
+        z = (target[index] - mean) / std
+        # Smooth L1 on standardised values: close to L1 (the medians we report) without its kink at 0.
+        errors = torch.nn.functional.smooth_l1_loss(predicted, z, reduction="none", beta=0.5)
+        loss = (errors * weights).sum(1).mean()
+        if landmarks is not None:
+            loss = loss + config.landmark_weight * landmarks(predicted, target[index])
+        return loss
+
+    history = _fit(net.parameters(), len(images), config, config.epochs, batch_loss,
+                   None if validate is None else lambda: validate(model), net.train, log)
+    return model.eval(), history
+
+
+def face_align(config: StandinTrainConfig) -> object:
+    """FaceAlign for config's head: anchored on the centroid of its neutral inner-face landmarks, the
+    square's side config.refine_margin x the landmarks' extent."""
+    import torch
+
+    from vtfset.encoder.standin_net import FaceAlign
+
+    head = load_standin(config.head_asset).head
+    vertices = head.vertices(np.zeros((1, N_SHAPE)), np.zeros((1, N_EXPRESSION)), np.zeros((1, 6)))
+    landmarks = head.landmarks68.locate(vertices)[0]
+    root = head.joint_regressor[0] @ vertices[0]
+    extent = float(np.mean(landmarks[:, :2].max(0) - landmarks[:, :2].min(0)))
+    return FaceAlign(torch.from_numpy(landmarks[INNER_FACE_LANDMARKS].mean(0)), torch.from_numpy(root),
+                     0.5 * config.refine_margin * extent, config.refine_size)
+
+
+def train_refiner(images: np.ndarray, labels: np.ndarray, stage1: object, config: StandinTrainConfig,
+                  validate: Callable[[object], dict] | None = None,
+                  log: Callable[[str], None] = print) -> tuple[object, list[dict]]:
+    """Train RefineNet (stage 2) on faces aligned by the trained stage 1's own pose and camera;
+    returns the CascadeEncoder (eval mode) and the history."""
+    import torch
+
+    from vtfset.encoder.standin_net import CascadeEncoder, RefineNet
+
+    seed_torch(config.seed, config.threads)
+    first = _torch_predict(stage1, images)
+    first_pose = torch.from_numpy(first["pose"].astype(np.float32))
+    first_cam = torch.from_numpy(first["cam"].astype(np.float32))
+    slices = _group_slices()
+    groups = tuple(name for name in OUTPUTS if name in dict(config.refine_group_weights))
+    weighted = tuple((name, dict(config.refine_group_weights)[name]) for name in groups)
+    columns = [slices[name] for name in groups]
+    target = torch.from_numpy(np.concatenate([np.asarray(labels[:, c], np.float32) for c in columns], 1))
+    mean, std = target.mean(0), target.std(0).clamp_min(1e-6)
+    weights = _standardised_weights(weighted, columns)
+    align = face_align(config)
+    net = RefineNet(config.refine_size, target.shape[1], config.net_widths, config.net_hidden)
+    model = CascadeEncoder(stage1, align, net, groups, mean, std, first_pose.mean(0), first_pose.std(0).clamp_min(1e-6))
+    jitter_std = torch.tensor([config.refine_jitter[0], config.refine_jitter[0], config.refine_jitter[1]])
+    jitter_rng = torch.Generator().manual_seed(config.seed + 1)
+
+    def batch_loss(index: np.ndarray) -> torch.Tensor:
+        jitter = torch.randn(len(index), 3, generator=jitter_rng) * jitter_std
+        face = align(_batch_images(images, index), first_pose[index], first_cam[index], jitter)
+        predicted = net(face, model.context(first_pose[index]))
+        errors = torch.nn.functional.smooth_l1_loss(predicted, (target[index] - mean) / std, reduction="none", beta=0.5)
+        return (errors * weights).sum(1).mean()
+
+    history = _fit(net.parameters(), len(images), config, config.refine_epochs, batch_loss,
+                   None if validate is None else lambda: validate(model), net.train, log)
+    return model.eval(), history
 
 
 def _landmark_loss(mean: object, std: object, head_asset: str) -> Callable[[object, object], object]:
@@ -418,7 +514,12 @@ def train_standin(config: StandinTrainConfig = StandinTrainConfig(), out: Path |
         return {k: figures[k] for k in ("rotation_median_deg", "jaw_median_deg", "exp_mae", "exp_mae_named",
                                         "exp_corr", "shape_mae", "shape_corr", "detail_corr", "cam_scale_rel_median")}
 
+    log("stage 1: StandinNet on the crops as they come")
     model, history = train_net(images, labels, config, validate=validate, log=log)
+    if config.refine_epochs > 0:
+        log("stage 2: RefineNet on the faces stage 1 aligns")
+        model, refined = train_refiner(images, labels, model, config, validate=validate, log=log)
+        history += [{**entry, "stage": 2} for entry in refined]
     trained = time.perf_counter()
     root = BUNDLED["standin"] if out is None else Path(out)
     path = export_onnx(model, root / ENCODER_FILE)
@@ -432,7 +533,7 @@ def train_standin(config: StandinTrainConfig = StandinTrainConfig(), out: Path |
         # An int8 encoder quantised from the old weights would no longer match the new encoder.
         log(f"the pack's int8 encoder was quantised from the previous weights: it is left out of pack.toml; "
             f"run `vtfset models quantize {root} --crops WORKSPACE` to make a new one")
-    write_pack(root, kind="standin", name="standin", version="1", files=PACK_FILES, framing=FRAMING)
+    write_pack(root, kind="standin", name="standin", version=PACK_VERSION, files=PACK_FILES, framing=FRAMING)
     log(f"training: {config.epochs} epochs in {trained - rendered:.0f} s; wrote {path} "
         f"({path.stat().st_size / 1e6:.1f} MB) and {root / 'pack.toml'}")
     return TrainResult(path, rendered - started, trained - rendered, history)

@@ -5,7 +5,7 @@ from a seed: a shell on a latitude-longitude grid shaped into a skull with brows
 cheekbones, a nose, lips with a mouth opening and a chin; two eyeballs; a dark mouth cavity seen
 through the open lips. The jaw is skinned to FLAME's jaw joint, so pose[3:6] opens it.
 
-    standin = load_standin()                 # the shipped asset, vtfset/assets/standin_head_v1.npz
+    standin = load_standin()                 # the shipped asset, vtfset/assets/standin_head_v2.npz
     standin.head                             # a HeadModel (shape 100, exp 50, pose 6)
     standin.albedo.colours(tex)              # per-vertex RGB albedo, N x V x 3, from tex N x 50
 
@@ -27,8 +27,8 @@ from vtfset.heads.layout import IBUG68_FIVE_POINT_GROUPS
 from vtfset.heads.model import HeadModel, LandmarkEmbedding, UVMap
 
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets"
-STANDIN_ASSET = ASSET_DIR / "standin_head_v1.npz"
-STANDIN_NAME = "standin_head_v1"
+STANDIN_ASSET = ASSET_DIR / "standin_head_v2.npz"
+STANDIN_NAME = "standin_head_v2"
 N_ALBEDO = 50
 
 

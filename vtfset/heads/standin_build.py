@@ -1,4 +1,4 @@
-"""The stand-in head's generator: the arrays of vtfset/assets/standin_head_v1.npz, deterministically
+"""The stand-in head's generator: the arrays of vtfset/assets/standin_head_v2.npz, deterministically
 from a seed (what the head is: vtfset/heads/standin.py and docs/models.md)."""
 
 from __future__ import annotations
@@ -14,13 +14,9 @@ from vtfset.heads.standin import EXPRESSION_NAMES, N_ALBEDO, STANDIN_ASSET, Part
 
 FLAME_PARENTS = (-1, 0, 1, 1, 1)  # root, neck (child of root), jaw and eyes (children of the neck)
 SHAPE_ASYMMETRIC_EVERY = 5  # one identity component in five is left asymmetric
-# Issue 17's expression ranges, raised where v1 was smaller than FLAME's (docs/models.md):
-# StandinConfig(**FLAME_SCALED_EXPRESSION). Not the shipped head yet: it needs an encoder trained on it.
-FLAME_SCALED_EXPRESSION = {
-    "expression_gains": (("lips_press", 1.5), ("brows_raise", 1.25), ("inner_brows_raise", 1.33),
-                         ("nose_wrinkle", 1.6), ("chin_raise", 1.25)),
-    "expression_tail_peak_mm": 4.0,
-}
+# The v1 head's expression ranges, before issue 17 raised them towards FLAME's (docs/models.md):
+# StandinConfig(**V1_EXPRESSION) regenerates the v1 head; the defaults are the shipped v2.
+V1_EXPRESSION = {"expression_gains": (), "expression_tail_peak_mm": None}
 
 
 @dataclass(frozen=True)
@@ -56,12 +52,14 @@ class StandinConfig:
     jaw_hinge: tuple[float, float] = (-0.012, -0.012)  # (y, z) of the jaw joint, in front of the ears
     shape_sigma_mm: float = 3.0  # RMS displacement of identity component 1 at coefficient 1
     shape_decay: float = 0.6  # component k has sigma * k ** -decay
-    # Issue 17's rescale towards FLAME's ranges (docs/models.md; FLAME_SCALED_EXPRESSION): the named
-    # movements scaled by these gains, and the 30 random components normalised so that component
-    # 21 + j moves its furthest vertex by tail_peak_mm * (1 + j) ** -tail_decay at coefficient 1.
-    # The defaults (no gains, tail_peak_mm None) are the shipped v1 head.
-    expression_gains: tuple[tuple[str, float], ...] = ()
-    expression_tail_peak_mm: float | None = None
+    # Issue 17's rescale towards FLAME's ranges (docs/models.md): the named movements scaled by these
+    # gains, and the 30 random components normalised so that component 21 + j moves its furthest
+    # vertex by tail_peak_mm * (1 + j) ** -tail_decay at coefficient 1. No gains and tail_peak_mm
+    # None (V1_EXPRESSION) leave the random sizes to chance, as the v1 head did.
+    expression_gains: tuple[tuple[str, float], ...] = (
+        ("lips_press", 1.5), ("brows_raise", 1.25), ("inner_brows_raise", 1.33), ("nose_wrinkle", 1.6),
+        ("chin_raise", 1.25))
+    expression_tail_peak_mm: float | None = 4.0
     expression_tail_decay: float = 0.3
     n_shape_centres: int = 96
     albedo_sigma: float = 0.06
