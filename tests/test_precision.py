@@ -5,13 +5,17 @@ import numpy as np
 
 from vtfset.encoder.contract import OUTPUTS, Encoder, half_precision
 from vtfset.encoder.packs import load_pack
+from vtfset.encoder.standin_train import StandinTrainConfig, render_set
 
 
 def test_the_half_precision_encoder_keeps_the_contract_and_its_outputs():
     model = load_pack("standin").path("encoder")
     full, half = Encoder.load(model), Encoder.load(model, half=True)
     assert half.report.ok and half.report.layout == full.report.layout
-    images = np.random.default_rng(4).random((3, 3, 224, 224), dtype=np.float32)
+    # Faces, not noise: the v2 encoder is a cascade whose second stage looks where the first says the
+    # face is, and on noise that place is arbitrary (often off the crop), so rounding moves it further.
+    rendered, _ = render_set(3, 4, StandinTrainConfig())
+    images = np.ascontiguousarray(rendered.transpose(0, 3, 1, 2), dtype=np.float32) / 255
     a, b = full(images), half(images)
     for name in OUTPUTS:
         assert b[name].dtype == np.float32 and b[name].shape == a[name].shape

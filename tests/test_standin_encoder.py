@@ -11,9 +11,10 @@ import pytest
 from vtfset.encoder.contract import OUTPUTS, Encoder
 from vtfset.encoder.packs import load_pack
 from vtfset.encoder.standin_train import (StandinTrainConfig, constant_mean_figures, correlations, evaluate_encoder,
-                                          render_set, rotation_error_deg, train_net)
+                                          render_set, rotation_error_deg, train_net, train_refiner)
 
-MAX_PACK_BYTES = 10_000_000
+MAX_ENCODER_BYTES = 10_000_000  # issue 17: the fp32 ONNX small enough to ship
+MAX_PACK_BYTES = 20_000_000  # with the int8 variant, the head and the detail decoder beside it
 # Issue 5's targets are medians of at most 3 (global rotation) and 2 (jaw) degrees; on 500 renders
 # the shipped encoder has 2.70 and 1.54 (docs/models.md). The median of only 30 renders scatters:
 # over five seeds it was 2.5-3.5 degrees for rotation and 1.3-1.7 for the jaw. So the jaw keeps the
@@ -25,6 +26,7 @@ JAW_MEDIAN_DEG = 2.0
 def test_pack_loads_and_encoder_meets_the_contract():
     pack = load_pack("standin")  # verifies every sha256
     assert pack.kind == "standin"
+    assert pack.path("encoder").stat().st_size <= MAX_ENCODER_BYTES
     assert sum(path.stat().st_size for path, _ in pack.files.values()) <= MAX_PACK_BYTES
     encoder = Encoder.load(pack.path("encoder"))
     assert encoder.report.ok and encoder.report.layout == "named" and encoder.report.dynamic_batch
@@ -57,6 +59,17 @@ def test_tiny_training_run_is_bit_identical_from_its_seed():
     images, labels = render_set(config.samples, config.seed, config)
     runs = [train_net(images, labels, config, log=lambda line: None)[0].state_dict() for _ in range(2)]
     assert runs[0].keys() == runs[1].keys()
+    for name in runs[0]:
+        assert np.array_equal(runs[0][name].numpy(), runs[1][name].numpy()), name
+
+
+def test_tiny_cascade_training_is_bit_identical_from_its_seed():
+    """Stage 2 trains on faces aligned by stage 1, with seeded jitter: the same seed, the same weights."""
+    config = replace(StandinTrainConfig(), samples=64, epochs=1, refine_epochs=1, batch=32)
+    images, labels = render_set(config.samples, config.seed, config)
+    stage1 = train_net(images, labels, config, log=lambda line: None)[0]
+    runs = [train_refiner(images, labels, stage1, config, log=lambda line: None)[0].state_dict() for _ in range(2)]
+    assert runs[0].keys() == runs[1].keys() and any(name.startswith("refine.") for name in runs[0])
     for name in runs[0]:
         assert np.array_equal(runs[0][name].numpy(), runs[1][name].numpy()), name
 

@@ -234,9 +234,9 @@ def cmd_models_export_deca(args: argparse.Namespace) -> int:
 def cmd_models_train_standin(args: argparse.Namespace) -> int:
     from .encoder.standin_train import config_from_args, train_standin
 
-    config = config_from_args(args.seed, args.samples, args.epochs)
-    _say(f"training the stand-in encoder: seed {config.seed}, {config.samples} renders, {config.epochs} epochs "
-         f"(the shipped recipe takes about half an hour on 2 cores)")
+    config = config_from_args(args.seed, args.samples, args.epochs, args.refine_epochs)
+    _say(f"training the stand-in encoder: seed {config.seed}, {config.samples} renders, {config.epochs} + "
+         f"{config.refine_epochs} epochs (the shipped recipe takes about an hour on 2 cores)")
     result = train_standin(config, out=Path(args.out) if args.out else None, log=_say)
     _say(f"done: {result.onnx_path} (rendering {result.seconds_rendering:.0f} s, training {result.seconds_training:.0f} s)")
     return 0
@@ -389,7 +389,9 @@ def build_parser() -> argparse.ArgumentParser:
     mt = models.add_parser("train-standin", help="render the stand-in head and train the bundled stand-in encoder")
     mt.add_argument("--seed", type=int, default=None, help="renders and training seed (default: the shipped one)")
     mt.add_argument("--samples", type=int, default=None, help="training renders (default: the shipped recipe's)")
-    mt.add_argument("--epochs", type=int, default=None)
+    mt.add_argument("--epochs", type=int, default=None, help="stage 1 epochs (default: the shipped recipe's)")
+    mt.add_argument("--refine-epochs", type=int, default=None,
+                    help="stage 2 epochs, on the faces stage 1 aligns (0: stage 1 alone, as the v1 encoder)")
     mt.add_argument("--out", default=None, help="pack folder to write (default: the bundled pack, vtfset/assets)")
     mt.set_defaults(fn=cmd_models_train_standin)
 

@@ -57,22 +57,28 @@ _COMPUTE = {"Conv", "Gemm", "MatMul"}
 
 
 def output_heads(model_path: Path) -> list[str]:
-    """The nodes from each graph output back to (and including) the last Conv/Gemm/MatMul.
+    """The nodes from each graph output, and from each GridSample's sampling grid, back to (and
+    including) the last Conv/Gemm/MatMul.
 
     These stay in float: an encoder's outputs mix ranges that differ by orders of magnitude (shape
     coefficients, radians, a camera scale), and one uint8 scale for a shared output tensor loses
-    the small ones — the camera's translation first.
+    the small ones — the camera's translation first. A sampling grid (the stand-in cascade's
+    FaceAlign) is a position: in uint8 it would move the resampled face by up to a pixel.
     """
     graph = onnx.load(str(model_path), load_external_data=False).graph
     producer = {out: node for node in graph.node for out in node.output}
-    keep, stack = set(), [o.name for o in graph.output]
+    # A grid's path goes back to the network layer that made the pose and camera, through the
+    # rotation's own matrix products.
+    grids = [(node.input[1], {"Conv", "Gemm"}) for node in graph.node if node.op_type == "GridSample"]
+    keep, stack = set(), [(o.name, _COMPUTE) for o in graph.output] + grids
     while stack:
-        node = producer.get(stack.pop())
+        tensor, stops = stack.pop()
+        node = producer.get(tensor)
         if node is None or node.name in keep:
             continue
         keep.add(node.name)
-        if node.op_type not in _COMPUTE:
-            stack.extend(node.input)
+        if node.op_type not in stops:
+            stack.extend((name, stops) for name in node.input)
     return sorted(keep)
 
 

@@ -646,7 +646,10 @@ def correlations(predicted: dict[str, np.ndarray], truth: dict[str, np.ndarray])
             "detail_corr": mean_correlation("detail")}
 
 
-def config_from_args(seed: int | None, samples: int | None, epochs: int | None) -> StandinTrainConfig:
-    """The default recipe with any of seed, samples, epochs overridden (the command line's options)."""
-    changes = {k: v for k, v in (("seed", seed), ("samples", samples), ("epochs", epochs)) if v is not None}
+def config_from_args(seed: int | None, samples: int | None, epochs: int | None,
+                     refine_epochs: int | None = None) -> StandinTrainConfig:
+    """The default recipe with any of seed, samples, epochs (stage 1), refine_epochs (stage 2)
+    overridden (the command line's options)."""
+    changes = {k: v for k, v in (("seed", seed), ("samples", samples), ("epochs", epochs),
+                                 ("refine_epochs", refine_epochs)) if v is not None}
     return replace(StandinTrainConfig(), **changes)
