@@ -21,6 +21,8 @@ MAX_PACK_BYTES = 20_000_000  # with the int8 variant, the head and the detail de
 # target and rotation gets a looser bound here; the full figure is measured with evaluate_encoder.
 ROTATION_MEDIAN_DEG = 4.0
 JAW_MEDIAN_DEG = 2.0
+NAMED_EXPRESSION_CORRELATION = 0.4
+EXPRESSION_MAE_OVER_CONSTANT = 0.95
 
 
 def test_pack_loads_and_encoder_meets_the_contract():
@@ -39,6 +41,11 @@ def test_accuracy_on_fresh_renders_meets_the_targets():
     figures = evaluate_encoder("standin", n=30, seed=777)
     assert figures["rotation_median_deg"] <= ROTATION_MEDIAN_DEG, figures
     assert figures["jaw_median_deg"] <= JAW_MEDIAN_DEG, figures
+    # Pack 2 sees expression (issue 17): on 500 renders the named movements correlate 0.58 with the
+    # truth and the MAE is 0.87x the constant mean's; on 30 renders of three seeds 0.54-0.57 and
+    # 0.88-0.90x. Pack 1 had 0.19 and 0.98x, and fails both.
+    assert figures["exp_named_corr"] >= NAMED_EXPRESSION_CORRELATION, figures
+    assert figures["exp_mae"] <= EXPRESSION_MAE_OVER_CONSTANT * figures["exp_mae_constant"], figures
 
 
 def test_rotation_error_is_the_geodesic_angle():
