@@ -131,6 +131,20 @@ def test_cli_writes_a_manifest_that_the_pipeline_accepts(tmp_path, capsys):
     assert main(["synth", "--out", str(out), "--size", "640by360"]) == 2
 
 
+def test_cli_also_writes_the_truth_as_shards(tmp_path, capsys):
+    from vtfset.dataset.reader import iter_samples
+    from vtfset.dataset.validate import validate
+
+    out, shards = tmp_path / "corpus", tmp_path / "truth-shards"
+    assert main(["synth", "--out", str(out), "--subjects", "3", "--utterances", "1", "--size", "192x112",
+                 "--seconds", "1.0", "1.0", "--truth-shards", str(shards)]) == 0
+    assert "truth shards" in capsys.readouterr().out
+    assert validate(shards) == []
+    samples = list(iter_samples(shards))
+    assert len(samples) == 3 and {s["json"]["coefficients"] for s in samples} == {"truth"}
+    assert len({s["json"]["split"] for s in samples}) == 3  # subject-disjoint: one subject per split
+
+
 def test_mouth_shapes_follow_the_speech_sounds():
     """The viseme model: lip components follow the audio (open vowels part the lips, p/b/m press
     them together), and the expression the speech does not drive moves far less than the mouth."""

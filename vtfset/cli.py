@@ -195,6 +195,12 @@ def cmd_synth(args: argparse.Namespace) -> int:
         raise CliError(str(e)) from None
     _say(f"wrote {args.subjects * args.utterances} video(s) in {time.perf_counter() - started:.1f} s: "
           f"{manifest} (videos/, truth/ beside it)")
+    if args.truth_shards:
+        from .dataset.from_truth import write_truth_shards
+
+        shards = write_truth_shards(args.out, args.truth_shards, seed=args.seed)
+        counts = ", ".join(f"{split} {sum(s.split == split for s in shards)}" for split in ("train", "val", "test"))
+        _say(f"truth shards (the corpus's own coefficients, no pipeline): {args.truth_shards} ({counts} shard(s))")
     return 0
 
 
@@ -374,6 +380,8 @@ def build_parser() -> argparse.ArgumentParser:
     y.add_argument("--seconds", type=float, nargs=2, default=(3.0, 4.0), metavar=("MIN", "MAX"),
                    help="each video's length is drawn from this range")
     y.add_argument("--seed", type=int, default=0)
+    y.add_argument("--truth-shards", default=None, metavar="DIR",
+                   help="also write the corpus's ground truth as train/val/test shards here (for the trainer)")
     y.set_defaults(fn=cmd_synth)
     mo = sub.add_parser("models", help="check, build and export encoder model packs")
     models = mo.add_subparsers(dest="models_command", required=True)
