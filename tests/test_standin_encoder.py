@@ -101,12 +101,14 @@ def test_face_align_puts_the_head_anchor_at_the_centre_at_a_fixed_size():
 
     from vtfset.encoder.standin_train import face_align
 
-    config = replace(StandinTrainConfig(), refine_size=64)
+    size = 256  # so that the crop is enlarged and bilinear sampling keeps the dot's mass
+    config = replace(StandinTrainConfig(), refine_size=size)
     align = face_align(config)
     pose = torch.tensor([[0.1, -0.3, 0.05, 0.2, 0.0, 0.0]])
     for cam in ([8.0, 0.01, 0.02], [10.0, -0.02, 0.0]):
         cam = torch.tensor([cam])
-        # Where the anchor lands in the 224 crop, by the head's own skinning of one vertex-like point.
+        # Where the anchor lands in the 224 crop, rotated here by the matrix exponential (not by the
+        # Rodrigues formula FaceAlign uses) about the root joint and projected with DECA's camera.
         anchor = (torch.linalg.matrix_exp(_skew(pose[0, :3])) @ align.arm)[:, 0] + align.root[0]
         x = cam[0, 0] * (anchor[0] + cam[0, 1])
         y = -cam[0, 0] * (anchor[1] + cam[0, 2])
@@ -115,9 +117,12 @@ def test_face_align_puts_the_head_anchor_at_the_centre_at_a_fixed_size():
         image[0, :, row - 1:row + 2, column - 1:column + 2] = 1.0
         face = align(image, pose, cam)[0, 0]
         peak = np.unravel_index(int(face.argmax()), face.shape)
-        assert abs(peak[0] - 31.5) <= 2 and abs(peak[1] - 31.5) <= 2, (cam, peak)
-        # The square spans s x half_extent x 2 crop units: the dot's footprint shrinks as s grows.
-        assert face.sum() > 0
+        centre = (size - 1) / 2
+        assert abs(peak[0] - centre) <= 4 and abs(peak[1] - centre) <= 4, (cam, peak)
+        # The square's half-side is s x half_extent crop units, i.e. 112 s half_extent crop pixels
+        # over size / 2 aligned pixels: the 3 x 3 dot covers 9 x (that ratio)^2 aligned pixels.
+        magnification = (size / 2) / (112 * float(cam[0, 0]) * align.half_extent)
+        assert float(face.sum()) == pytest.approx(9 * magnification ** 2, rel=0.1), cam
 
 
 def _skew(r):

@@ -240,6 +240,10 @@ def cmd_models_export_deca(args: argparse.Namespace) -> int:
 def cmd_models_train_standin(args: argparse.Namespace) -> int:
     from .encoder.standin_train import config_from_args, train_standin
 
+    for name, value, least in (("--samples", args.samples, 1), ("--epochs", args.epochs, 1),
+                               ("--refine-epochs", args.refine_epochs, 0)):
+        if value is not None and value < least:
+            raise CliError(f"{name} {value}: expected at least {least}")
     config = config_from_args(args.seed, args.samples, args.epochs, args.refine_epochs)
     _say(f"training the stand-in encoder: seed {config.seed}, {config.samples} renders, {config.epochs} + "
          f"{config.refine_epochs} epochs (the shipped recipe takes about an hour on 2 cores)")

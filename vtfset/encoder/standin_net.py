@@ -46,26 +46,32 @@ class _Residual(nn.Module):
         return torch.relu(x + self.body(x))
 
 
+def _trunk(widths: tuple[int, ...], residual: tuple[bool, bool] = (False, False)) -> nn.Sequential:
+    """The convolutional trunk both stages use: a stride-2 stem and four stride-2 stages to 1/32 of
+    the input's side, then a 1 x 1 conv to 32 channels for the flattening."""
+    stem, w0, w1, w2, w3, w4 = widths
+
+    def second(width: int, is_residual: bool) -> list[nn.Module]:
+        return [_Residual(width)] if is_residual else _conv(width, width, 1)
+
+    return nn.Sequential(
+        *_conv(3, stem, 2),  # 1/2 of the side (224 -> 112 for stage 1)
+        *_conv(stem, w0, 2),  # 1/4
+        *_conv(w0, w1, 2), *second(w1, residual[0]),  # 1/8
+        *_conv(w1, w2, 2), *second(w2, residual[1]),  # 1/16
+        *_conv(w2, w3, 2), *_conv(w3, w3, 1),  # 1/32 (7 x 7 for stage 1)
+        *_conv(w3, w4, 1),
+        nn.Conv2d(w4, 32, 1),  # fewer channels before flattening keeps the first linear layer small
+    )
+
+
 class StandinNet(nn.Module):
     """224 x 224 RGB in [0, 1] -> N x 364 standardised outputs."""
 
     def __init__(self, widths: tuple[int, ...] = (16, 24, 32, 64, 96, 128), hidden: int = 512,
                  residual: tuple[bool, bool] = (False, False)) -> None:
         super().__init__()
-        stem, w0, w1, w2, w3, w4 = widths
-
-        def second(width: int, is_residual: bool) -> list[nn.Module]:
-            return [_Residual(width)] if is_residual else _conv(width, width, 1)
-
-        self.features = nn.Sequential(
-            *_conv(3, stem, 2),  # 224 -> 112
-            *_conv(stem, w0, 2),  # 56
-            *_conv(w0, w1, 2), *second(w1, residual[0]),  # 28
-            *_conv(w1, w2, 2), *second(w2, residual[1]),  # 14
-            *_conv(w2, w3, 2), *_conv(w3, w3, 1),  # 7
-            *_conv(w3, w4, 1),
-            nn.Conv2d(w4, 32, 1),  # fewer channels before flattening keeps the first linear layer small
-        )
+        self.features = _trunk(widths, residual)
         self.head = nn.Sequential(nn.Flatten(), nn.Linear(32 * 7 * 7, hidden), nn.ReLU(inplace=True),
                                   nn.Linear(hidden, N_OUTPUTS))
 
@@ -131,11 +137,7 @@ class RefineNet(nn.Module):
     def __init__(self, size: int, outputs: int, widths: tuple[int, ...] = (16, 24, 32, 64, 96, 128),
                  hidden: int = 512, context: int = 6) -> None:
         super().__init__()
-        stem, w0, w1, w2, w3, w4 = widths
-        self.features = nn.Sequential(
-            *_conv(3, stem, 2), *_conv(stem, w0, 2), *_conv(w0, w1, 2), *_conv(w1, w1, 1),
-            *_conv(w1, w2, 2), *_conv(w2, w2, 1), *_conv(w2, w3, 2), *_conv(w3, w3, 1), *_conv(w3, w4, 1),
-            nn.Conv2d(w4, 32, 1))
+        self.features = _trunk(widths)
         cells = size // 32
         self.head = nn.Sequential(nn.Linear(32 * cells * cells + context, hidden), nn.ReLU(inplace=True),
                                   nn.Linear(hidden, outputs))

@@ -337,17 +337,19 @@ def _fit(parameters: object, n: int, config: StandinTrainConfig, epochs: int,
     return history
 
 
-def _batch_images(images: np.ndarray, index: np.ndarray) -> object:
+def _batch_images(images: np.ndarray, index: np.ndarray | slice) -> object:
     import torch
 
     return torch.from_numpy(np.ascontiguousarray(images[index])).permute(0, 3, 1, 2).float() / 255
 
 
-def _standardised_weights(groups: tuple[tuple[str, float], ...], columns: list[slice]) -> object:
-    """Per output dimension: its group's weight shared by the group's dimensions."""
+def _dimension_weights(group_weights: tuple[tuple[str, float], ...], groups: tuple[str, ...]) -> object:
+    """Per output dimension of `groups` (concatenated): its group's weight shared by the group's
+    dimensions (0 for a group without one)."""
     import torch
 
-    return torch.cat([torch.full((c.stop - c.start,), w / (c.stop - c.start)) for (_, w), c in zip(groups, columns)])
+    weight = dict(group_weights)
+    return torch.cat([torch.full((OUTPUTS[name],), weight.get(name, 0.0) / OUTPUTS[name]) for name in groups])
 
 
 def train_net(images: np.ndarray, labels: np.ndarray, config: StandinTrainConfig,
@@ -361,10 +363,7 @@ def train_net(images: np.ndarray, labels: np.ndarray, config: StandinTrainConfig
     seed_torch(config.seed, config.threads)
     target = torch.from_numpy(np.asarray(labels, dtype=np.float32))
     mean, std = target.mean(0), target.std(0).clamp_min(1e-6)
-    weights = torch.zeros(target.shape[1])
-    for name, weight in config.group_weights:
-        part = _group_slices()[name]
-        weights[part] = weight / (part.stop - part.start)  # a group's weight is shared by its dimensions
+    weights = _dimension_weights(config.group_weights, tuple(OUTPUTS))
     net = StandinNet(config.net_widths, config.net_hidden, config.net_residual)
     model = ExportedEncoder(net, mean, std)
     landmarks = _landmark_loss(mean, std, config.head_asset) if config.landmark_weight > 0 else None
@@ -415,11 +414,10 @@ def train_refiner(images: np.ndarray, labels: np.ndarray, stage1: object, config
     first_cam = torch.from_numpy(first["cam"].astype(np.float32))
     slices = _group_slices()
     groups = tuple(name for name in OUTPUTS if name in dict(config.refine_group_weights))
-    weighted = tuple((name, dict(config.refine_group_weights)[name]) for name in groups)
     columns = [slices[name] for name in groups]
     target = torch.from_numpy(np.concatenate([np.asarray(labels[:, c], np.float32) for c in columns], 1))
     mean, std = target.mean(0), target.std(0).clamp_min(1e-6)
-    weights = _standardised_weights(weighted, columns)
+    weights = _dimension_weights(config.refine_group_weights, groups)
     align = face_align(config)
     net = RefineNet(config.refine_size, target.shape[1], config.net_widths, config.net_hidden)
     model = CascadeEncoder(stage1, align, net, groups, mean, std, first_pose.mean(0), first_pose.std(0).clamp_min(1e-6))
@@ -486,8 +484,7 @@ def _torch_predict(model: object, images: np.ndarray, batch: int = 128) -> dict[
     parts = []
     with torch.no_grad():
         for start in range(0, len(images), batch):
-            x = torch.from_numpy(np.ascontiguousarray(images[start:start + batch])).permute(0, 3, 1, 2).float() / 255
-            parts.append(np.concatenate([t.numpy() for t in model(x)], 1))
+            parts.append(np.concatenate([t.numpy() for t in model(_batch_images(images, slice(start, start + batch)))], 1))
     values = np.concatenate(parts)
     return {name: values[:, part] for name, part in _group_slices().items()}
 
