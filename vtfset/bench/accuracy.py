@@ -27,15 +27,12 @@ from scipy.spatial.transform import Rotation
 from ..config import EncodeConfig, PipelineConfig, SmoothConfig
 from ..geometry import camera_to_source_px, crop_squares_of
 from ..manifest import load_manifest
+from ..pose import geodesic_degrees
 from ..recipes import load_recipe
 from ..runner import cores
 from ..stages import finished, finished_outputs
 from ..synth.truth import load_truth, rebox_camera
 from .common import machine, run_workspace
-
-
-def angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return np.rad2deg((Rotation.from_rotvec(a).inv() * Rotation.from_rotvec(b)).magnitude())
 
 
 def clip_errors(arrays: dict[str, np.ndarray], truth: dict[str, np.ndarray], frame_index: np.ndarray,
@@ -45,8 +42,8 @@ def clip_errors(arrays: dict[str, np.ndarray], truth: dict[str, np.ndarray], fra
     pose = arrays["pose"].astype(np.float64)
     cam = rebox_camera(arrays["cam"], crop_squares_of(source_to_crop, crop_size), t["box"])
     return {
-        "global_deg": angle_deg(pose[:, :3], t["pose"][:, :3]),
-        "jaw_deg": angle_deg(pose[:, 3:], t["pose"][:, 3:]),
+        "global_deg": geodesic_degrees(pose[:, :3], t["pose"][:, :3]),
+        "jaw_deg": geodesic_degrees(pose[:, 3:], t["pose"][:, 3:]),
         "exp_mae": np.abs(arrays["exp"] - t["exp"]).mean(axis=1),
         "cam_origin_px": np.linalg.norm(camera_to_source_px(cam, t["box"]) - camera_to_source_px(t["cam"], t["box"]),
                                         axis=1),
@@ -85,8 +82,8 @@ def constant_guess_errors(frames: list[dict[str, np.ndarray]]) -> dict[str, dict
         n = len(f["exp"])
         cam = np.tile(guess["cam"], (n, 1))
         per_frame = {
-            "global_deg": angle_deg(np.tile(guess["pose"][:3], (n, 1)), f["pose"][:, :3]),
-            "jaw_deg": angle_deg(np.tile(guess["pose"][3:], (n, 1)), f["pose"][:, 3:]),
+            "global_deg": geodesic_degrees(np.tile(guess["pose"][:3], (n, 1)), f["pose"][:, :3]),
+            "jaw_deg": geodesic_degrees(np.tile(guess["pose"][3:], (n, 1)), f["pose"][:, 3:]),
             "exp_mae": np.abs(guess["exp"] - f["exp"]).mean(axis=1),
             "cam_origin_px": np.linalg.norm(camera_to_source_px(cam, f["box"]) - camera_to_source_px(f["cam"], f["box"]),
                                             axis=1),

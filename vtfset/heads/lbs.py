@@ -72,27 +72,41 @@ def skin(
     """
     n = coefficients.shape[0]
     n_vertices = arrays.template.shape[0]
-    n_joints = len(parents)
-
     shaped = arrays.template + (coefficients @ arrays.blend_basis).reshape(n, n_vertices, 3)
     joints = arrays.joint_regressor @ shaped
+    rotations, offsets, posed = blend_transforms(xp, shaped, joints, rotvecs, parents, arrays.skinning_weights,
+                                                 arrays.pose_basis)
+    return (rotations @ posed[..., None])[..., 0] + offsets
+
+
+def blend_transforms(xp: ModuleType, shaped: Any, joints: Any, rotvecs: Any, parents: tuple[int, ...],
+                     skinning_weights: Any, pose_basis: Any | None) -> tuple[Any, Any, Any]:
+    """Steps 3-5 for vertices already shaped (N x V x 3) with their rest joints (N x J x 3): each
+    vertex's blended rotation (N x V x 3 x 3) and offset (N x V x 3), and the vertices with their
+    pose correctives; the posed vertex is rotation @ vertex + offset.
+
+    Split from `skin` so that a subset of the vertices (the landmark fit's) can be posed exactly as
+    the whole mesh is, with the joints regressed from the whole mesh beforehand.
+    """
+    n, n_vertices = shaped.shape[0], shaped.shape[1]
+    n_joints = len(parents)
     rotations = rotation_matrices(xp, rotvecs)
 
     posed = shaped
-    if arrays.pose_basis is not None:
+    if pose_basis is not None:
         identity = xp.eye(3, dtype=rotations.dtype, device=rotations.device)
         features = (rotations[:, 1:] - identity).reshape(n, -1)
-        posed = shaped + (features @ arrays.pose_basis).reshape(n, n_vertices, 3)
+        posed = shaped + (features @ pose_basis).reshape(n, n_vertices, 3)
 
     world_rotations, world_joints = _along_tree(xp, parents, rotations, joints)
     # A vertex at rest is expressed relative to its joint's rest position, so the
     # transform maps x to R x + (posed joint - R rest joint).
     offsets = world_joints - (world_rotations @ joints[..., None])[..., 0]
 
-    blended_rotations = arrays.skinning_weights @ world_rotations.reshape(n, n_joints, 9)
+    blended_rotations = skinning_weights @ world_rotations.reshape(n, n_joints, 9)
     blended_rotations = blended_rotations.reshape(n, n_vertices, 3, 3)
-    blended_offsets = arrays.skinning_weights @ offsets
-    return (blended_rotations @ posed[..., None])[..., 0] + blended_offsets
+    blended_offsets = skinning_weights @ offsets
+    return blended_rotations, blended_offsets, posed
 
 
 def _along_tree(xp: ModuleType, parents: tuple[int, ...], rotations: Any, joints: Any) -> tuple[Any, Any]:

@@ -46,6 +46,9 @@ class LandmarkEmbedding:
 
     vertex_index: np.ndarray  # L x K, int
     weights: np.ndarray  # L x K, each row sums to 1
+    # The detector's numbers of the points these rows stand for (e.g. Face Mesh's 0..467), for an
+    # embedding of only some of a detector's points; None: row i is point i.
+    point_ids: np.ndarray | None = None
 
     @classmethod
     def on_faces(
@@ -123,6 +126,7 @@ class HeadModel:
     uv: UVMap | None = None
     landmarks5: LandmarkEmbedding | None = None  # RetinaFace's points, layout.FIVE_POINT_NAMES
     landmarks68: LandmarkEmbedding | None = None  # iBUG 68 points
+    landmarks_mesh: LandmarkEmbedding | None = None  # MediaPipe Face Mesh's 468 points (vtfset.fit)
     _torch_arrays: dict[tuple[Any, Any], lbs.SkinningArrays] = field(
         default_factory=dict, init=False, repr=False
     )

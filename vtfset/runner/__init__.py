@@ -4,8 +4,8 @@ from .local import Interrupted, LocalExecutor, cores, default_workers
 from .plan import Planner
 from .run import RunRefused, done_items, pipeline_status, run_stages, stages_until
 from .stage import (DATASET, DIR, EMPTY, FACT, FACTS, Budget, ConfigView, File, Item, ItemError, Listed, PerClip, PerGroup, PerVideo,
-                    Resources, Result, Stage, StageRefused)
+                    Resources, Result, Ship, Stage, StageRefused)
 
 __all__ = ["DATASET", "DIR", "EMPTY", "FACT", "FACTS", "Budget", "ConfigView", "File", "Interrupted", "Item", "ItemError", "Listed", "LocalExecutor",
-           "PerClip", "PerGroup", "PerVideo", "Planner", "Resources", "Result", "RunRefused", "Stage", "StageRefused",
+           "PerClip", "PerGroup", "PerVideo", "Planner", "Resources", "Result", "RunRefused", "Ship", "Stage", "StageRefused",
            "cores", "default_workers", "done_items", "pipeline_status", "run_stages", "stages_until"]

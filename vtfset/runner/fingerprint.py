@@ -38,7 +38,7 @@ def item_fingerprint(stage: Stage, item: Item, config, upstream: dict, prepared:
         "stage": stage.name,
         "version": stage.version,
         "prepared": prepared,
-        "config": {s: result_config(getattr(config, s)) for s in stage.config},
+        "config": {s: result_config(getattr(config, s)) for s in stage.sections},
         "item": item.id,
         "data": item.data,
         "upstream": upstream,

@@ -156,7 +156,8 @@ class Planner:
     def result(self, stage_name: str, item_id: str) -> Result:
         stage = self.by_name[stage_name]
         record = self.ws.record(stage_name, item_id)
-        return Result(self.ws.item_dir(stage_name, item_id), record["result"], stage.outputs, record["fingerprint"])
+        return Result(self.ws.item_dir(stage_name, item_id), record["result"], stage.outputs, record["fingerprint"],
+                      stage.ships)
 
     # -- planning --------------------------------------------------------------------------------
     def plan(self, stage: Stage, prepared: dict) -> StagePlan:
@@ -249,4 +250,4 @@ class Planner:
 
 
 def prepare(stage: Stage, config: Any, ws: Workspace) -> dict:
-    return stage.prepare(ConfigView(config, stage.config), ws.root) if stage.prepare is not None else {}
+    return stage.prepare(ConfigView(config, stage.sections), ws.root) if stage.prepare is not None else {}

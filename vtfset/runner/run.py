@@ -110,7 +110,7 @@ def _run_segment(segment: list[Stage], planner: Planner, prepared: dict[str, dic
 
     def task_of(stage: Stage, p: PlannedItem) -> Task:
         submitted.add((stage.name, p.item.id))
-        return Task(str(ws.root), stage, p.item, p.inputs, ConfigView(config, stage.config), p.fingerprint, run_id,
+        return Task(str(ws.root), stage, p.item, p.inputs, ConfigView(config, stage.sections), p.fingerprint, run_id,
                     retries=config.runner.retries)
 
     for stage in segment:

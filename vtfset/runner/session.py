@@ -5,15 +5,18 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 from .. import __version__
-from ..config import ConfigError, PipelineConfig, parse_config
+from ..config import ConfigError, parse_config
 from ..manifest import Video
 from ..workspace import Workspace, WorkspaceError
 from .local import LocalExecutor
 from .run import run_stages
 from .stage import Stage
+
+if TYPE_CHECKING:  # assembled from the stage registry, which imports the runner
+    from ..config import PipelineConfig
 
 
 def run_recipe(stages: list[Stage], config: PipelineConfig, videos: list[Video], workdir: str | Path,

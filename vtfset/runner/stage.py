@@ -69,6 +69,19 @@ class File:
 
 
 @dataclass(frozen=True)
+class Ship:
+    """One array a stage's output adds to each shard sample's npz: `key` of its npz output `role`,
+    under the sample's name `member` (docs/data-format.md lists them from these declarations)."""
+
+    member: str
+    role: str
+    key: str
+    trailing: tuple[int, ...] = ()  # the shape after the frame axis
+    dtype: str = "float32"
+    help: str = ""
+
+
+@dataclass(frozen=True)
 class Result:
     """A finished upstream item: its folder, its record's result and the files its stage declared."""
 
@@ -76,6 +89,7 @@ class Result:
     result: dict
     files: dict[str, File] = field(default_factory=dict)
     fingerprint: str = ""  # of the finished item: provenance for what is made from it
+    ships: tuple[Ship, ...] = ()  # what its stage adds to each shard sample
 
     def path(self, role: str) -> Path:
         if role not in self.files:
@@ -175,6 +189,16 @@ class Stage:
     # item's fingerprint, except under FACTS: {item id: fact}, each item's own input from the
     # workspace (a reviewer's decision), which reaches that item alone as item.data[FACT].
     prepare: Callable[[ConfigView, Path], dict] | None = None
+    # The stage's own config section, named after the stage: a frozen dataclass of
+    # `vtfset.settings.setting` fields, joined into the recipe's PipelineConfig (and its docs table).
+    # Such a stage reads it as config.<name>; it is part of its fingerprint like any declared section.
+    settings: type | None = None
+    ships: tuple[Ship, ...] = ()  # arrays of its outputs that every shard sample carries
+
+    @property
+    def sections(self) -> tuple[str, ...]:
+        """Every config section the stage reads: its declared ones and its own."""
+        return self.config + ((self.name,) if self.settings is not None else ())
 
     @property
     def is_aggregate(self) -> bool:

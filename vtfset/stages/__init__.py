@@ -1,14 +1,17 @@
-"""The recipe's stages, one module each, in the order they run. A new stage is one module with a
-`STAGE` declaration and one line in RECIPE (docs/architecture.md, "Adding a stage")."""
+"""The registry: every stage, one module each, in the order they run. A new stage is one module
+with a `STAGE` declaration (its settings and what it ships included) and one line in RECIPE
+(docs/architecture.md, "Adding a stage"). A recipe runs all of them or the ones its `stages` key
+lists, checked here before any work."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+from ..config import ConfigError, assemble
 from ..runner import Result, Stage, done_items
 from ..runner.session import load_workspace
 from ..workspace import Workspace
-from . import agree, crop, encode, identity, mesh, probe, render, review, shard, smooth, split, stats, track
+from . import agree, crop, encode, fit, identity, mesh, probe, render, review, shard, smooth, split, stats, track
 
 RECIPE: list[Stage] = [
     probe.STAGE,     # per video: media facts
@@ -16,8 +19,9 @@ RECIPE: list[Stage] = [
     crop.STAGE,      # per clip: 512x512 30 fps crops, 16 kHz audio
     mesh.STAGE,      # per clip: dense landmarks, mouth opening, audio-visual sync
     encode.STAGE,    # per clip: raw FLAME/DECA coefficients
+    fit.STAGE,       # per clip: jaw, expression, pose and camera fitted to the dense landmarks
     smooth.STAGE,    # per clip: the paper's weighted window
-    agree.STAGE,     # per clip: the encoder's jaw and head pose against the mesh's
+    agree.STAGE,     # per clip: the encoder's and the fit's jaw and head pose against the mesh's
     render.STAGE,    # per clip: QA renders, contact sheet, metrics, flags
     identity.STAGE,  # per subject: identity over its clips, far clips flagged
     review.STAGE,    # per clip: the reviewer's decision
@@ -27,8 +31,48 @@ RECIPE: list[Stage] = [
 ]
 
 
+def _check_registry() -> None:
+    """Each stage reads only stages before it, so any list in registry order runs upstream first."""
+    seen: set[str] = set()
+    for stage in RECIPE:
+        later = [up for up in stage.after if up not in seen]
+        if later:
+            raise TypeError(f"stage {stage.name!r} reads {later}, which the registry lists later or not at all")
+        seen.add(stage.name)
+
+
+_check_registry()
+# The recipe's config: config.py's sections and each stage's own (vtfset.config.PipelineConfig).
+PipelineConfig = assemble(tuple((s.name, s.settings) for s in RECIPE if s.settings is not None))
+
+
 def stage_names() -> list[str]:
     return [s.name for s in RECIPE]
+
+
+def recipe_stages(config) -> list[Stage]:
+    """The stages a recipe runs, in the registry's order: all, or those its `stages` key names.
+
+    Refused in one line (ConfigError) before any work: an unknown or repeated name, a listed stage
+    that reads one the list lacks (naming both, so a recipe without Face Mesh learns which stages
+    need it), or a config section no recipe has."""
+    names = list(config.stages) or stage_names()
+    known = {s.name: s for s in RECIPE}
+    for name in names:
+        if name not in known:
+            raise ConfigError(f"stages: unknown stage {name!r}, expected some of {', '.join(stage_names())}")
+    if len(set(names)) != len(names):
+        raise ConfigError(f"stages: {next(n for n in names if names.count(n) > 1)!r} is listed twice")
+    chosen = [s for s in RECIPE if s.name in names]
+    for stage in chosen:
+        for up in stage.after:
+            if up not in names:
+                raise ConfigError(f"stages: {stage.name!r} reads {up!r}, which the list lacks: add {up!r} or "
+                                  f"drop {stage.name!r}")
+        for section in stage.sections:
+            if not hasattr(config, section):
+                raise ConfigError(f"stages: {stage.name!r} reads config section [{section}], which no recipe has")
+    return chosen
 
 
 def by_name(name: str) -> Stage:
@@ -50,7 +94,7 @@ def finished(workdir: str | Path, stage: str) -> dict[str, Result]:
     ws, config, videos, _ = load_workspace(workdir)
     declared = by_name(stage).outputs
     return {item: Result(ws.item_dir(stage, item), ws.record(stage, item)["result"], declared)
-            for item in done_items(RECIPE, config, videos, ws, stage)}
+            for item in done_items(recipe_stages(config), config, videos, ws, stage)}
 
 
 def finished_outputs(workdir: str | Path, stage: str, role: str) -> list[Path]:

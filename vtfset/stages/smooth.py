@@ -1,4 +1,4 @@
-"""The smooth stage: raw per-frame coefficients jitter; the recipe replaces each frame t by a weighted
+"""The smooth stage: per-frame coefficients (the fit stage's, or the encoder's passed through it) jitter; the recipe replaces each frame t by a weighted
 average over a sliding window (the paper: frames t-3..t), per parameter group, and takes the clip's
 identity as the median over its frames. The filters themselves are in vtfset/smoothing.py.
 
@@ -21,10 +21,10 @@ OUTPUTS = {"coefficients": File("smoothed.npz", "npz")}
 
 
 def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
-    encoded, cfg = inputs["encode"], config.smooth
-    source = encoded.path("coefficients")
+    fitted, cfg = inputs["fit"], config.smooth
+    source = fitted.path("coefficients")
     with np.load(source) as z:
-        coefficients = {k: z[k] for k in z.files}
+        coefficients = {k: z[k] for k in z.files if k != "residual_px"}
     n = len(coefficients["pose"])
     if n == 0:
         raise ItemError("empty_clip", f"{source}: no frames")
@@ -35,9 +35,9 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     np.savez(out / OUTPUTS["coefficients"].name, **smoothed, identity_shape=ident["shape"],
              identity_tex=ident["tex"])
     lag = max(f["lag_frames"] for f in figures.values())
-    return {"frames": n, "method": cfg.method, "lag_frames": lag, "lag_ms": 1000 * lag / encoded.result["fps"],
+    return {"frames": n, "method": cfg.method, "lag_frames": lag, "lag_ms": 1000 * lag / fitted.result["fps"],
             "jitter": figures, "identity_spread": spread}
 
 
-STAGE = Stage(name="smooth", version=VERSION, run=run, config=("smooth",), after=("encode",),
+STAGE = Stage(name="smooth", version=VERSION, run=run, config=("smooth",), after=("fit",),
               items=track.CLIPS, outputs=OUTPUTS)
