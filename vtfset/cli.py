@@ -17,7 +17,7 @@ from .manifest import ManifestError, load_manifest
 from .recipes import recipe_path
 from .runner import Interrupted, RunRefused, StageRefused, cores, pipeline_status
 from .runner.session import load_workspace, run_recipe
-from .stages import RECIPE, finished, finished_outputs, stage_names
+from .stages import finished, finished_outputs, recipe_stages, stage_names
 from .stages.identity import FLAG as IDENTITY_FLAG
 from .bench import KINDS as BENCH_KINDS
 from .atomic import dumps
@@ -81,12 +81,14 @@ def execute(pipeline: Path, manifest: Path, workdir: Path, workers: int | None, 
         _check_ray(workers)
     config = load_config(pipeline)
     videos = load_manifest(manifest)  # refuses before the workspace is touched
-    if until is not None and until not in stage_names():
-        raise CliError(f"--until {until!r}: unknown stage, expected one of {', '.join(stage_names())}")
+    stages = recipe_stages(config)  # refuses a stage list the registry cannot run, before any work
+    names = [s.name for s in stages]
+    if until is not None and until not in names:
+        raise CliError(f"--until {until!r}: not a stage of this recipe, expected one of {', '.join(names)}")
     _check_workers(workers)
     ws = Workspace(workdir)
     try:
-        summary = run_recipe(RECIPE, config, videos, workdir, workers, until=until, claim=claim,
+        summary = run_recipe(stages, config, videos, workdir, workers, until=until, claim=claim,
                              executor=executor, address=address,
                              sources={"pipeline_file": str(pipeline), "manifest_file": str(manifest)},
                              announce=lambda text: _say(f"vtfset {__version__}: {text} (from {manifest}, {pipeline})"))
@@ -116,7 +118,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_status(args: argparse.Namespace) -> int:
     ws, config, videos, snapshot = load_workspace(args.workdir)
-    stages = pipeline_status(RECIPE, config, videos, ws, until=snapshot.get("until"))
+    stages = pipeline_status(recipe_stages(config), config, videos, ws, until=snapshot.get("until"))
     if args.json:
         print(dumps({"workspace": str(ws.root), "recipe": config.name, "videos": len(videos),
                      "stages": stages}, sort_keys=False, indent=2))
@@ -259,6 +261,21 @@ def cmd_models_quantize(args: argparse.Namespace) -> int:
     target = quantize_pack(resolve(args.pack), finished_outputs(args.crops, "crop", "video"), args.frames)
     _say(f"int8 encoder: {target} (listed in {target.parent / 'pack.toml'} as encoder_int8); "
          "select it with encode.precision = \"int8\"")
+    return 0
+
+
+def cmd_models_embed_mesh(args: argparse.Namespace) -> int:
+    from .fit.embedding import DeriveConfig, embed_pack
+
+    source = Path(args.embedding) if args.embedding else None
+    if source is None:
+        _say(f"measuring where Face Mesh's points sit on the head of {args.pack} ({args.views} renders)")
+    path, figures = embed_pack(args.pack, DeriveConfig(views=args.views, seed=args.seed), source)
+    error = figures.get("held_out_error_px", {})
+    measured = (f"; held-out reprojection error median {error['median']} px, p95 {error['p95']} px (512 crop)"
+                if error.get("median") is not None else "")
+    _say(f"Face Mesh embedding: {path} ({figures.get('points', 468)} points{measured}), listed in "
+         f"{path.parent / 'pack.toml'} as mesh_embedding")
     return 0
 
 
@@ -412,6 +429,14 @@ def build_parser() -> argparse.ArgumentParser:
     mq.add_argument("--crops", required=True, help="a workspace whose crop stage has finished clips")
     mq.add_argument("--frames", type=int, default=256, help="calibration frames")
     mq.set_defaults(fn=cmd_models_quantize)
+
+    mm = models.add_parser("embed-mesh", help="give a pack's head its Face Mesh embedding (measured, or a file)")
+    mm.add_argument("--pack", required=True, help="a pack folder (or 'standin' for the bundled one)")
+    mm.add_argument("--embedding", default=None,
+                    help="a published FLAME-to-MediaPipe embedding file to use instead of measuring (docs/deca.md)")
+    mm.add_argument("--views", type=int, default=48, help="renders the embedding is measured on")
+    mm.add_argument("--seed", type=int, default=0, help="seed of the render views")
+    mm.set_defaults(fn=cmd_models_embed_mesh)
 
     q = sub.add_parser("qa", help="the QA review browser and its decisions")
     qa = q.add_subparsers(dest="qa_command", required=True)

@@ -16,7 +16,7 @@ from ..config import PipelineConfig
 from ..manifest import Video
 from ..runner import cores
 from ..runner.session import run_recipe
-from ..stages import RECIPE
+from ..stages import recipe_stages
 from ..synth.astronaut import AstronautVideo, write_video
 from ..workspace import Workspace
 
@@ -102,7 +102,7 @@ def run_workspace(config: PipelineConfig, videos: list[Video], workdir: Path, wo
     """Run the recipe's stages (up to `until`) into `workdir`, quietly; returns the wall seconds."""
     with open(os.devnull, "w") as quiet:
         t0 = time.perf_counter()
-        run_recipe(RECIPE, config, videos, workdir, workers, until=until, stream=quiet)
+        run_recipe(recipe_stages(config), config, videos, workdir, workers, until=until, stream=quiet)
         return time.perf_counter() - t0
 
 

@@ -26,7 +26,9 @@ from vtfset.encoder.contract import OUTPUTS
 from .config import SampleConfig
 
 FORMAT_NAME = "vtfset-webdataset"
-FORMAT_VERSION = 1
+# 2: samples may carry arrays their stages declare (listed in the json's "arrays"), "motion" says
+# whether the coefficients were fitted to the face mesh or are the encoder's.
+FORMAT_VERSION = 2
 SAMPLE_RATE = 16000
 AUDIO_EXTENSIONS = ("flac", "wav")
 EXTENSIONS = ("json", "flac", "wav", "npz", "mp4")
@@ -42,6 +44,9 @@ PER_FRAME_EXTRA: dict[str, tuple[tuple[int, ...], str]] = {
     "time": ((), "float64"),
 }
 COEFFICIENT_KINDS = ("smoothed", "truth")
+# A declared array's json entry: {"dtype": ..., "shape": [trailing dims after the frame axis], "stage": ...}.
+DECLARED_ARRAYS = "arrays"
+DTYPES = ("float32", "float64", "int32", "uint8", "bool")
 QA_VERDICTS = ("accepted", "rejected", "unreviewed")
 REQUIRED_META = ("key", "video_id", "clip_id", "subject", "split", "fps", "sample_rate", "frames",
                  "audio_samples", "start_s", "end_s", "source", "vtfset_version", "pack", "fingerprints",
@@ -222,7 +227,8 @@ def _plain(value):
 def build_sample(meta: Mapping, audio: str | Path | tuple[np.ndarray, int], coefficients: Mapping[str, np.ndarray],
                  raw: Mapping[str, np.ndarray] | None, identity_shape: np.ndarray, identity_tex: np.ndarray,
                  crop_transform: np.ndarray, landmarks: np.ndarray, mp4: bytes | None = None,
-                 config: SampleConfig = SampleConfig()) -> dict[str, bytes]:
+                 config: SampleConfig = SampleConfig(),
+                 declared: Mapping[str, tuple[np.ndarray, dict]] | None = None) -> dict[str, bytes]:
     """The members {extension: bytes} of one clip's sample.
 
     meta: the provenance fields of docs/data-format.md (key, video_id, clip_id, subject, split,
@@ -232,6 +238,9 @@ def build_sample(meta: Mapping, audio: str | Path | tuple[np.ndarray, int], coef
     audio: the clip's 16-bit PCM mono WAV (the crop stage's audio.wav) or (samples, rate).
     coefficients: the seven contract arrays, N rows each (smoothed, or the truth); raw: the
       encoder's raw arrays under the same names (None for truth sets).
+    declared: further per-frame arrays a stage declares it ships, {name: (array, {"dtype",
+      "shape" (the trailing dims), "stage"})}; listed in the json's "arrays" so readers and the
+      validator know them without the pipeline.
     """
     meta = dict(meta)
     key = check_key(meta.get("key", ""))
@@ -259,6 +268,15 @@ def build_sample(meta: Mapping, audio: str | Path | tuple[np.ndarray, int], coef
     arrays["crop_transform"] = _rows(key, "crop_transform", crop_transform, n, (3, 3), np.float32)
     arrays["landmarks"] = _rows(key, "landmarks", landmarks, n, (5, 2), np.float32)
     arrays["time"] = np.arange(n, dtype=np.float64) / fps
+    listed = {}
+    for name, (value, spec) in sorted((declared or {}).items()):
+        if name in arrays or not KEY_PATTERN.match(name) or spec.get("dtype") not in DTYPES:
+            raise SampleError(f"{key}: declared array {name!r}: the name is taken or invalid, or its dtype "
+                              f"{spec.get('dtype')!r} is not one of {DTYPES}")
+        arrays[name] = _rows(key, name, value, n, tuple(spec.get("shape", ())), np.dtype(spec["dtype"]))
+        listed[name] = {"dtype": spec["dtype"], "shape": list(spec.get("shape", ())), "stage": spec.get("stage")}
+    if listed:
+        meta[DECLARED_ARRAYS] = listed
     for name, value in arrays.items():
         if not np.all(np.isfinite(value)):
             row = int(np.flatnonzero(~np.isfinite(value.reshape(value.shape[0], -1)).all(axis=1))[0])

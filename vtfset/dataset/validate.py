@@ -21,11 +21,13 @@ from typing import BinaryIO
 import av
 import numpy as np
 
-from .format import (AUDIO_EXTENSIONS, COEFFICIENT_KINDS, COEFFICIENTS, EXTENSIONS, FORMAT_VERSION,
+from .format import (AUDIO_EXTENSIONS, COEFFICIENT_KINDS, COEFFICIENTS, DECLARED_ARRAYS, DTYPES, EXTENSIONS,
+                     FORMAT_VERSION,
                      IDENTITY_WIDTHS, PER_FRAME_EXTRA, QA_VERDICTS, RAW_PREFIX, REQUIRED_META, SAMPLE_RATE,
                      SampleError, check_key, decode_audio, decode_npz, expected_audio_samples)
 from .shards import INDEX, TarMemberError, iter_tar_samples, read_index
 
+READABLE_VERSIONS = (1, FORMAT_VERSION)  # version 2 only adds optional, declared members
 AUDIO_TOLERANCE = 1  # samples: frames vs audio may differ by this rounding (docs/data-format.md)
 _TIME_TOLERANCE = 1e-9  # seconds
 
@@ -68,9 +70,9 @@ def iter_problems(root: str | Path) -> Iterator[Problem]:
     except (OSError, ValueError) as e:
         yield Problem(INDEX, None, "index", str(e))
         return
-    if index.get("format_version") != FORMAT_VERSION:
+    if index.get("format_version") not in READABLE_VERSIONS:
         yield Problem(INDEX, None, "index", f"format_version {index.get('format_version')!r}, "
-                                            f"expected {FORMAT_VERSION}")
+                                            f"expected one of {READABLE_VERSIONS}")
     listed = {entry.get("path") for entry in index.get("shards", []) if isinstance(entry, dict)}
     on_disk = {p.relative_to(root).as_posix() for p in root.glob("*/*.tar")}
     for path in sorted(on_disk - listed):
@@ -208,7 +210,7 @@ def check_sample(shard: str, split: str, key: str, members: dict[str, bytes]) ->
         else:
             yield from (problem(kind, message) for kind, message in
                         check_arrays(arrays, frames if frames_ok else None, fps if fps_ok else None,
-                                     meta.get("coefficients")))
+                                     meta.get("coefficients"), meta.get(DECLARED_ARRAYS)))
     if len(audio_members) == 1:
         extension = audio_members[0]
         try:
@@ -228,8 +230,9 @@ def check_sample(shard: str, split: str, key: str, members: dict[str, bytes]) ->
 
 
 def check_arrays(arrays: dict[str, np.ndarray], frames: int | None, fps: float | None,
-                 coefficients: str | None) -> Iterator[tuple[str, str]]:
-    """(kind, message) for each array that misses docs/data-format.md."""
+                 coefficients: str | None, declared: object = None) -> Iterator[tuple[str, str]]:
+    """(kind, message) for each array that misses docs/data-format.md; `declared`: the json's
+    "arrays" (the stage-declared ones the sample says it carries)."""
     n = frames if frames is not None else len(arrays.get("pose", ()))
     expected: dict[str, tuple[tuple[int, ...], str]] = {}
     for name, width in COEFFICIENTS.items():
@@ -242,6 +245,18 @@ def check_arrays(arrays: dict[str, np.ndarray], frames: int | None, fps: float |
         expected[name] = ((width,), "float32")
     for name, (trailing, dtype) in PER_FRAME_EXTRA.items():
         expected[name] = ((n, *trailing), dtype)
+    if declared is not None:
+        if not isinstance(declared, dict):
+            yield "schema", f"json {DECLARED_ARRAYS} is {type(declared).__name__}, expected an object"
+            declared = {}
+        for name, spec in declared.items():
+            shape = spec.get("shape") if isinstance(spec, dict) else None
+            if (name in expected or not isinstance(shape, list) or not all(isinstance(d, int) and d > 0 for d in shape)
+                    or spec.get("dtype") not in DTYPES):
+                yield "schema", f"json {DECLARED_ARRAYS}.{name}: expected a new name, a dtype of {DTYPES} and a " \
+                                "shape list of positive integers"
+                continue
+            expected[name] = ((n, *shape), spec["dtype"])
     for name, (shape, dtype) in expected.items():
         if name not in arrays:
             yield "array", f"npz lacks {name} ({dtype} {shape})"

@@ -70,7 +70,8 @@ def _round(value):
     return value
 
 
-def _caption(arrays: ClipArrays, per_frame: dict[str, np.ndarray], k: int, worst: bool) -> tuple[str, ...]:
+def _caption(arrays: ClipArrays, per_frame: dict[str, np.ndarray], k: int, worst: bool,
+             residual_px: np.ndarray | None = None) -> tuple[str, ...]:
     err = per_frame["landmark_error_smoothed"][k]
     jit = per_frame["jitter_smoothed"][k]
     head = f"{'WORST ' if worst else ''}frame {int(arrays.frame_index[k])}  t={arrays.time[k]:.2f}s"
@@ -78,17 +79,21 @@ def _caption(arrays: ClipArrays, per_frame: dict[str, np.ndarray], k: int, worst
     extra = f"face {per_frame['face_size'][k]:.0f}px (crop)"
     if arrays.scores is not None:
         extra += f"  score {arrays.scores[k]:.2f}" + ("  bridged (no detection)" if per_frame["bridged"][k] else "")
+    if residual_px is not None:
+        metrics += f"  fit {residual_px[k]:.1f}px" if residual_px[k] >= 0 else "  fit: no mesh"
     return head, metrics, extra
 
 
 def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out: Path,
                 crop_size: int | None = None, renderer: PanelRenderer | None = None,
-                other_flags: tuple[str, ...] = (), threads: int = 0) -> dict:
+                other_flags: tuple[str, ...] = (), threads: int = 0, residual_px: np.ndarray | None = None) -> dict:
     """Render one clip's QA outputs into `out` (created if missing) and return its JSON-able record.
 
     `other_flags`: flags other stages raised on the clip (audio-visual sync, encoder agreement),
     listed on the contact sheet beside the QA flags so a reviewer sees every reason at once.
     `threads`: for decoding the crop video (0: FFmpeg's choice).
+    `residual_px`: the fit's per-frame residual (512-crop pixels, -1 where unmeasured), captioned
+    under each sampled frame.
     `renderer`: a PanelRenderer of `model` at `config.detail_subdivisions` to reuse across clips
     (its GL context and subdivided mesh cost about half a second to make); without one, the clip
     makes its own and closes it.
@@ -141,7 +146,7 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
                 write_exr(out / FRAMES_DIR / f"{name}_displacement.exr", displacement)
                 entry["displacement"] = f"{FRAMES_DIR}/{name}_displacement.exr"
                 written.append(entry["displacement"])
-            tiles.append(Tile(panels, _caption(arrays, per_frame, k, k in worst), k in worst))
+            tiles.append(Tile(panels, _caption(arrays, per_frame, k, k in worst, residual_px), k in worst))
             frames_out.append(entry)
         if len(tiles) != len(shown):
             raise ClipInputError("crop_ended_early", f"{files.crop_video}: {len(tiles)} of the {len(shown)} "

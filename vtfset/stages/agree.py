@@ -1,12 +1,13 @@
-"""The agree stage: does the encoder agree with an independent measurement of the same face?
+"""The agree stage: does the motion agree with an independent measurement of the same face?
 
-The encoder's smoothed jaw opening is correlated with the mouth opening Face Mesh measured (the
+The shipped motion's jaw opening (smoothed; the fit's when the fit stage is on) is correlated with the mouth opening Face Mesh measured (the
 mesh stage), and its head yaw and pitch with the mesh's geometric head pose. A pack whose encoder
 was trained on other faces (the bundled stand-in on real video) or a broken export shows here on
 its first clips: its jaw stops following the mouth although the head still turns. A correlation
 says nothing when one side barely moves, so a figure is null below `agree.min_mouth_spread` /
 `agree.min_angle_spread_deg` (the mesh's spread over the clip); a figure below its threshold flags
-the clip (encoder_jaw_disagrees, encoder_pose_disagrees).
+the clip (encoder_jaw_disagrees, encoder_pose_disagrees: the names predate the fit; they judge the
+shipped motion). The encoder's raw figures are kept beside them under `encoder`.
 
 Output `agreement.json`: the figures, the spreads they were judged on, and the flags (the record
 carries them too).
@@ -23,7 +24,7 @@ from ..qa.metrics import euler_degrees, jaw_degrees
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
 from . import track
 
-VERSION = "1"
+VERSION = "2"  # 2: the encoder's raw figures beside the shipped motion's
 OUTPUTS = {"agreement": File("agreement.json", "json")}
 JAW_FLAG, POSE_FLAG = "encoder_jaw_disagrees", "encoder_pose_disagrees"
 ANGLES = {"pitch": 0, "yaw": 1}  # columns of euler_degrees and of the mesh's head_angles
@@ -36,26 +37,41 @@ def _correlation(encoder: np.ndarray, mesh: np.ndarray) -> float:
     return round(float((a * b).sum() / den), 4) if den > 0 else 0.0
 
 
-def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
-    mesh, smoothed, cfg = inputs["mesh"], inputs["smooth"], config.agree
-    with np.load(mesh.path("mesh")) as z:
-        measured, mouth, angles = z["measured"], z["mouth"].astype(np.float64), z["head_angles"].astype(np.float64)
-    with np.load(smoothed.path("coefficients")) as z:
-        pose = z["pose"].astype(np.float64)
-    if len(pose) != len(mouth):
-        raise ItemError("frame_count_mismatch", f"{smoothed.path('coefficients')}: {len(pose)} frames, "
-                                                f"{mesh.path('mesh')}: {len(mouth)}")
-    keep = measured.astype(bool)
-    encoder_angles = euler_degrees(pose[:, :3])
+def _pose(result: Result) -> np.ndarray:
+    with np.load(result.path("coefficients")) as z:
+        return z["pose"].astype(np.float64)
+
+
+def correlations(pose: np.ndarray, mouth: np.ndarray, angles: np.ndarray, keep: np.ndarray, cfg) -> dict:
+    """Jaw vs mouth opening, pitch and yaw vs the mesh's; spreads judged; None where one side is still."""
     figures = {"frames": int(keep.sum())}
     spread = float(mouth[keep].std()) if keep.any() else 0.0
     figures["mouth_spread"] = round(spread, 4)
     figures["jaw"] = _correlation(jaw_degrees(pose)[keep], mouth[keep]) if spread >= cfg.min_mouth_spread else None
+    model_angles = euler_degrees(pose[:, :3])
     for name, k in ANGLES.items():
         spread = float(angles[keep, k].std()) if keep.any() else 0.0
         figures[f"{name}_spread_deg"] = round(spread, 3)
-        figures[name] = (_correlation(encoder_angles[keep, k], angles[keep, k])
+        figures[name] = (_correlation(model_angles[keep, k], angles[keep, k])
                          if spread >= cfg.min_angle_spread_deg else None)
+    return figures
+
+
+def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
+    mesh, smoothed, cfg = inputs["mesh"], inputs["smooth"], config.agree
+    with np.load(mesh.path("mesh")) as z:
+        measured, mouth, angles = z["measured"], z["mouth"].astype(np.float64), z["head_angles"].astype(np.float64)
+    pose, raw = _pose(smoothed), _pose(inputs["encode"])
+    for result, frames in ((smoothed, pose), (inputs["encode"], raw)):
+        if len(frames) != len(mouth):
+            raise ItemError("frame_count_mismatch", f"{result.path('coefficients')}: {len(frames)} frames, "
+                                                    f"{mesh.path('mesh')}: {len(mouth)}")
+    keep = measured.astype(bool)
+    # The motion that ships (smoothed, fitted when the fit is on) is judged; the encoder's own
+    # figures stand beside it, so a reviewer sees what the fit changed.
+    figures = correlations(pose, mouth, angles, keep, cfg)
+    encoder = correlations(raw, mouth, angles, keep, cfg)
+    figures["encoder"] = {k: encoder[k] for k in ("jaw", *ANGLES)}
     flags = []
     if figures["jaw"] is not None and figures["jaw"] < cfg.min_jaw_correlation:
         flags.append(JAW_FLAG)
@@ -66,5 +82,5 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     return figures
 
 
-STAGE = Stage(name="agree", version=VERSION, run=run, config=("agree",), after=("mesh", "smooth"),
+STAGE = Stage(name="agree", version=VERSION, run=run, config=("agree",), after=("mesh", "encode", "smooth"),
               items=track.CLIPS, outputs=OUTPUTS)

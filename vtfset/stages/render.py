@@ -16,6 +16,8 @@ import json
 from functools import lru_cache
 from pathlib import Path
 
+import numpy as np
+
 from ..encoder.packs import load_pack
 from ..qa.inputs import ClipFiles, ClipInputError
 from ..qa.panels import PanelRenderer, RenderModel
@@ -23,7 +25,7 @@ from ..qa.render import FRAMES_DIR, METRICS, PLOT, SHEET, VIDEO, render_clip
 from ..runner import DIR, Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage
 from . import track
 
-VERSION = "4"  # 2: sync and encoder agreement in the record; 3: no wall time in qa.json; 4: their flags on the sheet
+VERSION = "5"  # 5: the fit's residual and flags; 2: sync and encoder agreement in the record; 3: no wall time in qa.json; 4: their flags on the sheet
 OUTPUTS = {
     "sheet": File(f"{SHEET}.png", "image/png", required=False),
     "sheet_jpeg": File(f"{SHEET}.jpg", "image/jpeg", required=False),  # render.image_format = "jpeg"
@@ -46,32 +48,39 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     files = ClipFiles(item.id, crop.path("video"), crop.path("arrays"), encoded.path("coefficients"),
                       smoothed.path("coefficients"), crop.path("audio"), tracks.path("tracks"), item.data["track"],
                       item.video.subject_id)
-    checks = tuple(face_check_flags(inputs["mesh"].result, inputs["agree"].result))
+    fit = inputs["fit"]
+    checks = tuple(face_check_flags(inputs["mesh"].result, fit.result, inputs["agree"].result))
+    with np.load(fit.path("coefficients")) as z:
+        residual = z["residual_px"] if fit.result.get("enabled") else None
     try:
         renderer = _renderer(config.encode.pack, budget.threads, config.render.detail_subdivisions)
         result = render_clip(files, renderer.model, config.render, out, crop_size=crop.result["size"],
-                             renderer=renderer, other_flags=checks, threads=budget.threads)
+                             renderer=renderer, other_flags=checks, threads=budget.threads, residual_px=residual)
     except ClipInputError as e:
         raise ItemError(e.reason, str(e)) from None
-    return with_face_checks(result, inputs["mesh"].result, inputs["agree"].result, out / OUTPUTS["metrics"].name)
+    return with_face_checks(result, inputs["mesh"].result, fit.result, inputs["agree"].result,
+                            out / OUTPUTS["metrics"].name)
 
 
-def face_check_flags(mesh: dict, agree: dict) -> list[str]:
-    return list(mesh.get("flags", [])) + list(agree.get("flags", []))
+def face_check_flags(mesh: dict, fit: dict, agree: dict) -> list[str]:
+    return list(mesh.get("flags", [])) + list(fit.get("flags", [])) + list(agree.get("flags", []))
 
 
-def with_face_checks(result: dict, mesh: dict, agree: dict, metrics_file: Path) -> dict:
-    """Add the sync and agreement figures to the QA metrics and their flags to the clip's flags
+def with_face_checks(result: dict, mesh: dict, fit: dict, agree: dict, metrics_file: Path) -> dict:
+    """Add the sync, fit and agreement figures to the QA metrics and their flags to the clip's flags
     (the suspicion stays the QA metrics' own), in the record and in its metrics file alike."""
     sync = mesh.get("sync") or {}
+    residual = fit.get("residual_px") or {}
     result["metrics"].update({"sync_lag_ms": None if sync.get("lag_s") is None else round(1000 * sync["lag_s"], 1),
                               "sync_correlation": sync.get("correlation"), "sync_confidence": sync.get("confidence"),
+                              "fit_residual_px": residual.get("median"),
                               **{f"encoder_{k}_r": agree.get(k) for k in ("jaw", "yaw", "pitch")}})
-    result["flags"] = list(result["flags"]) + [f for f in face_check_flags(mesh, agree) if f not in result["flags"]]
+    result["flags"] = list(result["flags"]) + [f for f in face_check_flags(mesh, fit, agree)
+                                               if f not in result["flags"]]
     metrics_file.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     return result
 
 
 STAGE = Stage(name="render", version=VERSION, run=run, config=("render", "encode"),
-              after=("track", "crop", "encode", "smooth", "mesh", "agree"), items=track.CLIPS, outputs=OUTPUTS,
+              after=("track", "crop", "encode", "fit", "smooth", "mesh", "agree"), items=track.CLIPS, outputs=OUTPUTS,
               resources=Resources(threads=1, memory_mb=1536))

@@ -20,10 +20,10 @@ from ..dataset.shards import ShardWriter, admit_clips, shard_order
 from ..runner import DIR, Budget, ConfigView, File, Item, Listed, Result, Stage
 from .identity import FLAG as IDENTITY_FLAG
 
-VERSION = "3"  # 2: samples say whether they are synthetic; 3: audio-visual sync and encoder agreement
+VERSION = "4"  # 4: the fit (motion, declared arrays); 2: samples say whether they are synthetic; 3: audio-visual sync and encoder agreement
 OUTPUTS = {"shards": File("shards", DIR)}
 SYNTHETIC_LICENCE = "synthetic"
-UPSTREAM = ("crop", "mesh", "encode", "smooth", "agree", "identity", "review", "split")
+UPSTREAM = ("crop", "mesh", "encode", "fit", "smooth", "agree", "identity", "review", "split")
 
 
 def _arrays(path: Path) -> dict[str, np.ndarray]:
@@ -43,6 +43,8 @@ def _sample(clip: Item, split: str, inputs: dict[str, dict[str, Result]], config
         "start_s": crop.result["start_s"], "end_s": crop.result["start_s"] + crop.result["seconds"],
         "source": clip.video.path, "source_url": clip.video.source_url, "license": clip.video.license,
         "pack": encoded.result["pack"], "coefficients": "smoothed",
+        # Whether the motion was fitted to the face mesh (the fit stage) or is the encoder's (fit off).
+        "motion": "fit" if inputs["fit"][clip.id].result.get("enabled") else "encoder",
         # Generated video (vtfset synth) says so in its manifest licence; Table 1's in-the-wild column reads it.
         "synthetic": (clip.video.license or "").lower().startswith(SYNTHETIC_LICENCE),
         "fingerprints": {name: inputs[name][key].fingerprint for name, key in
@@ -58,7 +60,20 @@ def _sample(clip: Item, split: str, inputs: dict[str, dict[str, Result]], config
                              _arrays(smoothed.path("coefficients")), _arrays(identity.path("identity")))
     mp4 = crop.path("video").read_bytes() if config.shard.include_video else None
     return build_sample(meta, crop.path("audio"), smooth, raw, ident["shape"], ident["tex"], c["transform"],
-                        c["landmarks"], mp4, SampleConfig(audio_format=config.shard.audio_format))
+                        c["landmarks"], mp4, SampleConfig(audio_format=config.shard.audio_format),
+                        declared=shipped(clip, inputs))
+
+
+def shipped(clip: Item, inputs: dict[str, dict[str, Result]]) -> dict:
+    """The arrays every upstream stage declares it ships (`Stage.ships`), read from this clip's outputs."""
+    arrays = {}
+    for stage, results in sorted(inputs.items()):
+        result = results.get(clip.id)
+        for ship in result.ships if result is not None else ():
+            with np.load(result.path(ship.role)) as z:
+                arrays[ship.member] = (z[ship.key], {"dtype": ship.dtype, "shape": list(ship.trailing),
+                                                     "stage": stage})
+    return arrays
 
 
 def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, out: Path, budget: Budget) -> dict:
