@@ -77,8 +77,9 @@ def make_pack(folder: Path, encoder: Path) -> Path:
     shutil.copy(encoder, folder / "encoder.onnx")
     shutil.copy(ASSET_DIR / "standin_detail_v1.onnx", folder / "detail.onnx")
     shutil.copy(STANDIN_ASSET, folder / "head.npz")
+    shutil.copy(ASSET_DIR / "mesh_embedding.npz", folder / "mesh_embedding.npz")  # the same head's
     write_pack(folder, "standin", "test-pack", "0", {"encoder": "encoder.onnx", "detail_decoder": "detail.onnx",
-                                                     "head": "head.npz"})
+                                                     "head": "head.npz", "mesh_embedding": "mesh_embedding.npz"})
     return folder
 
 

@@ -30,14 +30,14 @@ def _encoder_pack(folder: Path, name: str, encoder: Path) -> Path:
     shutil.rmtree(pack, ignore_errors=True)
     pack.mkdir(parents=True)
     for src, dst in ((encoder, "encoder.onnx"), (ASSET_DIR / "standin_detail_v1.onnx", "detail.onnx"),
-                     (STANDIN_ASSET, "head.npz")):
+                     (STANDIN_ASSET, "head.npz"), (ASSET_DIR / "mesh_embedding.npz", "mesh_embedding.npz")):
         # A DECA-sized encoder is 200 MB: a hard link, not a copy (a pack holds no symlinks out of it).
         try:
             os.link(src.resolve(), pack / dst)
         except OSError:  # another file system
             shutil.copy(src, pack / dst)
     write_pack(pack, "standin", name, "bench", {"encoder": "encoder.onnx", "detail_decoder": "detail.onnx",
-                                               "head": "head.npz"})
+                                               "head": "head.npz", "mesh_embedding": "mesh_embedding.npz"})
     return pack
 
 

@@ -530,7 +530,10 @@ def train_standin(config: StandinTrainConfig = StandinTrainConfig(), out: Path |
         # An int8 encoder quantised from the old weights would no longer match the new encoder.
         log(f"the pack's int8 encoder was quantised from the previous weights: it is left out of pack.toml; "
             f"run `vtfset models quantize {root} --crops WORKSPACE` to make a new one")
-    write_pack(root, kind="standin", name="standin", version=PACK_VERSION, files=PACK_FILES, framing=FRAMING)
+    files = dict(PACK_FILES)
+    if (root / "pack.toml").is_file() and "mesh_embedding" in load_pack(root, verify=False, need=()).files:
+        files["mesh_embedding"] = load_pack(root, verify=False, need=()).path("mesh_embedding").name  # same head
+    write_pack(root, kind="standin", name="standin", version=PACK_VERSION, files=files, framing=FRAMING)
     log(f"training: {config.epochs} epochs in {trained - rendered:.0f} s; wrote {path} "
         f"({path.stat().st_size / 1e6:.1f} MB) and {root / 'pack.toml'}")
     return TrainResult(path, rendered - started, trained - rendered, history)

@@ -24,7 +24,7 @@ class FitConfig:
     weight_interior: float = setting(1.0, "weight of every other point (eyes, brows, nose)", min=0.0, max=1000.0)
     prior_exp: float = setting(0.5, "prior on the expression, per unit of coefficient squared (FLAME's are N(0, 1))",
                                min=0.0, max=1e6)
-    prior_jaw: float = setting(50.0, "prior on the jaw rotation, per radian squared (its side-to-side and roll "
+    prior_jaw: float = setting(5.0, "prior on the jaw rotation, per radian squared (its side-to-side and roll "
                                      "components get 10 x this)", min=0.0, max=1e6)
     temporal_pose: float = setting(2000.0, "penalty on the head and jaw rotations' frame-to-frame acceleration, "
                                            "per radian squared", min=0.0, max=1e9)

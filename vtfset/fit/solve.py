@@ -14,9 +14,10 @@ Cauchy loss sigma^2 log(1 + d^2 / sigma^2) (a few bad points do not drag the hea
 region weights (lips high, the sliding outline low), T the frames the mesh measured (the others
 are held by the temporal term alone), D = diag(1, 10, 10) (a jaw opens about its x axis), and a(.)
 the second difference over frames. Minimised by L-BFGS with a fixed iteration count in float64,
-starting at the encoder's values: first the rigid part (rotation, camera), then everything. A
-result worse than the start, or non-finite, is a divergence: the encoder's values are kept and the
-clip flagged.
+starting at the encoder's values: first the rigid part (rotation, camera) and then everything frame
+by frame (no temporal term), then everything jointly. A
+result worse than the start, non-finite, or one that left any face (see MAX_*) is a divergence:
+the encoder's values are kept and the clip flagged.
 """
 
 from __future__ import annotations
@@ -36,7 +37,12 @@ from .rig import LandmarkRig
 ENCODER_SIZE = 224  # DECA's input: the crop the camera is expressed in
 JAW_AXES = (1.0, 10.0, 10.0)  # the jaw prior's weight per axis, x (opening) first
 RIGID_SHARE = 3  # the rigid phase gets iterations // RIGID_SHARE of them
-MAX_EXPRESSION = 12.0  # |e| beyond this is far outside any face model's range: a divergence
+JOINT_SHARE = 2  # and the final, temporally coupled phase iterations // JOINT_SHARE
+# Beyond these the fit has left any face: a divergence. |e| far outside the face model's range; a
+# camera scale halved or doubled, or a head turned 45 degrees away from the encoder's.
+MAX_EXPRESSION = 12.0
+MAX_SCALE_CHANGE = np.log(2.0)
+MAX_ROTATION_CHANGE_DEG = 45.0
 
 
 @dataclass(frozen=True)
@@ -93,7 +99,7 @@ def fit_clip(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.nd
         shift = cam0[:, 1:] + 0.01 * d_shift
         return rot, jaw, exp0 + d_exp, log_s, shift
 
-    def energy(parts: bool = False):
+    def energy(parts: bool = False, coupled: bool = True):
         rot, jaw, exp, log_s, shift = current()
         model = rig.landmarks(exp, torch.cat([rot, jaw], 1))
         xy = torch.exp(log_s)[:, None] * (model[..., :2] + shift[:, None])
@@ -104,7 +110,7 @@ def fit_clip(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.nd
         per_frame = (rho * weights).sum(1) / weights.sum()
         data = (per_frame * frames).sum() / n_measured
         prior = config.prior_exp * (exp ** 2).sum(1).mean() + config.prior_jaw * ((jaw ** 2) * jaw_axes).sum(1).mean()
-        temporal = (config.temporal_pose * (_second_difference(torch.cat([rot, jaw], 1)) ** 2).sum()
+        temporal = 0.0 if not coupled else (config.temporal_pose * (_second_difference(torch.cat([rot, jaw], 1)) ** 2).sum()
                     + config.temporal_exp * (_second_difference(exp) ** 2).sum()
                     + config.temporal_cam * (_second_difference(torch.cat([log_s, 100 * shift], 1)) ** 2).sum()) / n
         total = data + prior + temporal
@@ -113,13 +119,13 @@ def fit_clip(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.nd
             return total, {"data": float(data), "prior": float(prior), "temporal": float(temporal)}, distance
         return total
 
-    def minimise(variables, iterations: int) -> None:
+    def minimise(variables, iterations: int, coupled: bool) -> None:
         optimiser = torch.optim.LBFGS(variables, lr=1.0, max_iter=iterations, history_size=20,
                                       tolerance_grad=1e-10, tolerance_change=1e-14, line_search_fn="strong_wolfe")
 
         def closure():
             optimiser.zero_grad()
-            value = energy()
+            value = energy(coupled=coupled)
             value.backward()
             return value
 
@@ -127,15 +133,24 @@ def fit_clip(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.nd
 
     with torch.no_grad():
         start, start_parts, start_distance = energy(parts=True)
-    minimise([d_rot, d_scale, d_shift], max(1, config.iterations // RIGID_SHARE))
-    minimise([d_rot, d_jaw, d_exp, d_scale, d_shift], config.iterations)
+    # Frames apart first (each frame's problem is small and well conditioned), then the clip jointly:
+    # the temporal term couples every frame to its neighbours, which L-BFGS converges on slowly
+    # from far away but quickly from the frames' own optima.
+    everything = [d_rot, d_jaw, d_exp, d_scale, d_shift]
+    minimise([d_rot, d_scale, d_shift], max(1, config.iterations // RIGID_SHARE), coupled=False)
+    minimise(everything, config.iterations, coupled=False)
+    _bridge(everything, np.asarray(measured, bool))
+    minimise(everything, max(1, config.iterations // JOINT_SHARE), coupled=True)
     with torch.no_grad():
         end, end_parts, distance = energy(parts=True)
         rot, jaw, exp, log_s, shift = current()
 
     fitted_exp = exp.numpy()
+    turned = geodesic_degrees(raw["pose"][:, :3], rot.numpy()) if n else np.zeros(0)
     diverged = (not np.isfinite(float(end)) or float(end) > float(start)
-                or not np.all(np.isfinite(fitted_exp)) or float(np.abs(fitted_exp).max(initial=0)) > MAX_EXPRESSION)
+                or not np.all(np.isfinite(fitted_exp)) or float(np.abs(fitted_exp).max(initial=0)) > MAX_EXPRESSION
+                or float((log_s - log_s0).abs().max()) > MAX_SCALE_CHANGE
+                or float(np.max(turned, initial=0)) > MAX_ROTATION_CHANGE_DEG)
     coefficients = {k: np.asarray(v, np.float32) for k, v in raw.items()}
     coefficients["shape"] = np.repeat(shape[None].astype(np.float32), n, 0)
     if not diverged:
@@ -155,6 +170,19 @@ def fit_clip(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.nd
         "moved": _moved(raw, coefficients),
     }
     return FitOutcome(coefficients, kept.astype(np.float32), figures)
+
+
+def _bridge(variables: list[torch.Tensor], measured: np.ndarray) -> None:
+    """Unmeasured frames start the joint phase interpolated between their measured neighbours
+    (frame by frame they had no data and stayed at the encoder's values)."""
+    if measured.all() or not measured.any():
+        return
+    frames = np.arange(len(measured))
+    with torch.no_grad():
+        for v in variables:
+            x = v.numpy()
+            for column in range(x.shape[1]):
+                x[~measured, column] = np.interp(frames[~measured], frames[measured], x[measured, column])
 
 
 def _stat(f, x: np.ndarray) -> float | None:
