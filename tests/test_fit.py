@@ -211,3 +211,38 @@ def test_the_shipped_embedding_is_the_packs_and_reprojects_well():
 
         figures = json.loads(bytes(z["figures"]))
     assert figures["held_out_error_px"]["median"] < 10
+
+
+def test_the_data_format_lists_every_shipped_array():
+    from vtfset.stages import RECIPE
+
+    doc = (Path(__file__).parent.parent / "docs" / "data-format.md").read_text()
+    for stage in RECIPE:
+        for ship in stage.ships:
+            row = f"| `{ship.member}` | {ship.dtype} | {' x '.join(['N', *map(str, ship.trailing)])} | {stage.name} |"
+            assert row in doc, f"docs/data-format.md lacks the row of {ship.member}: {row}"
+
+
+def test_a_recipe_picks_its_stages_and_a_list_the_registry_cannot_run_is_refused(tmp_path, capsys):
+    from vtfset.cli import main
+    from vtfset.config import ConfigError, parse_config
+    from vtfset.stages import recipe_stages
+
+    names = ["probe", "track", "crop", "encode"]
+    assert [s.name for s in recipe_stages(parse_config({"stages": names}))] == names
+    assert len(recipe_stages(parse_config({}))) == 14
+    with pytest.raises(ConfigError, match="'fit' reads 'mesh', which the list lacks: add 'mesh' or drop 'fit'"):
+        recipe_stages(parse_config({"stages": names + ["fit"]}))
+    with pytest.raises(ConfigError, match="unknown stage 'fitt'"):
+        recipe_stages(parse_config({"stages": ["probe", "fitt"]}))
+    with pytest.raises(ConfigError, match="'probe' is listed twice"):
+        recipe_stages(parse_config({"stages": ["probe", "probe"]}))
+    with pytest.raises(ConfigError, match=r"fit\.iteration: unknown key"):
+        parse_config({"fit": {"iteration": 3}})
+    # From the command line: one line, exit 2, before the workspace is touched.
+    (tmp_path / "r.toml").write_text('stages = ["probe", "agree"]\n')
+    (tmp_path / "m.csv").write_text("video_id,path,subject_id\nv,v.mp4,s\n")
+    assert main(["run", "--pipeline", str(tmp_path / "r.toml"), "--manifest", str(tmp_path / "m.csv"),
+                 "--workdir", str(tmp_path / "w")]) == 2
+    assert "stages: 'agree' reads 'mesh', which the list lacks" in capsys.readouterr().err
+    assert not (tmp_path / "w").exists()

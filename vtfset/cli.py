@@ -80,8 +80,8 @@ def execute(pipeline: Path, manifest: Path, workdir: Path, workers: int | None, 
     if executor == "ray":
         _check_ray(workers)
     config = load_config(pipeline)
-    videos = load_manifest(manifest)  # refuses before the workspace is touched
     stages = recipe_stages(config)  # refuses a stage list the registry cannot run, before any work
+    videos = load_manifest(manifest)  # refuses before the workspace is touched
     names = [s.name for s in stages]
     if until is not None and until not in names:
         raise CliError(f"--until {until!r}: not a stage of this recipe, expected one of {', '.join(names)}")

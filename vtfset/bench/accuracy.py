@@ -1,7 +1,7 @@
 """Accuracy of the whole chain on the synthetic corpus: recovered vs true parameters after each stage.
 
 `vtfset bench accuracy` renders a small synth corpus (stand-in heads talking, with per-frame truth),
-runs probe..smooth on it, and compares, per frame of every clip:
+runs probe..smooth on it (the fit stage on, and once off), and compares, per frame of every clip:
 
 - global rotation and jaw rotation: geodesic angle between recovered and true rotation (degrees);
 - expression: mean absolute error of the 50 coefficients;
@@ -140,6 +140,8 @@ def bench_accuracy(folder: Path) -> dict:
         run_workspace(config, videos, work, cores())
         if raw is not None:
             results[raw] = workspace_errors(work, corpus, "encode")
+            if config.fit.enabled:
+                results[raw.replace("encode", "fit")] = workspace_errors(work, corpus, "fit")
         results[f"smoothed: {smoothed}"] = workspace_errors(work, corpus, "smooth")
 
     run(base, "paper window t-3..t", raw="raw (encode)")
@@ -155,6 +157,8 @@ def bench_accuracy(folder: Path) -> dict:
         pack = load_pack(quantize_pack(copy, finished_outputs(work, "crop", "video")).parent)
     run(dataclasses.replace(base, encode=EncodeConfig(pack=str(pack.root), precision="int8")),
         "paper window, int8", raw="raw (encode, int8)")
+    # Last, as the fit reruns whenever it is switched: the encoder's motion smoothed, no fit.
+    run(dataclasses.replace(base, fit=dataclasses.replace(base.fit, enabled=False)), "paper window, fit off")
     crops = finished(work, "crop")
     frames = sum(c.result["frames"] for c in crops.values())
     return {"machine": machine(), "corpus": str(corpus), "clips": len(crops),

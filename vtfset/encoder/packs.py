@@ -61,9 +61,11 @@ class ModelPack:
                             f"(it has {', '.join(sorted(self.files)) or 'none'})")
         return self.files[role][0]
 
-    def provenance(self) -> dict:
+    def provenance(self, roles: tuple[str, ...] | None = None) -> dict:
+        """The pack's identity; `roles`: only those files' checksums (what one stage reads)."""
         return {"kind": self.kind, "name": self.name, "version": self.version,
-                "sha256": {role: digest for role, (_, digest) in sorted(self.files.items())}}
+                "sha256": {role: digest for role, (_, digest) in sorted(self.files.items())
+                           if roles is None or role in roles}}
 
 
 def resolve(ref: str | Path) -> Path:

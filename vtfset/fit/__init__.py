@@ -15,12 +15,19 @@ from vtfset.heads.model import HeadModel
 
 from .config import FitConfig
 from .embedding import EmbeddingError, derive_embedding, read_embedding, write_embedding
-from .solve import FitOutcome, fit_clip
 
 MESH_EMBEDDING = "mesh_embedding"  # the model pack's role of the embedding file
 
-__all__ = ["MESH_EMBEDDING", "EmbeddingError", "FitConfig", "FitOutcome", "derive_embedding", "fit_clip",
-           "pack_head", "read_embedding", "write_embedding"]
+__all__ = ["MESH_EMBEDDING", "EmbeddingError", "FitConfig", "derive_embedding", "fit_clip", "pack_head",
+           "read_embedding", "write_embedding"]
+
+
+def fit_clip(*args, **kwargs):
+    """vtfset.fit.solve.fit_clip, imported on first use: torch takes a second to load, and every
+    process that only plans a run (status, the CLI's --help) would pay it."""
+    from .solve import fit_clip as solve
+
+    return solve(*args, **kwargs)
 
 
 def pack_head(pack) -> HeadModel:

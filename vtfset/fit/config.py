@@ -26,6 +26,8 @@ class FitConfig:
                                min=0.0, max=1e6)
     prior_jaw: float = setting(5.0, "prior on the jaw rotation, per radian squared (its side-to-side and roll "
                                      "components get 10 x this)", min=0.0, max=1e6)
+    anchor_rotation: float = setting(0.0, "pull of the head's global rotation towards the encoder's, per radian squared "
+                                          "(0: free)", min=0.0, max=1e9)
     temporal_pose: float = setting(2000.0, "penalty on the head and jaw rotations' frame-to-frame acceleration, "
                                            "per radian squared", min=0.0, max=1e9)
     temporal_exp: float = setting(2.0, "penalty on the expression's frame-to-frame acceleration", min=0.0, max=1e9)

@@ -4,14 +4,15 @@ The fit stage compares Face Mesh's points with the head model's, so the model mu
 surface point each of Face Mesh's numbers is. For a head with no published embedding (the
 stand-in, or a FLAME the user has no embedding file for) `derive_embedding` measures it:
 
-1. render the neutral head (mean shape, no expression, mouth closed) at many known views:
-   yaw, pitch and roll drawn evenly, the face about the size the crop stage gives it;
+1. render the neutral head (mean shape, no expression) at many known views: yaw, pitch, roll and
+   the jaw's opening drawn evenly, the face about the size the crop stage gives it;
 2. run Face Mesh on each render (its region from the head's own five points, as the mesh stage
    starts from the detector's);
 3. back-project each of the 468 points onto the mesh: the orthographic ray through the point hits
    triangles; the front-most hit gives a face and barycentric coordinates;
-4. per point, take the hits' rest-pose positions and keep the hit nearest their coordinate-wise
-   median (a robust average that is still a point on the surface).
+4. per point, take the hits' rest-pose positions (a hit's face and barycentric coordinates move
+   with the surface, so an open mouth's hit maps back onto the closed one) and keep the hit nearest
+   their coordinate-wise median (a robust average that is still a point on the surface).
 
 Held-out views (other angles) then measure the embedding's reprojection error: Face Mesh's points
 against the embedded points projected with the known camera, in crop pixels.
@@ -32,7 +33,6 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from vtfset.heads.model import HeadModel, HeadModelError, LandmarkEmbedding
-from vtfset.heads.render import AMBIENT_LIGHT, HeadRenderer, crop_view
 
 N_POINTS = 468
 # Keys of the two file formats.
@@ -56,12 +56,16 @@ class DeriveConfig:
     yaw_deg: float = 30.0  # views are drawn uniformly in +- these
     pitch_deg: float = 20.0
     roll_deg: float = 10.0
+    # The jaw's opening is drawn in [0, jaw_deg]. On the stand-in, open-mouth views made the fit's
+    # jaw worse (Face Mesh's inner-lip points then hit the mouth cavity: +3 degrees of jaw bias at
+    # 18 degrees), so the shipped embedding is measured with the mouth closed.
+    jaw_deg: float = 0.0
     min_presence: float = 0.5  # a render Face Mesh finds no face on is left out
 
 
 def _views(head: HeadModel, n: int, rng: np.random.Generator, config: DeriveConfig):
-    """(rotation vector, camera) pairs: random head angles, the face filling the crop as the crop
-    stage frames it, a little off-centre."""
+    """(pose, camera) pairs: random head angles and jaw openings, the face filling the crop as the
+    crop stage frames it, a little off-centre."""
     rest = head.landmarks68.locate(head.template[None])[0] if head.landmarks68 is not None else head.template
     width = float(np.ptp(rest[:, 0]))
     for _ in range(n):
@@ -69,17 +73,18 @@ def _views(head: HeadModel, n: int, rng: np.random.Generator, config: DeriveConf
         rotvec = Rotation.from_euler("xyz", angles, degrees=True).as_rotvec()
         scale = 2.0 / (config.box_scale * width) * rng.uniform(0.9, 1.1)
         shift = rng.uniform(-0.03, 0.03, 2) * width
-        yield rotvec, np.array([scale, *(shift - rest[:, :2].mean(0))])
+        jaw = np.array([np.deg2rad(rng.uniform(0, config.jaw_deg)) if config.jaw_deg > 0 else 0.0, 0.0, 0.0])
+        yield np.concatenate([rotvec, jaw]), np.array([scale, *(shift - rest[:, :2].mean(0))])
 
 
-def _render_and_measure(head: HeadModel, albedo: np.ndarray, rotvec: np.ndarray, cam: np.ndarray,
-                        renderer: HeadRenderer, mesh, size: int):
+def _render_and_measure(head: HeadModel, albedo: np.ndarray, pose: np.ndarray, cam: np.ndarray,
+                        renderer, mesh, size: int):
     """The posed neutral vertices, the view, and Face Mesh's points (continuous pixels) with the
     face presence, for one render."""
     from vtfset.face.mesh import roi_from_five, roi_from_landmarks
+    from vtfset.heads.render import AMBIENT_LIGHT, crop_view
 
-    pose = np.concatenate([rotvec, np.zeros(3)])[None]
-    vertices = head.vertices(np.zeros((1, 100)), np.zeros((1, 50)), pose)[0]
+    vertices = head.vertices(np.zeros((1, 100)), np.zeros((1, 50)), pose[None])[0]
     view = crop_view(cam, size)
     rgb = renderer.render(vertices, albedo, AMBIENT_LIGHT * 0.8, view).rgb
     image = np.where(rgb.any(-1, keepdims=True), rgb, np.uint8(128))  # a grey background
@@ -121,6 +126,7 @@ def derive_embedding(head: HeadModel, albedo: np.ndarray, config: DeriveConfig =
                      progress=None) -> tuple[LandmarkEmbedding, dict]:
     """Measure Face Mesh's embedding on `head` (see the module's steps); returns it and its figures."""
     from vtfset.face.mesh import FaceMesh
+    from vtfset.heads.render import HeadRenderer  # pyrender: loaded only to derive
 
     if head.landmarks5 is None:
         raise HeadModelError(f"{head.name}: deriving a Face Mesh embedding needs the head's five landmarks "
@@ -133,8 +139,8 @@ def derive_embedding(head: HeadModel, albedo: np.ndarray, config: DeriveConfig =
     used = 0
     with HeadRenderer(head.faces) as renderer:
         views = list(_views(head, config.views + config.held_out, rng, config))
-        for k, (rotvec, cam) in enumerate(views[:config.views]):
-            vertices, view, points, presence = _render_and_measure(head, albedo, rotvec, cam, renderer, mesh,
+        for k, (pose, cam) in enumerate(views[:config.views]):
+            vertices, view, points, presence = _render_and_measure(head, albedo, pose, cam, renderer, mesh,
                                                                    config.crop_size)
             if presence < config.min_presence:
                 continue
@@ -157,8 +163,8 @@ def derive_embedding(head: HeadModel, albedo: np.ndarray, config: DeriveConfig =
             face_index[i], bary[i] = choices[i][best]
         embedding = with_ids(LandmarkEmbedding.on_faces(head.faces, face_index, bary), np.arange(N_POINTS))
         errors = []
-        for rotvec, cam in views[config.views:]:
-            vertices, view, points, presence = _render_and_measure(head, albedo, rotvec, cam, renderer, mesh,
+        for pose, cam in views[config.views:]:
+            vertices, view, points, presence = _render_and_measure(head, albedo, pose, cam, renderer, mesh,
                                                                    config.crop_size)
             if presence >= config.min_presence:
                 errors.append(np.linalg.norm(view.project(embedding.locate(vertices[None])[0]) - points, axis=1))

@@ -5,13 +5,15 @@ camera c_t = (s, tx, ty); the shape beta is the clip's identity (the encoder's m
 The energy, over the whole clip at once:
 
     E = 1/|T| sum_t in T  sum_l w_l rho(|P(c_t, X_l(beta, e_t, r_t, j_t)) - y_tl|)  / sum_l w_l    (data)
-      + lambda_e mean_t |e_t|^2 + lambda_j mean_t |D j_t|^2                                        (priors)
+      + lambda_e mean_t |e_t|^2 + lambda_j mean_t |D j_t|^2 + lambda_r mean_t |r_t - r0_t|^2      (priors)
       + mean_t ( mu_p |a(r, j)_t|^2 + mu_e |a(e)_t|^2 + mu_c |a(log s, 100 t)_t|^2 )              (temporal)
 
 with y_tl Face Mesh's point l on frame t (512-crop pixels), X_l the embedded landmark, P DECA's
 orthographic camera taken into the 512 crop through the encoder's 224 <- 512 transform, rho the
 Cauchy loss sigma^2 log(1 + d^2 / sigma^2) (a few bad points do not drag the head), w_l the
-region weights (lips high, the sliding outline low), T the frames the mesh measured (the others
+region weights (lips high, the sliding outline low), r0_t the encoder's global rotation (the
+anchor: Face Mesh's points are a weaker witness of the head's rotation than of the mouth), T the
+frames the mesh measured (the others
 are held by the temporal term alone), D = diag(1, 10, 10) (a jaw opens about its x axis), and a(.)
 the second difference over frames. Minimised by L-BFGS with a fixed iteration count in float64,
 starting at the encoder's values: first the rigid part (rotation, camera) and then everything frame
@@ -109,7 +111,8 @@ def fit_clip(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.nd
         rho = sigma2 * torch.log1p(d2 / sigma2)
         per_frame = (rho * weights).sum(1) / weights.sum()
         data = (per_frame * frames).sum() / n_measured
-        prior = config.prior_exp * (exp ** 2).sum(1).mean() + config.prior_jaw * ((jaw ** 2) * jaw_axes).sum(1).mean()
+        prior = (config.prior_exp * (exp ** 2).sum(1).mean() + config.prior_jaw * ((jaw ** 2) * jaw_axes).sum(1).mean()
+                 + config.anchor_rotation * ((0.1 * d_rot) ** 2).sum(1).mean())
         temporal = 0.0 if not coupled else (config.temporal_pose * (_second_difference(torch.cat([rot, jaw], 1)) ** 2).sum()
                     + config.temporal_exp * (_second_difference(exp) ** 2).sum()
                     + config.temporal_cam * (_second_difference(torch.cat([log_s, 100 * shift], 1)) ** 2).sum()) / n

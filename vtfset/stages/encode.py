@@ -54,7 +54,9 @@ def prepare(config: ConfigView, workspace: Path) -> dict:
             raise StageRefused(f"encode: the pack {pack.root} was trained on crops with {key} = "
                                f"{pack.framing[key]}, but the recipe crops with crop.{key} = {value}; "
                                "use the pack's framing or a pack made for yours")
-    return {"pack": pack.provenance(), "precision": config.encode.precision}
+    # Only the files encode reads decide its staleness: a Face Mesh embedding added to the pack
+    # (the fit stage's) reruns the fit, not every clip's encoder pass.
+    return {"pack": pack.provenance(roles=(_role(config),)), "precision": config.encode.precision}
 
 
 @lru_cache(maxsize=2)

@@ -83,7 +83,8 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
         np.savez(out / OUTPUTS["coefficients"].name, **coefficients, **transforms,
                  residual_px=np.full(n, UNMEASURED, np.float32))
         return {"frames": n, "fps": encoded.result["fps"], "enabled": False, "flags": []}
-    head = _head(str(load_pack(config.encode.pack, verify=False, need=("head",)).root))
+    pack = load_pack(config.encode.pack, verify=False, need=("head", MESH_EMBEDDING))
+    head = _head(str(pack.root))
     # The item's thread budget caps the fit's own setting.
     threads = dataclasses.replace(cfg, threads=max(1, min(cfg.threads, budget.threads)))
     outcome = fit_clip(head, head.landmarks_mesh, coefficients, points, measured, raw["crop224_from_crop"], threads)
@@ -96,7 +97,8 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     median = figures["residual_px"]["median"]
     if median is not None and median > cfg.max_residual_px:
         flags.append(RESIDUAL_FLAG)
-    return {**figures, "fps": encoded.result["fps"], "enabled": True, "flags": flags}
+    return {**figures, "fps": encoded.result["fps"], "enabled": True, "flags": flags,
+            MESH_EMBEDDING: pack.files[MESH_EMBEDDING][1]}
 
 
 STAGE = Stage(name="fit", version=VERSION, run=run, config=("encode",), settings=FitConfig,
