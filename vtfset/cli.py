@@ -359,7 +359,8 @@ def cmd_qa_export(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
-    return bench_main(args.kind, args.json, Path(args.workdir), args.repeats, args.encoder, args.precision)
+    return bench_main(args.kind, args.json, Path(args.workdir), args.repeats, args.encoder, args.precision,
+                      corpus=Path(args.corpus) if args.corpus else None)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -475,6 +476,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="pipeline bench: the bundled encoder, or a DECA-sized one (random weights)")
     b.add_argument("--precision", choices=["fp32", "int8", "fp16"], default="fp32",
                    help="pipeline bench: encoder precision (fp16 is meant for a GPU)")
+    b.add_argument("--corpus", default=None,
+                   help="fit bench: a folder with manifest.csv (e.g. real videos) instead of the synthetic corpus")
     b.set_defaults(fn=cmd_bench)
     return p
 

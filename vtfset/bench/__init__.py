@@ -10,12 +10,16 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-KINDS = ("media", "encoder", "accuracy", "render", "pipeline")
+KINDS = ("media", "encoder", "accuracy", "render", "pipeline", "fit")
 
 
 def main(kind: str, as_json: bool, folder: Path, repeats: int, encoder: str = "standin",
-         precision: str = "fp32") -> int:
-    if kind == "pipeline":
+         precision: str = "fp32", corpus: Path | None = None) -> int:
+    if kind == "fit":
+        from .fit import bench_fit, fit_text
+
+        result, text = bench_fit(folder, corpus, repeats), fit_text
+    elif kind == "pipeline":
         from .pipeline import bench_pipeline, pipeline_text
 
         result, text = bench_pipeline(folder, encoder, precision, repeats=repeats), pipeline_text
