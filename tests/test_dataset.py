@@ -451,6 +451,28 @@ def test_schema_shape_nonfinite_and_alignment_problems_name_shard_and_key(tmp_pa
     assert "member dot.v2.npz: a dot in its key" in problems[("dot", "member")].message
 
 
+def test_arrays_a_sample_declares_are_checked_and_undeclared_ones_refused(tmp_path):
+    good = clip_members(ClipSpec("ok-c00", "s1", "train", 15), tmp_path)
+    arrays = dict(np.load(__import__("io").BytesIO(good["npz"])))
+    meta = json.loads(good["json"])
+    listed = {"fit_residual_px": {"dtype": "float32", "shape": [], "stage": "fit"}}
+    extra = {**arrays, "fit_residual_px": np.ones(15, np.float32)}
+    samples = {
+        "declared-c00": {**good, "json": encode_json({**meta, "key": "declared-c00", "arrays": listed}),
+                         "npz": encode_npz(extra)},
+        "undeclared-c00": {**good, "json": encode_json({**meta, "key": "undeclared-c00"}), "npz": encode_npz(extra)},
+        "short-c00": {**good, "json": encode_json({**meta, "key": "short-c00", "arrays": listed}),
+                      "npz": encode_npz({**arrays, "fit_residual_px": np.ones(14, np.float32)})},
+        "missing-c00": {**good, "json": encode_json({**meta, "key": "missing-c00", "arrays": listed})},
+    }
+    _write_raw(tmp_path / "declared", samples)
+    problems = {(p.key, p.kind): p.message for p in validate(tmp_path / "declared")}
+    assert not [k for k in problems if k[0] == "declared-c00"], problems
+    assert "arrays the format does not define: ['fit_residual_px']" in problems[("undeclared-c00", "array")]
+    assert "fit_residual_px is float32 (14,), expected float32 (15,)" in problems[("short-c00", "array")]
+    assert "npz lacks fit_residual_px" in problems[("missing-c00", "array")]
+
+
 def test_a_shard_missing_from_disk_or_the_index_is_reported(dataset, tmp_path):
     root = _copy(dataset[0], tmp_path)
     victim = _tar_paths(root)[-1]

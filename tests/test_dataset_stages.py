@@ -73,6 +73,13 @@ def test_webdataset_and_tarfile_readers_give_the_stages_arrays(built):
         assert np.array_equal(read_by_webdataset[key]["npz"]["pose"], sample["npz"]["pose"])
         assert sample["json"]["qa"]["verdict"] == "unreviewed" and sample["json"]["synthetic"] is True
         assert len(sample["audio"]) == round(sample["json"]["frames"] * 16000 / 30)
+        # The motion is the fit's; the fit's declared array rides along, listed in the json.
+        assert sample["json"]["motion"] == "fit"
+        assert sample["json"]["arrays"]["fit_residual_px"] == {"dtype": "float32", "shape": [], "stage": "fit"}
+        with np.load(output_path(root / "w", "fit", key, "coefficients")) as z:
+            assert np.array_equal(sample["npz"]["fit_residual_px"], z["residual_px"])
+        with np.load(output_path(root / "w", "encode", key, "coefficients")) as z:
+            assert np.array_equal(sample["npz"]["raw_pose"], z["pose"])  # the encoder's, for comparison
 
 
 def test_a_rebuild_gives_the_same_bytes(built, tmp_path):

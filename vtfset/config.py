@@ -255,6 +255,8 @@ class RenderConfig:
     keep_displacement: bool = setting(False, "keep each sampled frame's UV displacement map as float EXR")
     sheet_panel_px: int = setting(224, "side of one panel on the contact sheet", min=16, max=2048)
     sheet_columns: int = setting(2, "sampled frames per row of the sheet (each three panels wide)", min=1, max=64)
+    draw_landmarks: bool = setting(False, "draw Face Mesh's points (green) and the head's embedded ones where the "
+                                          "fitted head puts them (red) on each sampled frame's overlay panel")
     overlay_alpha: float = setting(0.6, "opacity of the rendered head over the crop", min=0.0, max=1.0)
     detail_albedo: float = setting(0.5, "grey of the detail render (DECA shows detail on a grey head)", min=0.0,
                                 max=1.0)

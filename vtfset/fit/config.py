@@ -33,6 +33,7 @@ class FitConfig:
     temporal_exp: float = setting(2.0, "penalty on the expression's frame-to-frame acceleration", min=0.0, max=1e9)
     temporal_cam: float = setting(2000.0, "penalty on the camera's frame-to-frame acceleration (relative scale, "
                                           "translation in model units x 100)", min=0.0, max=1e9)
-    max_residual_px: float = setting(6.0, "median reprojection residual (512-crop pixels) above which the clip is "
-                                          "flagged fit_residual_high", min=0.0, max=1000.0)
+    max_residual_px: float = setting(13.0, "median reprojection residual (512-crop pixels) above which the clip is "
+                                           "flagged fit_residual_high (set on 21 real clips: 6.5-14.3 px, median "
+                                           "9.5; it flags the 2 worst; docs/fit.md)", min=0.0, max=1000.0)
     threads: int = setting(1, "torch threads of one clip's fit", min=1, max=64, speed=True)

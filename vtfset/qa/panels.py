@@ -45,13 +45,14 @@ class RenderModel:
     @classmethod
     def from_pack(cls, pack, threads: int = 1) -> RenderModel:
         """From a loaded vtfset.encoder.packs.ModelPack (standin: its head and albedo; deca: FLAME)."""
-        from vtfset.heads import load_flame, load_standin
+        from vtfset.fit import pack_head
+        from vtfset.heads import load_standin
 
         decoder = DetailDecoder(pack.path("detail_decoder"), threads=threads)
+        head = pack_head(pack)  # with its Face Mesh embedding when the pack has one
         if pack.kind == "standin":
-            standin = load_standin(pack.path("head"))
-            return cls(standin.head, standin.albedo.colours, decoder, pack.kind)
-        return cls(load_flame(pack.path("head")), None, decoder, pack.kind)
+            return cls(head, load_standin(pack.path("head")).albedo.colours, decoder, pack.kind)
+        return cls(head, None, decoder, pack.kind)
 
     def albedo_of(self, tex: np.ndarray) -> np.ndarray:
         """Per-vertex albedo V x 3 for one frame's tex (50)."""

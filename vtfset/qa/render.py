@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Iterator
 
 import av
+import cv2
 import numpy as np
 
 from vtfset.media.audio import read_wav
@@ -84,16 +85,29 @@ def _caption(arrays: ClipArrays, per_frame: dict[str, np.ndarray], k: int, worst
     return head, metrics, extra
 
 
+def draw_landmarks(panel: np.ndarray, detected: np.ndarray, embedding, vertices: np.ndarray, view) -> np.ndarray:
+    """Face Mesh's points (green) and the head's embedded counterparts as posed and projected (red)."""
+    out = np.ascontiguousarray(panel).copy()
+    ids = embedding.point_ids if embedding.point_ids is not None else np.arange(len(embedding))
+    fitted = view.project(embedding.locate(vertices[None])[0]) - 0.5  # continuous to OpenCV pixels
+    for points, colour in ((np.asarray(detected)[ids, :2], (0, 200, 0)), (fitted, (230, 30, 30))):
+        for x, y in np.round(points).astype(int):
+            cv2.circle(out, (int(x), int(y)), 1, colour, -1, lineType=cv2.LINE_AA)
+    return out
+
+
 def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out: Path,
                 crop_size: int | None = None, renderer: PanelRenderer | None = None,
-                other_flags: tuple[str, ...] = (), threads: int = 0, residual_px: np.ndarray | None = None) -> dict:
+                other_flags: tuple[str, ...] = (), threads: int = 0, residual_px: np.ndarray | None = None,
+                mesh_points: np.ndarray | None = None) -> dict:
     """Render one clip's QA outputs into `out` (created if missing) and return its JSON-able record.
 
     `other_flags`: flags other stages raised on the clip (audio-visual sync, encoder agreement),
     listed on the contact sheet beside the QA flags so a reviewer sees every reason at once.
     `threads`: for decoding the crop video (0: FFmpeg's choice).
     `residual_px`: the fit's per-frame residual (512-crop pixels, -1 where unmeasured), captioned
-    under each sampled frame.
+    under each sampled frame. `mesh_points`: Face Mesh's N x 468 x 2+ points (OpenCV pixels), drawn
+    with the head's embedded points when `config.draw_landmarks`.
     `renderer`: a PanelRenderer of `model` at `config.detail_subdivisions` to reuse across clips
     (its GL context and subdivided mesh cost about half a second to make); without one, the clip
     makes its own and closes it.
@@ -128,6 +142,8 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
             vertices = renderer.posed(sm, k)
             view = crop_view(sm["cam"][k], arrays.crop224_from_crop, crop_size)
             overlay = renderer.overlay(crop, vertices, sm["tex"][k], sm["light"][k], view, config.overlay_alpha)
+            if config.draw_landmarks and mesh_points is not None and model.head.landmarks_mesh is not None:
+                overlay = draw_landmarks(overlay, mesh_points[k], model.head.landmarks_mesh, vertices, view)
             displacement = renderer.displacement(sm, k)
             detail = renderer.detail(vertices, displacement, sm["light"][k], view, config.detail_albedo, config.detail_gain)
             renders += 2

@@ -52,10 +52,15 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     checks = tuple(face_check_flags(inputs["mesh"].result, fit.result, inputs["agree"].result))
     with np.load(fit.path("coefficients")) as z:
         residual = z["residual_px"] if fit.result.get("enabled") else None
+    points = None
+    if config.render.draw_landmarks:
+        with np.load(inputs["mesh"].path("mesh")) as z:
+            points = z["landmarks"]
     try:
         renderer = _renderer(config.encode.pack, budget.threads, config.render.detail_subdivisions)
         result = render_clip(files, renderer.model, config.render, out, crop_size=crop.result["size"],
-                             renderer=renderer, other_flags=checks, threads=budget.threads, residual_px=residual)
+                             renderer=renderer, other_flags=checks, threads=budget.threads, residual_px=residual,
+                             mesh_points=points)
     except ClipInputError as e:
         raise ItemError(e.reason, str(e)) from None
     return with_face_checks(result, inputs["mesh"].result, fit.result, inputs["agree"].result,
