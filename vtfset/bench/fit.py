@@ -15,7 +15,6 @@ manifest.csv (`--corpus DIR`): the real calibration videos of docs/fit.md are ru
 
 from __future__ import annotations
 
-import dataclasses
 import time
 from pathlib import Path
 
@@ -51,7 +50,7 @@ def bench_fit(folder: Path, corpus: Path | None = None, repeats: int = 3) -> dic
     work = folder / f"work-{corpus.name}"
     run_workspace(config, videos, work, cores(), until="encode")
     head = pack_head(load_pack(config.encode.pack))
-    fit_config = dataclasses.replace(config.fit, threads=1)
+    fit_config = config.fit
     encoded, meshes = finished(work, "encode"), finished(work, "mesh")
     clips, seconds, frames = [], [], 0
     for clip, result in sorted(encoded.items()):

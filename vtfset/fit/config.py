@@ -36,4 +36,3 @@ class FitConfig:
     max_residual_px: float = setting(13.0, "median reprojection residual (512-crop pixels) above which the clip is "
                                            "flagged fit_residual_high (set on 21 real clips: 6.5-14.3 px, median "
                                            "9.5; it flags the 2 worst; docs/fit.md)", min=0.0, max=1000.0)
-    threads: int = setting(1, "torch threads of one clip's fit", min=1, max=64, speed=True)

@@ -69,7 +69,18 @@ def fit_clip(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.nd
              measured: np.ndarray, crop224_from_crop: np.ndarray, config: FitConfig) -> FitOutcome:
     """Fit one clip (see the module's energy). points: N x 468 x 2+ Face Mesh points in OpenCV pixel
     coordinates of the crop; measured: N bools; raw: the encoder's arrays."""
-    torch.set_num_threads(config.threads)
+    # One thread: the runner fits clips in parallel, and a product summed by several threads can
+    # round differently, so the same clip always gives the same bytes.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _fit(head, embedding, raw, points, measured, crop224_from_crop, config)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _fit(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.ndarray], points: np.ndarray,
+         measured: np.ndarray, crop224_from_crop: np.ndarray, config: FitConfig) -> FitOutcome:
     n = len(raw["pose"])
     ids = embedding.point_ids if embedding.point_ids is not None else np.arange(len(embedding))
     dtype = torch.float64

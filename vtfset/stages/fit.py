@@ -17,7 +17,6 @@ fit ended worse than it started, or left the face model's range: the encoder's v
 
 from __future__ import annotations
 
-import dataclasses
 from functools import lru_cache
 from pathlib import Path
 
@@ -85,9 +84,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
         return {"frames": n, "fps": encoded.result["fps"], "enabled": False, "flags": []}
     pack = load_pack(config.encode.pack, verify=False, need=("head", MESH_EMBEDDING))
     head = _head(str(pack.root))
-    # The item's thread budget caps the fit's own setting.
-    threads = dataclasses.replace(cfg, threads=max(1, min(cfg.threads, budget.threads)))
-    outcome = fit_clip(head, head.landmarks_mesh, coefficients, points, measured, raw["crop224_from_crop"], threads)
+    outcome = fit_clip(head, head.landmarks_mesh, coefficients, points, measured, raw["crop224_from_crop"], cfg)
     residual = np.where(np.isfinite(outcome.residual_px), outcome.residual_px, UNMEASURED).astype(np.float32)
     np.savez(out / OUTPUTS["coefficients"].name, **outcome.coefficients, **transforms, residual_px=residual)
     figures = outcome.figures
