@@ -246,3 +246,23 @@ def test_a_recipe_picks_its_stages_and_a_list_the_registry_cannot_run_is_refused
                  "--workdir", str(tmp_path / "w")]) == 2
     assert "stages: 'agree' reads 'mesh', which the list lacks" in capsys.readouterr().err
     assert not (tmp_path / "w").exists()
+
+
+def test_a_pack_without_an_embedding_is_refused_up_front_naming_the_command(tmp_path):
+    import shutil
+
+    from vtfset.config import parse_config
+    from vtfset.encoder.packs import write_pack
+    from vtfset.runner import ConfigView, StageRefused
+    from vtfset.stages import fit
+
+    source = load_pack("standin")
+    files = {role: path.name for role, (path, _) in source.files.items() if role != "mesh_embedding"}
+    for name in files.values():
+        shutil.copy(source.root / name, tmp_path / name)
+    write_pack(tmp_path, "standin", "no-embedding", "0", files)
+    config = parse_config({"encode": {"pack": str(tmp_path)}})
+    with pytest.raises(StageRefused, match=r"has no files\.mesh_embedding .*vtfset models embed-mesh --pack"):
+        fit.prepare(ConfigView(config, fit.STAGE.sections), tmp_path)
+    off = parse_config({"encode": {"pack": str(tmp_path)}, "fit": {"enabled": False}})
+    assert fit.prepare(ConfigView(off, fit.STAGE.sections), tmp_path) == {"enabled": False}
