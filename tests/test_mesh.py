@@ -18,7 +18,7 @@ from vtfset.geometry import apply_transforms
 from vtfset.manifest import Video, write_manifest_csv
 from vtfset.qa.metrics import euler_degrees, jaw_degrees
 from vtfset.runner import Budget, ConfigView, Result, StageRefused
-from vtfset.stages import agree, crop, mesh, smooth
+from vtfset.stages import agree, crop, encode, mesh, smooth
 from vtfset.synth.corpus import CorpusConfig, write_corpus
 from vtfset.synth.truth import load_truth
 from vtfset.workspace import Workspace
@@ -148,12 +148,15 @@ def test_a_frozen_jaw_is_flagged(corpus, tmp_path):
     arrays["pose"][:, 1] = -arrays["pose"][:, 1]  # and yaw the wrong way round
     np.savez(smooth_dir / smooth.OUTPUTS["coefficients"].name, **arrays)
     inputs = {"mesh": Result(ws.item_dir("mesh", clip), {}, mesh.OUTPUTS),
+              "encode": Result(ws.item_dir("encode", clip), {}, encode.OUTPUTS),
               "smooth": Result(smooth_dir, {}, smooth.OUTPUTS)}
     out = tmp_path / "out"
     out.mkdir()
     figures = agree.run(None, inputs, ConfigView(PipelineConfig(), ("agree",)), out, Budget(1, False))
     assert figures["jaw"] < 0.5 and figures["yaw"] < 0
     assert figures["flags"] == [agree.JAW_FLAG, agree.POSE_FLAG]
+    # The encoder's own figures stand beside the shipped motion's: it did follow the mouth.
+    assert figures["encoder"]["jaw"] > 0.5 and figures["encoder"]["yaw"] > 0.5, figures
     assert json.loads((out / "agreement.json").read_text())["flags"] == figures["flags"]
 
 
