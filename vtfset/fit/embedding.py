@@ -66,7 +66,11 @@ class DeriveConfig:
 def _views(head: HeadModel, n: int, rng: np.random.Generator, config: DeriveConfig):
     """(pose, camera) pairs: random head angles and jaw openings, the face filling the crop as the
     crop stage frames it, a little off-centre."""
-    rest = head.landmarks68.locate(head.template[None])[0] if head.landmarks68 is not None else head.template
+    # The face's width: the 68 landmarks' span, or, without them, the front half of the mesh's.
+    if head.landmarks68 is not None:
+        rest = head.landmarks68.locate(head.template[None])[0]
+    else:
+        rest = head.template[head.template[:, 2] > np.median(head.template[:, 2])]
     width = float(np.ptp(rest[:, 0]))
     for _ in range(n):
         angles = rng.uniform(-1, 1, 3) * [config.pitch_deg, config.yaw_deg, config.roll_deg]
@@ -81,17 +85,23 @@ def _render_and_measure(head: HeadModel, albedo: np.ndarray, pose: np.ndarray, c
                         renderer, mesh, size: int):
     """The posed neutral vertices, the view, and Face Mesh's points (continuous pixels) with the
     face presence, for one render."""
-    from vtfset.face.mesh import roi_from_five, roi_from_landmarks
+    from vtfset.face.mesh import Roi, roi_from_five, roi_from_landmarks
     from vtfset.heads.render import AMBIENT_LIGHT, crop_view
 
     vertices = head.vertices(np.zeros((1, 100)), np.zeros((1, 50)), pose[None])[0]
     view = crop_view(cam, size)
     rgb = renderer.render(vertices, albedo, AMBIENT_LIGHT * 0.8, view).rgb
     image = np.where(rgb.any(-1, keepdims=True), rgb, np.uint8(128))  # a grey background
-    five = view.project(head.landmarks5.locate(vertices[None])[0]) - 0.5  # OpenCV's pixel centres
-    # As the mesh stage: the crop's centre square first, then the region MediaPipe tracks from the
-    # points themselves (twice, so the region settles on the face).
-    points, presence = mesh.landmarks(image, roi_from_five(five, ((size - 1) / 2, (size - 1) / 2), size * 1.2))
+    # As the mesh stage: the crop's centre square first (eyes levelled by the head's five points
+    # when it has them; a FLAME loaded without a landmark file has none, and the views' roll is
+    # small), then the region MediaPipe tracks from the points themselves (twice, so it settles).
+    centre = ((size - 1) / 2, (size - 1) / 2)
+    if head.landmarks5 is not None:
+        five = view.project(head.landmarks5.locate(vertices[None])[0]) - 0.5  # OpenCV's pixel centres
+        first = roi_from_five(five, centre, size * 1.2)
+    else:
+        first = Roi(centre[0], centre[1], size * 1.2, 0.0)
+    points, presence = mesh.landmarks(image, first)
     for _ in range(2):
         points, presence = mesh.landmarks(image, roi_from_landmarks(points))
     return vertices, view, points[:, :2] + 0.5, presence
@@ -128,9 +138,6 @@ def derive_embedding(head: HeadModel, albedo: np.ndarray, config: DeriveConfig =
     from vtfset.face.mesh import FaceMesh
     from vtfset.heads.render import HeadRenderer  # pyrender: loaded only to derive
 
-    if head.landmarks5 is None:
-        raise HeadModelError(f"{head.name}: deriving a Face Mesh embedding needs the head's five landmarks "
-                             "(to place Face Mesh's first region)")
     rng = np.random.default_rng(config.seed)
     rest = head.template
     hits: list[list[np.ndarray]] = [[] for _ in range(N_POINTS)]

@@ -133,7 +133,7 @@ def _fit(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.ndarra
             return total, {"data": float(data), "prior": float(prior), "temporal": float(temporal)}, distance
         return total
 
-    def minimise(variables, iterations: int, coupled: bool) -> None:
+    def minimise(variables, iterations: int, coupled: bool) -> dict:
         optimiser = torch.optim.LBFGS(variables, lr=1.0, max_iter=iterations, history_size=20,
                                       tolerance_grad=1e-10, tolerance_change=1e-14, line_search_fn="strong_wolfe")
 
@@ -144,6 +144,8 @@ def _fit(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.ndarra
             return value
 
         optimiser.step(closure)
+        state = optimiser.state[optimiser.param_groups[0]["params"][0]]
+        return {"iterations": int(state.get("n_iter", 0)), "evaluations": int(state.get("func_evals", 0))}
 
     with torch.no_grad():
         start, start_parts, start_distance = energy(parts=True)
@@ -151,10 +153,10 @@ def _fit(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.ndarra
     # the temporal term couples every frame to its neighbours, which L-BFGS converges on slowly
     # from far away but quickly from the frames' own optima.
     everything = [d_rot, d_jaw, d_exp, d_scale, d_shift]
-    minimise([d_rot, d_scale, d_shift], max(1, config.iterations // RIGID_SHARE), coupled=False)
-    minimise(everything, config.iterations, coupled=False)
+    phases = {"rigid": minimise([d_rot, d_scale, d_shift], max(1, config.iterations // RIGID_SHARE), coupled=False),
+              "per_frame": minimise(everything, config.iterations, coupled=False)}
     _bridge(everything, np.asarray(measured, bool))
-    minimise(everything, max(1, config.iterations // JOINT_SHARE), coupled=True)
+    phases["joint"] = minimise(everything, max(1, config.iterations // JOINT_SHARE), coupled=True)
     with torch.no_grad():
         end, end_parts, distance = energy(parts=True)
         rot, jaw, exp, log_s, shift = current()
@@ -176,7 +178,7 @@ def _fit(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.ndarra
     good = kept[np.isfinite(kept)]
     figures = {
         "frames": n, "measured_frames": int(np.asarray(measured, bool).sum()), "points": len(ids),
-        "diverged": bool(diverged),
+        "diverged": bool(diverged), "phases": phases,
         "energy": {"start": round(float(start), 4), "end": round(float(end), 4) if np.isfinite(float(end)) else None,
                    "start_parts": _rounded(start_parts), "end_parts": _rounded(end_parts)},
         "residual_px": {"median": _stat(np.median, good), "p95": _stat(lambda x: np.percentile(x, 95), good),
