@@ -39,7 +39,7 @@ from .rig import LandmarkRig
 ENCODER_SIZE = 224  # DECA's input: the crop the camera is expressed in
 JAW_AXES = (1.0, 10.0, 10.0)  # the jaw prior's weight per axis, x (opening) first
 RIGID_SHARE = 3  # the rigid phase gets iterations // RIGID_SHARE of them
-JOINT_SHARE = 2  # and the final, temporally coupled phase iterations // JOINT_SHARE
+JOINT_SHARE = 1  # and the final, temporally coupled phase iterations // JOINT_SHARE
 # Beyond these the fit has left any face: a divergence. |e| far outside the face model's range; a
 # camera scale halved or doubled, or a head turned 45 degrees away from the encoder's.
 MAX_EXPRESSION = 12.0
