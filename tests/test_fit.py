@@ -266,3 +266,16 @@ def test_a_pack_without_an_embedding_is_refused_up_front_naming_the_command(tmp_
         fit.prepare(ConfigView(config, fit.STAGE.sections), tmp_path)
     off = parse_config({"encode": {"pack": str(tmp_path)}, "fit": {"enabled": False}})
     assert fit.prepare(ConfigView(off, fit.STAGE.sections), tmp_path) == {"enabled": False}
+
+
+def test_embed_mesh_refuses_a_missing_pack_or_file_in_one_line(tmp_path, capsys):
+    from vtfset.cli import main
+
+    bundled = load_pack("standin").root
+    before = {p.name: p.read_bytes() for p in bundled.iterdir() if p.is_file()}
+    assert main(["models", "embed-mesh", "--pack", str(tmp_path / "nope")]) == 2
+    assert "nope/pack.toml: no pack.toml" in capsys.readouterr().err
+    (tmp_path / "bad.npz").write_bytes(b"not a zip")
+    assert main(["models", "embed-mesh", "--pack", "standin", "--embedding", str(tmp_path / "bad.npz")]) == 2
+    assert "bad.npz: not an npz embedding file" in capsys.readouterr().err
+    assert {p.name: p.read_bytes() for p in bundled.iterdir() if p.is_file()} == before  # the pack is untouched

@@ -270,7 +270,14 @@ def cmd_models_embed_mesh(args: argparse.Namespace) -> int:
     source = Path(args.embedding) if args.embedding else None
     if source is None:
         _say(f"measuring where Face Mesh's points sit on the head of {args.pack} ({args.views} renders)")
-    path, figures = embed_pack(args.pack, DeriveConfig(views=args.views, seed=args.seed), source)
+    from .encoder.packs import PackError
+    from .fit import EmbeddingError
+    from .heads import HeadModelError
+
+    try:
+        path, figures = embed_pack(args.pack, DeriveConfig(views=args.views, seed=args.seed), source)
+    except (PackError, EmbeddingError, HeadModelError) as e:
+        raise CliError(str(e)) from None
     error = figures.get("held_out_error_px", {})
     measured = (f"; held-out reprojection error median {error['median']} px, p95 {error['p95']} px (512 crop)"
                 if error.get("median") is not None else "")
