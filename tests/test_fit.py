@@ -140,7 +140,7 @@ def test_fit_is_deterministic(head):
 def test_a_flame_layout_head_fits_with_the_same_code(tmp_path):
     """The tests' generated FLAME-format model (random arrays, pose correctives included), given a
     published-format embedding file, through the loader the packs use."""
-    from test_flame_loader import fake_chumpy, flame_arrays, write_flame  # noqa: F401 - the FLAME fixture
+    from test_flame_loader import flame_arrays, write_flame
     from vtfset.heads import load_flame
 
     rng = np.random.default_rng(0)

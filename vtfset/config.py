@@ -16,9 +16,12 @@ import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from .settings import ConfigError, setting
+
+if TYPE_CHECKING:  # assembled in the stage registry, which imports this module's callers
+    from .stages import PipelineConfig
 
 
 @dataclass(frozen=True)
