@@ -33,6 +33,7 @@ min_clip_s = 1.0
 [crop]
 preset = "ultrafast"
 [sync]
+model = "synthetic"
 action = "{action}"
 """
 FPS = 30.0

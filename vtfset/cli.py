@@ -363,6 +363,46 @@ def cmd_qa_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_qa_sync_model(args: argparse.Namespace) -> int:
+    from .media.sync import SyncModelError
+    from .media.sync_training import distributions, fit, leave_one_out, summary, workspace_clips
+
+    for workdir in args.workdir:
+        if not Workspace(workdir).snapshot_path.is_file():
+            raise CliError(f"{workdir}: not a workspace (no workspace.json)")
+    if args.out and Path(args.out).exists() and not args.force:
+        raise CliError(f"{args.out} exists: choose another --out, or --force to replace it")
+    config = load_workspace(args.workdir[0])[1]
+    clips = workspace_clips(args.workdir)
+    _say(f"{len(clips)} clip(s) with a finished mesh in {', '.join(args.workdir)}")
+    try:
+        rows = leave_one_out(clips, config.sync, components=args.components, ridge=args.ridge, shift_s=args.shift)
+    except SyncModelError as e:
+        raise CliError(str(e)) from None
+    report = {"summary": summary(rows, args.shift), "distributions": distributions(rows), "clips": rows}
+    if args.json:
+        print(dumps(report))
+    else:
+        print(f"{'clip':<24} {'in sync':>18} {'audio late':>18} {'audio early':>18} {'other audio':>18}")
+        for row in rows:
+            cells = [f"{r['lag_frames'] if r['lag_frames'] is not None else float('nan'):+6.1f} "
+                     f"{r['confidence'] if r['confidence'] is not None else float('nan'):4.1f} "
+                     f"{(r['flag'] or '-')[:6]:>6}" for r in (row[c] for c in ("in_sync", "audio_late", "audio_early", "other_audio"))]
+            print(f"{row['clip']:<24} " + " ".join(f"{c:>18}" for c in cells))
+        print("(each cell: lag in frames, confidence, flag; each clip judged by a model trained without it)")
+        for key, value in report["summary"].items():
+            print(f"  {key}: {value}")
+    if args.out:
+        model = fit(clips, components=args.components, ridge=args.ridge,
+                    info={"clips": [c.id for c in clips], "command": "vtfset qa sync-model " + " ".join(sys.argv[3:]),
+                          "leave_one_out": report["summary"]})
+        partial = Path(str(args.out) + ".partial")
+        model.save(partial)
+        partial.replace(args.out)
+        _say(f"{args.out}: trained on all {len(clips)} clips; use it with sync.model = \"{Path(args.out).resolve()}\"")
+    return 0
+
+
 def cmd_bench(args: argparse.Namespace) -> int:
     from .bench import main as bench_main
 
@@ -458,6 +498,16 @@ def build_parser() -> argparse.ArgumentParser:
     qe.add_argument("workdir")
     qe.add_argument("--out", default=None, help="JSON file (default W/qa/export.json)")
     qe.set_defaults(fn=cmd_qa_export)
+
+    qm = qa.add_parser("sync-model", help="check the sync model on finished clips (leave-one-out), and train one")
+    qm.add_argument("--workdir", action="append", required=True, help="a workspace with finished mesh clips (repeat)")
+    qm.add_argument("--out", default=None, help="write a model trained on every clip (for sync.model)")
+    qm.add_argument("--force", action="store_true", help="replace an existing --out")
+    qm.add_argument("--components", type=int, default=3, help="canonical components used")
+    qm.add_argument("--ridge", type=float, default=0.1, help="ridge added to each side's covariance")
+    qm.add_argument("--shift", type=float, default=0.2, help="audio shift of the offset check, seconds")
+    qm.add_argument("--json", action="store_true", help="the whole report as JSON")
+    qm.set_defaults(fn=cmd_qa_sync_model)
 
     sh = sub.add_parser("shards", help="check a dataset's shards")
     shards = sh.add_subparsers(dest="shards_command", required=True)

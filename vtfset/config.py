@@ -123,26 +123,31 @@ class MeshConfig:
                         speed=True)
 
 
+# Sync thresholds, from the leave-one-out check on the real calibration clips (docs/qa-guide.md,
+# `vtfset qa sync-model`): in-sync clips' peaks and confidences against those with another clip's audio.
+MIN_CORRELATION = 0.15
+MIN_CONFIDENCE = 1.0
+MAX_OFFSET_S = 0.134  # four frames at 30 fps: in-sync real clips read up to about +-3.8
+
+
 @dataclass(frozen=True)
 class SyncConfig:
-    """Audio-visual sync: mouth opening against the audio envelope (the mesh stage; docs/media.md)."""
+    """Audio-visual sync: the lips' shape against the audio through a learned CCA (the mesh stage;
+    docs/media.md). Thresholds set on the real calibration set, leave-one-out (docs/qa-guide.md)."""
 
+    model: str = setting("real", "\"real\" (bundled, trained on real calibration clips), \"synthetic\" (bundled, "
+                                 "trained on the stand-in head's corpus) or a file from `vtfset qa sync-model --out`")
     max_lag_s: float = setting(0.5, "lags searched, +- seconds", min=0.05, max=5.0)
-    envelope_s: float = setting(0.02, "window of the audio's RMS envelope around each frame, seconds", min=0.005,
-                             max=1.0)
-    detrend_s: float = setting(1.0, "moving mean removed from both signals first (slow drifts never correlate)",
-                            min=0.0, max=30.0)
+    envelope_s: float = setting(0.02, "window of the audio's RMS envelope kept in mesh.npz for plots, seconds",
+                                min=0.005, max=1.0)
     min_overlap_s: float = setting(1.0, "fewest seconds of overlap a lag's correlation needs", min=0.1, max=60.0)
-    min_correlation: float = setting(0.45, "peak correlation below which the clip has no sync (flag no_av_sync; the "
-                                        "synthetic corpus: 0.51-0.59 in sync, 0.32 with another voice)",
-                                  min=-1.0, max=1.0)
-    min_confidence: float = setting(0.8, "peak over the curve's median in robust spreads below which the clip has no "
-                                      "sync (flag no_av_sync; in-sync demo clips reach down to 1.1)",
-                                 min=0.0, max=100.0)
-    max_offset_s: float = setting(0.1, "a best lag further from 0 flags av_offset (the synthetic corpus's mouth is "
-                                    "70 ms late by design)", min=0.0, max=5.0)
+    min_correlation: float = setting(MIN_CORRELATION, "peak below which the clip has no sync (flag no_av_sync)",
+                                     min=-1.0, max=1.0)
+    min_confidence: float = setting(MIN_CONFIDENCE, "peak over the curve's median in robust spreads below which "
+                                                    "the clip has no sync (flag no_av_sync)", min=0.0, max=100.0)
+    max_offset_s: float = setting(MAX_OFFSET_S, "a best lag further from 0 flags av_offset", min=0.0, max=5.0)
     action: str = setting("keep", "a flagged clip is kept with its flag, or dropped (ItemError with the flag as its "
-                               "reason)", choices=("keep", "drop"))
+                                  "reason)", choices=("keep", "drop"))
 
 
 @dataclass(frozen=True)

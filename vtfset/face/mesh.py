@@ -190,6 +190,45 @@ def mouth_opening(points: np.ndarray) -> np.ndarray:
     return lips / np.maximum(eyes, 1e-6)
 
 
+# The inner lips' contour, in order around the mouth (MediaPipe's FACEMESH_LIPS inner ring).
+INNER_LIP_RING = (78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308, 324, 318, 402, 317, 14, 87, 178, 88, 95)
+LIP_SHAPE = ("inner_height", "outer_height", "outer_width", "inner_width", "jaw_drop", "upper_lip_raise",
+             "chin_to_lower_lip", "corner_height", "inner_area")
+
+
+def lip_shape(points: np.ndarray) -> np.ndarray:
+    """N x 468 x 3 -> N x len(LIP_SHAPE): the lips' shape in the face's own frame (eye line level,
+    outer eye corners one unit apart), so a head that turns in the image or comes closer changes
+    none of them. Heights are down the face, widths across; the corner height is how far the lip
+    corners sit below the lips' centre (a smile raises them); the area is the inner lips' polygon's."""
+    p = np.asarray(points, dtype=np.float64)[..., :2]
+    left, right = p[:, EYE_OUTER[0]], p[:, EYE_OUTER[1]]
+    axis = right - left
+    eyes = np.maximum(np.linalg.norm(axis, axis=-1), 1e-6)
+    cos, sin = (axis[:, 0] / eyes)[:, None], (axis[:, 1] / eyes)[:, None]
+    q = p - ((left + right) / 2)[:, None]
+    x = (q[..., 0] * cos + q[..., 1] * sin) / eyes[:, None]
+    y = (-q[..., 0] * sin + q[..., 1] * cos) / eyes[:, None]
+
+    def across(a: int, b: int) -> np.ndarray:
+        return np.hypot(x[:, a] - x[:, b], y[:, a] - y[:, b])
+
+    ring = list(INNER_LIP_RING)
+    rx, ry = x[:, ring], y[:, ring]
+    area = 0.5 * np.abs((rx * np.roll(ry, -1, 1) - np.roll(rx, -1, 1) * ry).sum(1))
+    return np.stack([
+        y[:, 14] - y[:, 13],  # inner lips apart
+        y[:, 17] - y[:, 0],  # outer lips apart
+        across(61, 291),  # lip corners
+        across(78, 308),  # inner corners
+        y[:, 152] - y[:, 1],  # chin below the nose tip
+        y[:, 0] - y[:, NOSE_BASE],  # upper lip below the nose base
+        y[:, 152] - y[:, 17],  # chin below the lower lip
+        (y[:, 61] + y[:, 291]) / 2 - (y[:, 13] + y[:, 14]) / 2,
+        area,
+    ], axis=1)
+
+
 def head_angles(points: np.ndarray) -> np.ndarray:
     """N x 468 x 3 -> N x 3 (pitch, yaw, roll) in degrees, a geometric proxy for head pose.
 

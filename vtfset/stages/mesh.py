@@ -9,14 +9,14 @@ frame before (MediaPipe's own tracking), and a frame whose face presence falls b
 over the outer eye corners), a geometric head-pose proxy, and how far the five points are from the
 mesh's on frames the detector saw and on frames it did not.
 
-The mouth opening is cross-correlated with the audio envelope (vtfset/media/sync.py) over
-+-`sync.max_lag_s`: best lag, its correlation and a confidence. A clip with no sync (a voice-over,
+The lips' shape is related to the audio by the sync model (a CCA learned on real in-sync clips,
+vtfset/media/sync.py) at every lag in +-`sync.max_lag_s`: best lag, its peak and a confidence. A clip with no sync (a voice-over,
 another speaker, the wrong audio) or a lag beyond `sync.max_offset_s` is flagged, and dropped
 when `sync.action = "drop"` (reasons no_av_sync, av_offset).
 
 Output `mesh.npz`: landmarks N x 468 x 3 (crop pixels; z relative depth on x's scale), presence N,
 measured N (the frame's face presence passed), mouth N, head_angles N x 3 (pitch, yaw, roll in
-degrees), envelope N (the audio's log RMS per frame), sync_lags and sync_curve (frames, Pearson r).
+degrees), envelope N (the audio's log RMS per frame), sync_lags and sync_curve (frames, the model's weighted canonical correlation).
 """
 
 from __future__ import annotations
@@ -31,11 +31,11 @@ import numpy as np
 from ..face.mesh import FaceMesh, MeshUnavailable, Roi, head_angles, mouth_opening, roi_from_five, roi_from_landmarks
 from ..media.audio import read_wav
 from ..media.decode import codec_threads
-from ..media.sync import envelope, measure
+from ..media.sync import SyncModel, SyncModelError, envelope, measure, model_path, sha256
 from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage, StageRefused
 from . import track
 
-VERSION = "1"
+VERSION = "2"  # 2: sync by the learned lips-audio model
 OUTPUTS = {"mesh": File("mesh.npz", "npz")}
 NO_MESH = "no_face_mesh"
 # The mesh points nearest the detector's five (eye centres, nose tip, mouth corners), image order:
@@ -54,13 +54,22 @@ def _mesh(threads: int) -> FaceMesh:
     return FaceMesh(threads)
 
 
+@lru_cache(maxsize=2)
+def _sync_model(path: str) -> SyncModel:
+    return SyncModel.load(path)
+
+
 def prepare(config: ConfigView, workspace: Path) -> dict:
-    """Refuse the run in seconds when the model file or its runtime is missing."""
+    """Refuse the run in seconds when a model file or its runtime is missing; the sync model's
+    checksum is part of every clip's fingerprint (a retrained model remeasures every clip)."""
     try:
         _mesh(1)
+        _sync_model(config.sync.model)
     except MeshUnavailable as e:
         raise StageRefused(f"mesh: {e}") from None
-    return {}
+    except SyncModelError as e:
+        raise StageRefused(f"mesh: sync.model: {e}") from None
+    return {"sync_model": sha256(model_path(config.sync.model))}
 
 
 def track_mesh(frames, first_rois: list[Roi], mesh: FaceMesh, min_presence: float):
@@ -114,7 +123,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     mouth = mouth_opening(points.astype(np.float64))
     angles = head_angles(points)
     samples, rate = read_wav(crop.path("audio"))
-    sync, lags, curve = measure(samples, rate, mouth, fps, config.sync, valid=measured)
+    sync, lags, curve = measure(samples, rate, points, fps, config.sync, _sync_model(config.sync.model), measured)
     if sync.flag and config.sync.action == "drop":
         raise ItemError(sync.flag, f"{crop.path('audio')}: {sync.message} (sync.action = \"drop\")")
 

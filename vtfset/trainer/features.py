@@ -18,27 +18,13 @@ import math
 import numpy as np
 import torch
 
+from vtfset.media import mel as mel_scale
 from vtfset.trainer.config import FeatureConfig
 
 
 def mel_filterbank(config: FeatureConfig) -> torch.Tensor:
-    """n_mels x (n_fft / 2 + 1) triangular filters, equally spaced on the HTK mel scale, each
-    normalised to unit area (Slaney's normalisation) so the bands' energies are comparable."""
-    def hz_to_mel(hz: np.ndarray) -> np.ndarray:
-        return 2595.0 * np.log10(1.0 + hz / 700.0)
-
-    def mel_to_hz(mel: np.ndarray) -> np.ndarray:
-        return 700.0 * (10.0 ** (mel / 2595.0) - 1.0)
-
-    bins = config.n_fft // 2 + 1
-    frequencies = np.linspace(0.0, config.sample_rate / 2, bins)
-    edges = mel_to_hz(np.linspace(hz_to_mel(np.array(config.f_min)), hz_to_mel(np.array(config.f_max)),
-                                  config.n_mels + 2))
-    lower, centre, upper = edges[:-2, None], edges[1:-1, None], edges[2:, None]
-    rising = (frequencies[None] - lower) / (centre - lower)
-    falling = (upper - frequencies[None]) / (upper - centre)
-    filters = np.maximum(0.0, np.minimum(rising, falling))
-    filters *= (2.0 / (upper - lower))
+    """n_mels x (n_fft / 2 + 1) triangular filters (vtfset.media.mel's, as a tensor)."""
+    filters = mel_scale.mel_filterbank(config.n_mels, config.n_fft, config.sample_rate, config.f_min, config.f_max)
     return torch.from_numpy(filters.astype(np.float32))
 
 
