@@ -9,6 +9,7 @@ import av
 import numpy as np
 
 from vtfset.media.audio import mux_audio
+from vtfset.media.sync_training import shifted as audio_shifted
 
 
 def read_audio(path: Path) -> tuple[np.ndarray, int]:
@@ -35,11 +36,9 @@ def remux(video: Path, samples: np.ndarray, rate: int, out: Path) -> Path:
 
 
 def shifted(video: Path, seconds: float, out: Path) -> Path:
-    """The audio `seconds` later than the video (silence in front, the tail cut)."""
+    """The audio `seconds` later than the video (earlier when negative), silence filling the gap."""
     samples, rate = read_audio(video)
-    k = int(round(seconds * rate))
-    late = np.concatenate([np.zeros(k, np.float32), samples[:len(samples) - k]])
-    return remux(video, late, rate, out)
+    return remux(video, audio_shifted(samples, rate, seconds), rate, out)
 
 
 def replaced(video: Path, other: Path, out: Path) -> Path:
@@ -49,3 +48,24 @@ def replaced(video: Path, other: Path, out: Path) -> Path:
     assert other_rate == rate, (other, other_rate, rate)
     voice = np.concatenate([voice, np.zeros(max(0, len(samples) - len(voice)), np.float32)])[:len(samples)]
     return remux(video, voice, rate, out)
+
+
+def still(video: Path, out: Path) -> Path:
+    """`video`'s first frame held for as many frames as it has, over its own audio: a photograph
+    over speech (the mouth never moves)."""
+    samples, rate = read_audio(video)
+    with av.open(str(video)) as src:
+        vin = src.streams.video[0]
+        frames = [f for f in src.decode(vin)]
+        first, rate_v = frames[0].to_ndarray(format="rgb24"), vin.average_rate
+    with av.open(str(out), "w") as dst:
+        vout = dst.add_stream("libx264", rate=rate_v)
+        vout.width, vout.height, vout.pix_fmt = first.shape[1], first.shape[0], "yuv420p"
+        aout = dst.add_stream("aac", rate=rate, layout="mono")
+        for _ in frames:
+            for packet in vout.encode(av.VideoFrame.from_ndarray(first, format="rgb24")):
+                dst.mux(packet)
+        for packet in vout.encode():
+            dst.mux(packet)
+        mux_audio(dst, aout, samples.astype(np.float32))
+    return out

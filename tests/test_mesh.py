@@ -1,6 +1,7 @@
 """The mesh and agree stages on a small synthetic corpus (vtfset synth: a talking stand-in head whose
-jaw follows its audio, 70 ms late by design), with the same video's audio shifted by 200 ms and
-replaced by another utterance's."""
+jaw follows its audio, 70 ms late by design), with the same video's audio 200 ms late, 200 ms early,
+replaced by another utterance's, and under a still photograph of its first frame: the injected
+defects the sync flags must catch."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sync_fixtures import replaced, shifted
+from sync_fixtures import replaced, shifted, still
 from vtfset.cli import main
 from vtfset.config import PipelineConfig
 from vtfset.face.mesh import MODEL_ENV, FaceMesh, MeshUnavailable
@@ -33,11 +34,12 @@ min_clip_s = 1.0
 [crop]
 preset = "ultrafast"
 [sync]
-model = "synthetic"
+model = "synthetic"  # and its thresholds, as pipelines/demo.toml
+min_correlation = 0.45
+min_confidence = 1.5
 action = "{action}"
 """
 FPS = 30.0
-SYNTH_LAG_FRAMES = 0.07 * FPS  # docs/synth.md: the mouth follows the audio 70 ms late
 A, B = "synth-s001-u01", "synth-s001-u02"
 CROP, MESH = crop.OUTPUTS["arrays"].name, mesh.OUTPUTS["mesh"].name
 
@@ -57,9 +59,12 @@ def corpus(tmp_path_factory):
                                               seed=44))
     videos = root / "synth" / "videos"
     shifted(videos / f"{A}.mp4", 0.2, root / "shifted.mp4")
+    shifted(videos / f"{A}.mp4", -0.2, root / "early.mp4")
+    still(videos / f"{A}.mp4", root / "still.mp4")
     replaced(videos / f"{A}.mp4", videos / f"{B}.mp4", root / "replaced.mp4")
     rows = [Video(A, str(videos / f"{A}.mp4"), "s1"), Video(B, str(videos / f"{B}.mp4"), "s1"),
             Video("shifted", str(root / "shifted.mp4"), "s2"), Video("replaced", str(root / "replaced.mp4"), "s3"),
+            Video("early", str(root / "early.mp4"), "s5"), Video("still", str(root / "still.mp4"), "s6"),
             Video("short", str(videos / f"{A}.mp4"), "s4", start=0.0, end=0.6)]  # shorter than a clip
     write_manifest_csv(root / "manifest.csv", rows)
     assert _run(root, "keep", "agree") == 0
@@ -123,10 +128,15 @@ def test_the_mouth_and_head_pose_follow_the_ground_truth(corpus):
 def test_in_sync_shifted_and_replaced_audio(corpus):
     _, ws = corpus
     ok, late, other = (_result(ws, "mesh", v)["sync"] for v in (A, "shifted", "replaced"))
-    assert ok["flag"] is None and abs(ok["lag_frames"] - SYNTH_LAG_FRAMES) < 1.0, ok
+    # The synthetic sync model learned the corpus's own alignment (its mouth 70 ms after the sound) as
+    # in sync, so an in-sync clip reads within a frame of 0 (issue 23's figure).
+    assert ok["flag"] is None and abs(ok["lag_frames"]) < 1.0, ok
     assert late["flag"] == "av_offset", late
     assert abs((ok["lag_frames"] - late["lag_frames"]) - 0.2 * FPS) < 1.0, (ok, late)  # within one frame
     assert other["flag"] == "no_av_sync", other
+    early, photo = (_result(ws, "mesh", v)["sync"] for v in ("early", "still"))
+    assert early["flag"] == "av_offset" and abs((early["lag_frames"] - ok["lag_frames"]) - 0.2 * FPS) < 1.0, early
+    assert photo["flag"] == "no_av_sync", photo  # a photograph over speech
     assert _result(ws, "mesh", "replaced")["flags"] == ["no_av_sync"]
 
 
@@ -179,7 +189,7 @@ def test_status_counts_a_video_without_clips_and_why(corpus, capsys):
     capsys.readouterr()
     assert main(["status", str(root / "work"), "--json"]) == 0
     track = json.loads(capsys.readouterr().out)["stages"]["track"]
-    assert track["done"] == 5 and track["empty"] == 1 and track["empty_reasons"] == [["no_clips: short_run", 1]]
+    assert track["done"] == 7 and track["empty"] == 1 and track["empty_reasons"] == [["no_clips: short_run", 1]]
     assert main(["status", str(root / "work")]) == 0
     assert "1 done with nothing to show: no_clips: short_run" in capsys.readouterr().out
 
@@ -188,7 +198,8 @@ def test_drop_turns_flags_into_failures_with_reasons(corpus):
     root, ws = corpus
     assert _run(root, "drop", "mesh") == 0
     failed = {p.stem: json.loads(p.read_text())["reason"] for p in (root / "work" / "mesh" / "_failed").glob("*.json")}
-    assert failed == {_clip(ws, "shifted"): "av_offset", _clip(ws, "replaced"): "no_av_sync"}
+    assert failed == {_clip(ws, "shifted"): "av_offset", _clip(ws, "replaced"): "no_av_sync",
+                      _clip(ws, "early"): "av_offset", _clip(ws, "still"): "no_av_sync"}
 
 
 def test_dataset_stats_carry_the_sync_and_agreement_medians():

@@ -363,6 +363,31 @@ def cmd_qa_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_qa_calibrate(args: argparse.Namespace) -> int:
+    from .qa.calibrate import calibrate, format_report, fragment
+
+    if not 50 <= args.percentile < 100:
+        raise CliError(f"--percentile {args.percentile}: expected 50 <= p < 100")
+    if args.out and Path(args.out).exists() and not args.force:
+        raise CliError(f"{args.out} exists: choose another --out, or --force to replace it")
+    config = load_workspace(args.workdir)[1]
+    records = {item: result.result for item, result in finished(args.workdir, "render").items()}
+    if not records:
+        raise CliError(f"{args.workdir}: no rendered clips to calibrate on (run the recipe through its render stage)")
+    report = calibrate(records, config, args.percentile)
+    text = fragment(report, args.workdir)
+    if args.json:
+        print(dumps(report))
+    else:
+        print(format_report(report) + "\n\n" + text, end="")
+    if args.out:
+        partial = Path(str(args.out) + ".partial")
+        partial.write_text(text, encoding="utf-8")
+        partial.replace(args.out)
+        _say(f"{args.out}: the suggested thresholds (paste them into your recipe)")
+    return 0
+
+
 def cmd_qa_sync_model(args: argparse.Namespace) -> int:
     from .media.sync import SyncModelError
     from .media.sync_training import distributions, fit, leave_one_out, summary, workspace_clips
@@ -499,6 +524,14 @@ def build_parser() -> argparse.ArgumentParser:
     qe.add_argument("--out", default=None, help="JSON file (default W/qa/export.json)")
     qe.set_defaults(fn=cmd_qa_export)
 
+    qc = qa.add_parser("calibrate", help="every QA metric's distribution and flag rate, and thresholds to paste")
+    qc.add_argument("workdir")
+    qc.add_argument("--percentile", type=float, default=95.0, help="suggested thresholds at this percentile of "
+                    "the clips (100 minus it where lower is worse)")
+    qc.add_argument("--out", default=None, help="also write the recipe fragment to this file")
+    qc.add_argument("--force", action="store_true", help="replace an existing --out")
+    qc.add_argument("--json", action="store_true", help="the report as JSON")
+    qc.set_defaults(fn=cmd_qa_calibrate)
     qm = qa.add_parser("sync-model", help="check the sync model on finished clips (leave-one-out), and train one")
     qm.add_argument("--workdir", action="append", required=True, help="a workspace with finished mesh clips (repeat)")
     qm.add_argument("--out", default=None, help="write a model trained on every clip (for sync.model)")
