@@ -123,3 +123,30 @@ def test_a_changed_smoothing_weight_reruns_smooth_and_what_follows_only(built, t
     meta = next(iter_samples(dataset_of(work)))["json"]
     assert set(meta["fingerprints"]) == {"crop", "encode", "smooth", "identity", "review"}
     assert json.dumps(meta["pack"]).count("sha256") == 1
+
+
+def test_qa_calibrate_reports_every_metric_and_writes_a_fragment_the_recipe_accepts(built, tmp_path, capsys):
+    import tomllib
+
+    from vtfset.config import load_config
+    from vtfset.qa.calibrate import THRESHOLDS
+
+    root, _ = built
+    out = tmp_path / "thresholds.toml"
+    capsys.readouterr()
+    assert main(["qa", "calibrate", str(root / "w"), "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    for t in THRESHOLDS:
+        assert t.metric in printed
+    fragment = tomllib.loads(out.read_text())
+    assert set(fragment) >= {"render", "sync", "agree"} and "landmark_error" in fragment["render"]["thresholds"]
+    recipe = tmp_path / "recipe.toml"
+    recipe.write_text('name = "calibrated"\n' + out.read_text())
+    config = load_config(recipe)  # every suggested key is a real one, in range
+    assert config.render.thresholds.landmark_error == fragment["render"]["thresholds"]["landmark_error"]
+    assert main(["qa", "calibrate", str(root / "w"), "--out", str(out)]) == 2  # never overwritten unasked
+    assert "exists" in capsys.readouterr().err
+    assert main(["qa", "calibrate", str(root / "w"), "--json", "--percentile", "99"]) == 0
+    strict = json.loads(capsys.readouterr().out)["suggested"]
+    assert strict["render.thresholds.jitter"] >= fragment["render"]["thresholds"]["jitter"]
+    assert strict["sync.min_confidence"] <= fragment["sync"]["min_confidence"]  # lower is worse: a lower bar

@@ -213,3 +213,11 @@ def test_dataset_stats_carry_the_sync_and_agreement_medians():
              "splits": {}, "qa": {"verdicts": {}, "flags": {}}, "histograms": {},
              "checks": {"sync_lag_ms_median": 64.0, "encoder_jaw_r_median": 0.87, "encoder_pitch_r_median": None}}
     assert "sync_lag_ms 64, encoder_jaw_r 0.87." in to_markdown(stats)
+
+
+def test_qa_calibrate_on_a_workspace_without_renders_is_one_line(corpus, capsys):
+    root, _ = corpus
+    capsys.readouterr()
+    assert main(["qa", "calibrate", str(root / "work")]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "no rendered clips" in err, err

@@ -154,8 +154,9 @@ class SyncConfig:
 class AgreeConfig:
     """The encoder against Face Mesh: jaw vs mouth opening, yaw/pitch vs the mesh's head pose (the agree stage)."""
 
-    min_jaw_correlation: float = setting(0.5, "the smoothed jaw's correlation with the mesh's mouth opening below which "
-                                           "the clip is flagged encoder_jaw_disagrees", min=-1.0, max=1.0)
+    min_jaw_correlation: float = setting(0.3, "the shipped jaw's correlation with the mesh's mouth opening below which "
+                                              "the clip is flagged encoder_jaw_disagrees (21 real clips: p10 0.33, "
+                                              "median 0.79; a frozen jaw reads 0)", min=-1.0, max=1.0)
     min_yaw_correlation: float = setting(0.5, "yaw's correlation with the mesh's head pose below which the clip is "
                                            "flagged encoder_pose_disagrees", min=-1.0, max=1.0)
     min_pitch_correlation: float = setting(0.2, "the same for pitch, lower because the mesh's pitch rests on its depth "

@@ -55,7 +55,7 @@ ASSETS = Path(__file__).resolve().parent.parent / "assets"
 # "real", trained on the real calibration clips, for video of people; "synthetic", trained on the
 # synthetic corpus, whose stand-in head's lips move by a law of their own (the demo recipe's).
 BUNDLED = {
-    "real": (ASSETS / "sync_cca_real_v1.npz", "26dc356863c973329c2a173643c8b2e54000517c417000411cbe20b11add0f99"),
+    "real": (ASSETS / "sync_cca_real_v1.npz", "48fa1bd7e6788d8cac8cb7a5bb5e972423bad0c4832128b432df5b9d6c5162be"),
     "synthetic": (ASSETS / "sync_cca_synthetic_v1.npz", "40e621f0a0632e851dcd0141d53f07d44664d9cb4b32b28836be7faaf300b693"),
 }
 

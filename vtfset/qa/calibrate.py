@@ -55,13 +55,15 @@ def calibrate(records: dict[str, dict], config, percentile: float = 95.0) -> dic
         values = [r["metrics"].get(t.metric) for r in records.values()]
         values = np.array([abs(v) if t.absolute else v for v in values if v is not None], dtype=np.float64)
         current = _current(config, t.key)
-        row = {"key": t.key, "flag": t.flag, "worse": t.worse, "clips": int(len(values)), "threshold": current}
+        row = {"key": t.key, "flag": t.flag, "worse": t.worse, "clips": int(len(values)), "threshold": current,
+               "threshold_in_metric_units": current * t.scale}
         if len(values):
             row.update({f"p{p}": round(float(np.percentile(values, p)), 4) for p in PERCENTILES})
             past = values > current * t.scale if t.worse == "above" else values < current * t.scale
             row["past_threshold"] = round(float(past.mean()), 3)
-            at = np.percentile(values, percentile if t.worse == "above" else 100 - percentile) / t.scale
-            suggestions[t.key] = float(f"{at:.3g}")
+            if values.max() > values.min():  # every clip alike (all 0, say) gives no threshold to set
+                at = np.percentile(values, percentile if t.worse == "above" else 100 - percentile) / t.scale
+                suggestions[t.key] = float(f"{at:.3g}")
         metrics[t.metric] = row
     flags: dict[str, int] = {}
     for record in records.values():
@@ -94,7 +96,8 @@ def format_report(report: dict) -> str:
             lines.append(f"{metric:<20} {0:>5}  (not measured on any clip)")
             continue
         lines.append(f"{metric:<20} {row['clips']:>5} " + " ".join(f"{row['p' + str(p)]:>8.4g}" for p in PERCENTILES) +
-                     f" {row['threshold']:>10.4g} {row['past_threshold']:>8.0%}  {row['flag']}")
+                     f" {row['threshold_in_metric_units']:>10.4g} {row['past_threshold']:>8.0%}  {row['flag']}")
+    lines.append("(the threshold in the metric's units; a metric equal on every clip gets no suggestion)")
     lines.append("")
     lines.append("flags raised: " + (", ".join(f"{f} {v['clips']}/{report['clips']} ({v['share']:.0%})"
                                              for f, v in report["flags"].items()) or "none"))
