@@ -392,12 +392,9 @@ def cmd_qa_sync_model(args: argparse.Namespace) -> int:
     from .media.sync import SyncModelError
     from .media.sync_training import distributions, fit, leave_one_out, summary, workspace_clips
 
-    for workdir in args.workdir:
-        if not Workspace(workdir).snapshot_path.is_file():
-            raise CliError(f"{workdir}: not a workspace (no workspace.json)")
     if args.out and Path(args.out).exists() and not args.force:
         raise CliError(f"{args.out} exists: choose another --out, or --force to replace it")
-    config = load_workspace(args.workdir[0])[1]
+    config = [load_workspace(workdir)[1] for workdir in args.workdir][0]  # each one's own check, first one's config
     clips = workspace_clips(args.workdir)
     _say(f"{len(clips)} clip(s) with a finished mesh in {', '.join(args.workdir)}")
     try:
