@@ -16,24 +16,6 @@ from vtfset.media.audio import mux_audio
 from vtfset.synth.astronaut import FACE_SIDE, AstronautVideo, _camera, audio, frame_at
 
 
-def shake_path(n: int, seed: int, step: float, jerk: float, max_step: float) -> np.ndarray:
-    """N x 2 camera offsets: a random walk (std `step` px a frame) pulled back to the centre, with
-    a jerk of `jerk` px in a random direction on about one frame in ten, each step at most `max_step`."""
-    rng = np.random.default_rng(seed)
-    pos, out = np.zeros(2), []
-    for _ in range(n):
-        move = rng.normal(0, step, 2) - 0.15 * pos
-        if rng.random() < 0.1:
-            angle = rng.uniform(0, 2 * np.pi)
-            move += jerk * np.array([np.cos(angle), np.sin(angle)])
-        length = np.linalg.norm(move)
-        if length > max_step:
-            move *= max_step / length
-        pos = pos + move
-        out.append(pos.copy())
-    return np.asarray(out)
-
-
 def write_shaky(path: Path, spec: AstronautVideo, shake: np.ndarray | None) -> np.ndarray:
     """Write the video (H.264 + AAC) and return the face's true centre per frame (source pixels)."""
     photo = data.astronaut()

@@ -10,14 +10,7 @@ import numpy as np
 
 from vtfset.media.audio import mux_audio
 from vtfset.media.sync_training import shifted as audio_shifted
-
-
-def read_audio(path: Path) -> tuple[np.ndarray, int]:
-    """A video's audio as mono float32 and its rate."""
-    with av.open(str(path)) as c:
-        stream = c.streams.audio[0]
-        chunks = [f.to_ndarray().reshape(-1) for f in c.decode(stream)]
-        return np.concatenate(chunks).astype(np.float32), stream.rate
+from vtfset.qa.defects import inject, read_audio, read_video, write_video
 
 
 def remux(video: Path, samples: np.ndarray, rate: int, out: Path) -> Path:
@@ -53,19 +46,4 @@ def replaced(video: Path, other: Path, out: Path) -> Path:
 def still(video: Path, out: Path) -> Path:
     """`video`'s first frame held for as many frames as it has, over its own audio: a photograph
     over speech (the mouth never moves)."""
-    samples, rate = read_audio(video)
-    with av.open(str(video)) as src:
-        vin = src.streams.video[0]
-        frames = [f for f in src.decode(vin)]
-        first, rate_v = frames[0].to_ndarray(format="rgb24"), vin.average_rate
-    with av.open(str(out), "w") as dst:
-        vout = dst.add_stream("libx264", rate=rate_v)
-        vout.width, vout.height, vout.pix_fmt = first.shape[1], first.shape[0], "yuv420p"
-        aout = dst.add_stream("aac", rate=rate, layout="mono")
-        for _ in frames:
-            for packet in vout.encode(av.VideoFrame.from_ndarray(first, format="rgb24")):
-                dst.mux(packet)
-        for packet in vout.encode():
-            dst.mux(packet)
-        mux_audio(dst, aout, samples.astype(np.float32))
-    return out
+    return write_video(out, inject(read_video(video), "still"))

@@ -8,11 +8,12 @@ import cv2
 import numpy as np
 import pytest
 
-from shake_fixtures import shake_path, write_shaky
+from shake_fixtures import write_shaky
 from vtfset.cli import main
 from vtfset.geometry import apply_transforms
 from vtfset.manifest import Video, write_manifest_csv
 from vtfset.media.motion import CameraMotion, follow_smooth, off_line
+from vtfset.qa.defects import shake_path
 from vtfset.stages import crop
 from vtfset.synth.astronaut import AstronautVideo
 from vtfset.workspace import Workspace

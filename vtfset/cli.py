@@ -363,6 +363,19 @@ def cmd_qa_export(args: argparse.Namespace) -> int:
     return 0
 
 
+def _early_records(workdir: str) -> dict[str, dict]:
+    """Each cropped clip's figures and flags from the stages run so far (track to agree)."""
+    from .qa.upstream import upstream_record
+
+    config = load_workspace(workdir)[1]
+    ran = {s.name for s in recipe_stages(config)}
+    results = {name: finished(workdir, name) if name in ran else {} for name in ("mesh", "fit", "agree")}
+    clips = {c["id"]: c for r in finished(workdir, "track").values() for c in r.result.get("clips", [])}
+    return {clip: upstream_record(clips.get(clip, {}), crop.result,
+                                  *(results[n][clip].result if clip in results[n] else {} for n in ("mesh", "fit", "agree")))
+            for clip, crop in finished(workdir, "crop").items()}
+
+
 def cmd_qa_calibrate(args: argparse.Namespace) -> int:
     from .qa.calibrate import calibrate, format_report, fragment
 
@@ -371,9 +384,12 @@ def cmd_qa_calibrate(args: argparse.Namespace) -> int:
     if args.out and Path(args.out).exists() and not args.force:
         raise CliError(f"{args.out} exists: choose another --out, or --force to replace it")
     config = load_workspace(args.workdir)[1]
-    records = {item: result.result for item, result in finished(args.workdir, "render").items()}
+    records = _early_records(args.workdir) if args.early else \
+        {item: result.result for item, result in finished(args.workdir, "render").items()}
     if not records:
-        raise CliError(f"{args.workdir}: no rendered clips to calibrate on (run the recipe through its render stage)")
+        raise CliError(f"{args.workdir}: no rendered clips to calibrate on (run the recipe through its render stage, "
+                       "or --early for the figures of the stages run so far)" if not args.early else
+                       f"{args.workdir}: no cropped clips to calibrate on (run the recipe through its crop stage)")
     report = calibrate(records, config, args.percentile)
     text = fragment(report, args.workdir)
     if args.json:
@@ -386,6 +402,51 @@ def cmd_qa_calibrate(args: argparse.Namespace) -> int:
         partial.replace(args.out)
         _say(f"{args.out}: the suggested thresholds (paste them into your recipe)")
     return 0
+
+
+def cmd_qa_defects(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    import av
+
+    from .manifest import write_manifest_csv
+    from .qa.defects import KINDS, NEEDS_FACES, faces, inject, read_video, write_video
+
+    kinds = args.kind or list(KINDS)
+    unknown = [k for k in kinds if k not in KINDS]
+    if unknown:
+        raise CliError(f"--kind {', '.join(unknown)}: expected one of {', '.join(KINDS)}")
+    videos = load_manifest(args.manifest)
+    out = Path(args.out)
+    for kind in kinds:
+        if (out / kind / "manifest.csv").exists() and not args.force:
+            raise CliError(f"{out / kind / 'manifest.csv'} exists: choose another --out, or --force to replace it")
+    written: dict[str, list] = {k: [] for k in kinds}
+    failed = 0
+    for video in videos:
+        try:
+            source = read_video(video.path)
+            located = faces(source.frames) if set(kinds) & set(NEEDS_FACES) else None
+        except (OSError, ValueError, av.error.FFmpegError) as e:
+            _say(f"{video.video_id}: skipped ({e})")
+            failed += 1
+            continue
+        for kind in kinds:
+            (out / kind).mkdir(parents=True, exist_ok=True)
+            target = out / kind / f"{video.video_id}.mp4"
+            try:
+                write_video(target, inject(source, kind, seed=len(written[kind]), located=located))
+            except ValueError as e:
+                _say(f"{video.video_id}: no {kind} defect ({e})")
+                failed += 1
+                continue
+            written[kind].append(replace(video, path=str(target.resolve()), start=None, end=None))
+        _say(f"{video.video_id}: {', '.join(kinds)}")
+    for kind, rows in written.items():
+        if rows:
+            write_manifest_csv(out / kind / "manifest.csv", rows)
+            _say(f"{out / kind / 'manifest.csv'}: {len(rows)} video(s) with {kind}")
+    return 1 if failed else 0
 
 
 def cmd_qa_sync_model(args: argparse.Namespace) -> int:
@@ -528,7 +589,17 @@ def build_parser() -> argparse.ArgumentParser:
     qc.add_argument("--out", default=None, help="also write the recipe fragment to this file")
     qc.add_argument("--force", action="store_true", help="replace an existing --out")
     qc.add_argument("--json", action="store_true", help="the report as JSON")
+    qc.add_argument("--early", action="store_true", help="a workspace not rendered (a defect corpus run to its crop "
+                    "or mesh stage): the figures and flags of the stages run so far")
     qc.set_defaults(fn=cmd_qa_calibrate)
+    qd = qa.add_parser("defects", help="copies of a manifest's videos, each with one injected defect, to check "
+                       "that the flags catch them")
+    qd.add_argument("--manifest", required=True)
+    qd.add_argument("--out", required=True, help="folder: OUT/KIND/VIDEO.mp4 and OUT/KIND/manifest.csv")
+    qd.add_argument("--kind", action="append", default=None, help="a defect (repeat; default all: blur, frozen, "
+                    "shake, occluded_mouth, second_face, still)")
+    qd.add_argument("--force", action="store_true", help="replace existing manifests")
+    qd.set_defaults(fn=cmd_qa_defects)
     qm = qa.add_parser("sync-model", help="check the sync model on finished clips (leave-one-out), and train one")
     qm.add_argument("--workdir", action="append", required=True, help="a workspace with finished mesh clips (repeat)")
     qm.add_argument("--out", default=None, help="write a model trained on every clip (for sync.model)")

@@ -85,6 +85,13 @@ class TrackConfig:
                                      "interpolated between detections (vtfset/media/motion.py)")
     min_clip_s: float = setting(2.0, "shortest clip (the paper's sentences)", min=0.1, max=600.0)
     max_clip_s: float = setting(20.0, "longest clip; longer runs are split evenly", min=0.1, max=600.0)
+    second_face_ratio: float = setting(0.4, "another face at least this x the clip's face side, on the same detector "
+                                            "frame, counts as a second face", min=0.0, max=10.0)
+    max_second_face_share: float = setting(0.2, "share of the clip's detector frames with a second face above which "
+                                                "the clip is flagged second_face", min=0.0, max=1.0)
+    max_camera_shake: float = setting(0.03, "camera path's mean second difference over the clip's source frames, in "
+                                            "face sizes, above which the clip is flagged camera_shake", min=0.0,
+                                      max=10.0)
 
     def _check(self, where: str) -> None:
         if self.max_clip_s < self.min_clip_s:
@@ -107,6 +114,15 @@ class CropConfig:
     crf: int = setting(18, "H.264 quality of the crop video (lower is better)", min=0, max=51)
     preset: str = setting("veryfast", "x264 speed preset", choices=("ultrafast", "superfast", "veryfast", "faster",
                                                                   "fast", "medium", "slow"))
+    blur_face_px: int = setting(96, "the face is scaled to this side before its blur is measured, so blur is judged "
+                                    "in face sizes", min=16, max=1024)
+    blur_every: int = setting(10, "measure the blur on every n-th source frame of the clip", min=1, max=1000)
+    max_blur: float = setting(0.65, "median blur of the face (Crete et al., 0 sharp to 1 blurred) above which the "
+                                    "clip is flagged blurred_face", min=0.0, max=1.0)
+    frozen_change: float = setting(0.3, "mean grey-level change of the face between source frames below which the "
+                                        "picture counts as frozen", min=0.0, max=255.0)
+    max_frozen_s: float = setting(0.25, "longest frozen span (seconds of source time) above which the clip is "
+                                        "flagged frozen_picture", min=0.0, max=600.0)
 
 
 @dataclass(frozen=True)
@@ -121,6 +137,10 @@ class MeshConfig:
                                             "have no face by Face Mesh", min=0.0, max=1.0)
     threads: int = setting(1, "LiteRT threads per worker (one 192x192 face is ~2 ms on one core)", min=1, max=64,
                         speed=True)
+    mouth_detail_every: int = setting(5, "measure the mouth's detail on every n-th crop frame", min=1, max=1000)
+    min_mouth_detail: float = setting(0.8, "the mouth's mean edge strength over the face's, below which the clip is "
+                                           "flagged mouth_occluded (an open mouth's lips and teeth have more edges "
+                                           "than the face on average: 1.2-2.2 on 21 real clips)", min=0.0, max=100.0)
 
 
 # Sync thresholds, from the leave-one-out check on the real calibration clips (docs/qa-guide.md,

@@ -190,6 +190,32 @@ def mouth_opening(points: np.ndarray) -> np.ndarray:
     return lips / np.maximum(eyes, 1e-6)
 
 
+MOUTH_BOX = (61, 291, 0, 17)  # mouth corners (x), upper lip's top and lower lip's bottom (y)
+FACE_BOX = (234, 454, 10, 152)  # cheeks (x), forehead's top and chin (y)
+
+
+def mouth_detail(grey: np.ndarray, points: np.ndarray) -> float | None:
+    """One frame's mean gradient strength (Sobel) in the mouth's box over that in the face's box.
+
+    Lips, their corners and the teeth are the lower face's strongest edges, so the mouth reads
+    above the face's average; a hand, a microphone or a blur over the mouth reads below it. None
+    when either box is empty (the mesh off the picture)."""
+    grey = grey.astype(np.float32)
+    strength = np.hypot(cv2.Sobel(grey, cv2.CV_32F, 1, 0), cv2.Sobel(grey, cv2.CV_32F, 0, 1))
+
+    def box(left: int, right: int, top: int, bottom: int, margin_x: float, margin_y: float) -> np.ndarray:
+        x0, x1, y0, y1 = points[left, 0], points[right, 0], points[top, 1], points[bottom, 1]
+        mx, my = margin_x * (x1 - x0), margin_y * (y1 - y0)
+        h, w = strength.shape
+        return strength[int(np.clip(y0 - my, 0, h)):int(np.clip(y1 + my, 0, h)),
+                        int(np.clip(x0 - mx, 0, w)):int(np.clip(x1 + mx, 0, w))]
+
+    mouth, face = box(*MOUTH_BOX, 0.1, 0.15), box(*FACE_BOX, 0.0, 0.0)
+    if not mouth.size or not face.size or face.mean() <= 0:
+        return None
+    return float(mouth.mean() / face.mean())
+
+
 # The inner lips' contour, in order around the mouth (MediaPipe's FACEMESH_LIPS inner ring).
 INNER_LIP_RING = (78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308, 324, 318, 402, 317, 14, 87, 178, 88, 95)
 LIP_SHAPE = ("inner_height", "outer_height", "outer_width", "inner_width", "jaw_drop", "upper_lip_raise",

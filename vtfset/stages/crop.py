@@ -25,12 +25,14 @@ from ..geometry import apply_transforms, crop_transforms, deca_squares
 from ..media.audio import AudioError, read_span, sample_range, write_wav
 from ..media.decode import DecodeError, frames_at_rate, to_rgb
 from ..media.motion import follow_smooth
+from ..media.quality import FrozenSpan, blur
 from ..media.warp import warp, warp_yuv420, yuv420_planes
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
 from . import track
 
-VERSION = "5"  # 2: repeated frames and padded audio checked; 3: `detected` mask; 4: smoothing follows shake;
-# 5: 4:2:0 sources warped in YUV
+VERSION = "6"  # 2: repeated frames and padded audio checked; 3: `detected` mask; 4: smoothing follows shake;
+# 5: 4:2:0 sources warped in YUV; 6: the face's blur and frozen spans, and their flags
+BLUR_FLAG, FROZEN_FLAG = "blurred_face", "frozen_picture"
 OUTPUTS = {
     "video": File("crop.mp4", "video/mp4"),
     "arrays": File("crop.npz", "npz"),
@@ -60,9 +62,17 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
         # least CPU per frame: 3.6 ms against 5.8 with x264's own threads; media/decode.py).
         stream.options = {"crf": str(cfg.crf), "preset": cfg.preset, "threads": "1"}
         written, times, repeated, shown = 0, [], 0, None
+        frozen, blurs, distinct = FrozenSpan(cfg.frozen_change), [], 0
         try:
             for gf in frames_at_rate(path, fps, origin, a, b, threads=budget.threads):
-                repeated += gf.frame is shown
+                if gf.frame is shown:
+                    repeated += 1
+                else:
+                    grey = _grey(gf.frame)
+                    frozen.update(grey, boxes[gf.index - a], gf.source_time)
+                    if distinct % cfg.blur_every == 0:
+                        blurs.append(blur(grey, boxes[gf.index - a], cfg.blur_face_px))
+                    distinct += 1
                 shown = gf.frame
                 out_frame = _crop_frame(gf.frame, m[gf.index - a], size, cfg.interpolation)
                 if written == 0:
@@ -101,10 +111,22 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     np.savez(out / OUTPUTS["arrays"].name, transform=m.astype(np.float64), landmarks=apply_transforms(m, marks).astype(np.float32),
              box=boxes.astype(np.float32), frame_index=np.arange(a, b, dtype=np.int32),
              time=np.asarray(times, dtype=np.float64), detected=detected.astype(bool))
+    face_blur = float(np.median(blurs)) if blurs else None
+    flags = [f for f, bad in ((BLUR_FLAG, face_blur is not None and face_blur > cfg.max_blur),
+                              (FROZEN_FLAG, frozen.longest_s > cfg.max_frozen_s)) if bad]
     return {"frames": written, "start_frame": a, "stop_frame": b, "start_s": origin + a / fps,
+            "blur": None if face_blur is None else round(face_blur, 4), "frozen_s": round(frozen.longest_s, 3),
+            "flags": flags,
             "seconds": written / fps, "fps": fps, "size": size, "audio_samples": g1 - g0, "repeated_frames": repeated,
             "audio_padded_samples": padded, "sample_rate": media.sample_rate,
             "crop_side_px": [round(float(square[:, 2].min()), 2), round(float(square[:, 2].max()), 2)]}
+
+
+def _grey(frame: av.VideoFrame) -> np.ndarray:
+    """The upright frame's luma."""
+    grey = frame.to_ndarray(format="gray")
+    turns = round(frame.rotation / 90) % 4
+    return np.ascontiguousarray(np.rot90(grey, k=turns)) if turns else grey
 
 
 def _crop_frame(frame: av.VideoFrame, m: np.ndarray, size: int, interpolation: str) -> av.VideoFrame:

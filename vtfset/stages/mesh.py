@@ -9,6 +9,9 @@ frame before (MediaPipe's own tracking), and a frame whose face presence falls b
 over the outer eye corners), a geometric head-pose proxy, and how far the five points are from the
 mesh's on frames the detector saw and on frames it did not.
 
+On every `mesh.mouth_detail_every`-th frame the mouth's edge strength is compared with the face's
+(`mouth_detail`): a covered mouth reads far below an open one and is flagged `mouth_occluded`.
+
 The lips' shape is related to the audio by the sync model (a CCA learned on real in-sync clips,
 vtfset/media/sync.py) at every lag in +-`sync.max_lag_s`: best lag, its peak and a confidence. A clip with no sync (a voice-over,
 another speaker, the wrong audio) or a lag beyond `sync.max_offset_s` is flagged, and dropped
@@ -28,14 +31,16 @@ from pathlib import Path
 import av
 import numpy as np
 
-from ..face.mesh import FaceMesh, MeshUnavailable, Roi, head_angles, mouth_opening, roi_from_five, roi_from_landmarks
+from ..face.mesh import (FaceMesh, MeshUnavailable, Roi, head_angles, mouth_detail, mouth_opening, roi_from_five,
+                         roi_from_landmarks)
 from ..media.audio import read_wav
 from ..media.decode import codec_threads
 from ..media.sync import SyncModel, SyncModelError, envelope, measure, model_path, sha256
 from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage, StageRefused
 from . import track
 
-VERSION = "2"  # 2: sync by the learned lips-audio model
+VERSION = "3"  # 2: sync by the learned lips-audio model; 3: the mouth's detail (an occluded mouth)
+OCCLUDED_FLAG = "mouth_occluded"
 OUTPUTS = {"mesh": File("mesh.npz", "npz")}
 NO_MESH = "no_face_mesh"
 # The mesh points nearest the detector's five (eye centres, nose tip, mouth corners), image order:
@@ -85,12 +90,15 @@ def track_mesh(frames, first_rois: list[Roi], mesh: FaceMesh, min_presence: floa
     return np.asarray(points, np.float32).reshape(-1, 468, 3), np.asarray(presence, np.float32)
 
 
-def _frames(path: Path, threads: int):
+def _frames(path: Path, threads: int, greys: dict[int, np.ndarray], every: int):
+    """The crop's frames as RGB, keeping every `every`-th one's luma in `greys` by index."""
     try:
         with av.open(str(path)) as container:
             stream = container.streams.video[0]
             codec_threads(stream, threads)
-            for frame in container.decode(stream):
+            for i, frame in enumerate(container.decode(stream)):
+                if i % every == 0:
+                    greys[i] = frame.to_ndarray(format="gray")
                 yield frame.to_ndarray(format="rgb24")
     except av.error.FFmpegError as e:
         raise ItemError("undecodable", f"{path}: {e}") from None
@@ -108,7 +116,8 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
         detected = z["detected"] if "detected" in z.files else None
     firsts = [roi_from_five(m, ((size - 1) / 2, (size - 1) / 2), size * cfg.crop_margin) for m in five]
     started = time.perf_counter()
-    points, presence = track_mesh(_frames(crop.path("video"), budget.threads), firsts, _mesh(max(1, min(cfg.threads, budget.threads))),
+    greys: dict[int, np.ndarray] = {}
+    points, presence = track_mesh(_frames(crop.path("video"), budget.threads, greys, cfg.mouth_detail_every), firsts, _mesh(max(1, min(cfg.threads, budget.threads))),
                                   cfg.min_presence)
     mesh_s = time.perf_counter() - started
     n = len(points)
@@ -121,6 +130,9 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
                                  f"on {int((~measured).sum())} of {n} frames (more than mesh.max_unmeasured_share "
                                  f"= {cfg.max_unmeasured_share})")
     mouth = mouth_opening(points.astype(np.float64))
+    details = [d for i, grey in greys.items() if measured[i] and (d := mouth_detail(grey, points[i])) is not None]
+    detail = round(float(np.median(details)), 4) if details else None
+    occluded = detail is not None and detail < cfg.min_mouth_detail
     angles = head_angles(points)
     samples, rate = read_wav(crop.path("audio"))
     sync, lags, curve = measure(samples, rate, points, fps, config.sync, _sync_model(config.sync.model), measured)
@@ -143,7 +155,8 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
         "detected_share": None if detected is None else round(float(detected.mean()), 4),
         "five_point_error": {"detected": _median(error[ok & seen]), "interpolated": _median(error[ok & ~seen])},
         "mouth": {"median": round(float(np.median(mouth)), 4), "p95": round(float(np.percentile(mouth, 95)), 4)},
-        "sync": sync.record(), "flags": [sync.flag] if sync.flag else [],
+        "mouth_detail": detail,
+        "sync": sync.record(), "flags": ([sync.flag] if sync.flag else []) + ([OCCLUDED_FLAG] if occluded else []),
     }
 
 

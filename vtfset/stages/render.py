@@ -21,11 +21,12 @@ import numpy as np
 from ..encoder.packs import load_pack
 from ..qa.inputs import ClipFiles, ClipInputError
 from ..qa.panels import PanelRenderer, RenderModel
+from ..qa.upstream import upstream_flags, upstream_metrics
 from ..qa.render import FRAMES_DIR, METRICS, PLOT, SHEET, VIDEO, render_clip
 from ..runner import DIR, Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage
 from . import track
 
-VERSION = "5"  # 5: the fit's residual and flags; 2: sync and encoder agreement in the record; 3: no wall time in qa.json; 4: their flags on the sheet
+VERSION = "6"  # 6: the picture checks (blur, frozen, shake, second face); 5: the fit's residual and flags; 2: sync and encoder agreement in the record; 3: no wall time in qa.json; 4: their flags on the sheet
 OUTPUTS = {
     "sheet": File(f"{SHEET}.png", "image/png", required=False),
     "sheet_jpeg": File(f"{SHEET}.jpg", "image/jpeg", required=False),  # render.image_format = "jpeg"
@@ -49,7 +50,8 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
                       smoothed.path("coefficients"), crop.path("audio"), tracks.path("tracks"), item.data["track"],
                       item.video.subject_id)
     fit = inputs["fit"]
-    checks = tuple(face_check_flags(inputs["mesh"].result, fit.result, inputs["agree"].result))
+    upstream = (item.data, crop.result, inputs["mesh"].result, fit.result, inputs["agree"].result)
+    checks = tuple(upstream_flags(*upstream))
     with np.load(fit.path("coefficients")) as z:
         residual = z["residual_px"] if fit.result.get("enabled") else None
     points = None
@@ -63,25 +65,15 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
                              mesh_points=points)
     except ClipInputError as e:
         raise ItemError(e.reason, str(e)) from None
-    return with_face_checks(result, inputs["mesh"].result, fit.result, inputs["agree"].result,
-                            out / OUTPUTS["metrics"].name)
+    return with_face_checks(result, *upstream, out / OUTPUTS["metrics"].name)
 
 
-def face_check_flags(mesh: dict, fit: dict, agree: dict) -> list[str]:
-    return list(mesh.get("flags", [])) + list(fit.get("flags", [])) + list(agree.get("flags", []))
-
-
-def with_face_checks(result: dict, mesh: dict, fit: dict, agree: dict, metrics_file: Path) -> dict:
-    """Add the sync, fit and agreement figures to the QA metrics and their flags to the clip's flags
-    (the suspicion stays the QA metrics' own), in the record and in its metrics file alike."""
-    sync = mesh.get("sync") or {}
-    residual = fit.get("residual_px") or {}
-    result["metrics"].update({"sync_lag_ms": None if sync.get("lag_s") is None else round(1000 * sync["lag_s"], 1),
-                              "sync_correlation": sync.get("correlation"), "sync_confidence": sync.get("confidence"),
-                              "fit_residual_px": residual.get("median"),
-                              **{f"encoder_{k}_r": agree.get(k) for k in ("jaw", "yaw", "pitch")}})
-    result["flags"] = list(result["flags"]) + [f for f in face_check_flags(mesh, fit, agree)
-                                               if f not in result["flags"]]
+def with_face_checks(result: dict, clip: dict, crop: dict, mesh: dict, fit: dict, agree: dict,
+                     metrics_file: Path) -> dict:
+    """Add the other stages' figures to the QA metrics and their flags to the clip's flags (the
+    suspicion stays the QA metrics' own), in the record and in its metrics file alike."""
+    result["metrics"].update(upstream_metrics(clip, crop, mesh, fit, agree))
+    result["flags"] = upstream_flags(result, clip, crop, mesh, fit, agree)
     metrics_file.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     return result
 

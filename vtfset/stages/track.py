@@ -25,10 +25,13 @@ from ..geometry import face_side
 from ..media.clips import NO_FACE, NOT_DOMINANT, TIMESTAMP_GAP, SegmentRules, count_drops, split_run, usable_runs
 from ..media.decode import DecodeError, frames_at_rate, to_rgb, upright_size, video_origin
 from ..media.motion import CameraMotion, off_line
+from ..media.quality import camera_shake
 from ..media.shots import ShotDetector
 from ..runner import EMPTY, Budget, ConfigView, File, Item, ItemError, PerClip, Resources, Result, Stage
 
-VERSION = "4"  # 2: timestamp gaps end tracks; 3: a video with no clip says why (status counts it); 4: camera shake
+VERSION = "5"  # 2: timestamp gaps end tracks; 3: a video with no clip says why (status counts it); 4: camera shake;
+# 5: each clip's second-face share and camera shake, and their flags
+SECOND_FACE_FLAG, SHAKE_FLAG = "second_face", "camera_shake"
 OUTPUTS = {"tracks": File("tracks.npz", "npz")}
 CLIPS = PerClip("track", "clips")  # the item kind of every per-clip stage: the clips this stage lists
 
@@ -56,6 +59,33 @@ def _keep(tracks: list[Track], mode: str) -> tuple[list[Track], list[Track]]:
     return kept, [t for t in tracks if best[t.shot] is not t]
 
 
+def second_face_share(own: Track, tracks: list[Track], a: int, b: int, ratio: float) -> float:
+    """Share of the detector frames of `own` in [a, b) where another track has a face at least
+    `ratio` x as large: a second person in the picture, who may be the one speaking."""
+    others: dict[int, float] = {}
+    for t in tracks:
+        if t is not own:
+            for frame, face in zip(t.frames, t.faces):
+                others[frame] = max(others.get(frame, 0.0), face.side)
+    mine = [(f, face.side) for f, face in zip(own.frames, own.faces) if a <= f < b]
+    if not mine:
+        return 0.0
+    return sum(others.get(f, 0.0) >= ratio * side for f, side in mine) / len(mine)
+
+
+def _checks(own: Track, tracks: list[Track], a: int, b: int, path: np.ndarray, distinct: list[int], first: int,
+            cfg) -> dict:
+    """A clip's second-face share and camera shake, and the flags they raise."""
+    share = second_face_share(own, tracks, a, b, cfg.second_face_ratio)
+    rows = [i - first for i in distinct if a <= i < b and i - first < len(path)]
+    side = float(np.mean([f.side for f, frame in zip(own.faces, own.frames) if a <= frame < b] or
+                         [f.side for f in own.faces]))
+    shake = camera_shake(path[rows], side) if len(path) else 0.0
+    flags = [f for f, bad in ((SECOND_FACE_FLAG, share > cfg.max_second_face_share),
+                              (SHAKE_FLAG, shake > cfg.max_camera_shake)) if bad]
+    return {"second_face_share": round(share, 4), "camera_shake": round(shake, 5), "flags": flags}
+
+
 def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
     probe, cfg, fps = inputs["probe"].result, config.track, config.media.fps
     path = item.video.path
@@ -68,6 +98,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     tracker = Tracker(cfg.link_iou, cfg.link_landmarks, max(cfg.detect_stride, round(cfg.max_gap_s * fps)))
     cuts, n, shot_start, size = [], 0, first, None
     camera, shake = CameraMotion(), []  # the camera's cumulative path, source pixels, per grid frame
+    distinct: list[int] = []  # grid frames that show a new source frame (repeats tell nothing of shake)
     cached_source, small, scale = None, None, 1.0
     last: tuple[int, np.ndarray, float] | None = None  # the previous frame, if not yet detected on
 
@@ -96,6 +127,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             if gf.frame is not cached_source:  # a repeated source frame is converted once
                 small, scale = to_rgb(gf.frame, cfg.detect_max_side)
                 cached_source, size = gf.frame, upright_size(gf.frame)
+                distinct.append(gf.index)
                 if cfg.follow_camera:
                     moved = camera.update(small)
             is_cut, _ = shots.update(small)
@@ -150,7 +182,8 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
                 clip_drops["too_short"] += 1
             for ca, cb in pieces:
                 clips.append({"id": f"{item.id}-{len(clips):03d}", "track": ti,
-                              "start_frame": t.first + ca, "stop_frame": t.first + cb})
+                              "start_frame": t.first + ca, "stop_frame": t.first + cb,
+                              **_checks(t, tracks, t.first + ca, t.first + cb, path, distinct, first, cfg)})
         for key, value in d.items():
             arrays[f"t{ti}_{key}"] = value
         summaries.append({"track": ti, "shot": t.shot, "first_frame": t.first, "last_frame": t.last,
