@@ -88,3 +88,22 @@ def test_calibrate_reads_a_workspace_run_to_its_crop_stage(corpus, capsys):
     out = capsys.readouterr().out
     for flag in PICTURE_DEFECTS.values():
         assert f"{flag} 1/{n} ({1 / n:.0%})" in out, out
+
+
+def test_qa_defects_writes_a_manifest_per_defect_and_skips_a_bad_video(corpus, tmp_path, capsys):
+    root, _ = corpus
+    (tmp_path / "broken.mp4").write_text("not a video")
+    write_manifest_csv(tmp_path / "m.csv", [Video("clean", str(root / "clean.mp4"), "s0"),
+                                            Video("broken", str(tmp_path / "broken.mp4"), "s1")])
+    args = ["qa", "defects", "--manifest", str(tmp_path / "m.csv"), "--out", str(tmp_path / "d"),
+            "--kind", "frozen", "--kind", "still"]
+    assert main(args) == 1  # one video could not be read: said, skipped, the rest written
+    assert "broken: skipped" in capsys.readouterr().out
+    for kind in ("frozen", "still"):
+        rows = (tmp_path / "d" / kind / "manifest.csv").read_text().splitlines()
+        assert len(rows) == 2 and rows[1].startswith("clean,"), rows
+        assert len(read_video(tmp_path / "d" / kind / "clean.mp4").frames) == len(read_video(root / "clean.mp4").frames)
+    assert main(args) == 2  # never over an existing defect corpus without --force
+    assert "--force" in capsys.readouterr().err
+    assert main(["qa", "defects", "--manifest", str(tmp_path / "m.csv"), "--out", str(tmp_path / "e"),
+                 "--kind", "smudge"]) == 2

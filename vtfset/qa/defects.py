@@ -5,7 +5,7 @@ Every defect is sized by the face, so it means the same on a 100 px and a 400 px
 - blur: a Gaussian blur of sigma = 3% of the face side over the whole video (a soft, out-of-focus face);
 - frozen: the picture stops for half a second at 40% of the video while the audio goes on;
 - shake: a hand-held camera, a random walk of 2% of the face side per frame with jerks of 8%;
-- occluded_mouth: the mouth covered by the face's own cheek skin, tiled (a hand held over it);
+- occluded_mouth: the mouth covered by a palm (the skin's colour, shaded, with a fine grain);
 - second_face: a copy of the face at 0.8x beside it (a second person in the picture), the frame
   widened where the face leaves no room;
 - still: the first frame held over the whole audio (a photograph over speech).
@@ -134,26 +134,24 @@ def shifted_frame(img: np.ndarray, offset: np.ndarray) -> np.ndarray:
                           borderMode=cv2.BORDER_REPLICATE)
 
 
-def _occlude(img: np.ndarray, box: np.ndarray, marks: np.ndarray) -> np.ndarray:
-    """The mouth covered by skin: a patch of the face's own cheek, tiled (mirrored, so no seams)
-    over the mouth from below the nose to above the chin, as a hand held over it would be."""
+def _occlude(img: np.ndarray, box: np.ndarray, marks: np.ndarray, seed: int) -> np.ndarray:
+    """The mouth covered by a palm: a patch of the skin's colour (the median about the nose tip),
+    shaded top to bottom and with a fine grain, from below the nose to above the chin."""
     s = side(box)
     mouth = marks[3:5].mean(0)
-    x0, x1 = int(mouth[0] - 0.3 * s), int(mouth[0] + 0.3 * s)
-    y0, y1 = int(mouth[1] - 0.15 * s), int(mouth[1] + 0.2 * s)
     h, w = img.shape[:2]
-    x0, y0, x1, y1 = max(0, x0), max(0, y0), min(w, x1), min(h, y1)
+    x0, x1 = max(0, int(mouth[0] - 0.3 * s)), min(w, int(mouth[0] + 0.3 * s))
+    y0, y1 = max(0, int(mouth[1] - 0.15 * s)), min(h, int(mouth[1] + 0.2 * s))
     if x1 <= x0 or y1 <= y0:
         return img
-    # The upper cheek, between the nose and the eye on the image's left: skin even on a turned head.
-    cheek = (marks[0] + marks[2]) / 2 + np.array([0.0, 0.05 * s])
-    half = max(2, int(0.05 * s))
-    cx, cy = int(np.clip(cheek[0], half, w - half)), int(np.clip(cheek[1], half, h - half))
-    tile = img[cy - half:cy + half, cx - half:cx + half]
-    tile = np.concatenate([np.concatenate([tile, tile[:, ::-1]], 1), np.concatenate([tile[::-1], tile[::-1, ::-1]], 1)])
-    reps = (int(np.ceil((y1 - y0) / tile.shape[0])), int(np.ceil((x1 - x0) / tile.shape[1])), 1)
+    nose, r = marks[2], max(2, int(0.05 * s))
+    skin = np.median(img[max(0, int(nose[1]) - r):int(nose[1]) + r, max(0, int(nose[0]) - r):int(nose[0]) + r]
+                     .reshape(-1, 3), axis=0)
+    shade = np.linspace(1.05, 0.9, y1 - y0)[:, None, None]
+    grain = cv2.GaussianBlur(np.random.default_rng(seed).normal(0, 6, (y1 - y0, x1 - x0)).astype(np.float32),
+                             (0, 0), 1.0)[..., None]
     out = img.copy()
-    out[y0:y1, x0:x1] = np.tile(tile, reps)[:y1 - y0, :x1 - x0]
+    out[y0:y1, x0:x1] = np.clip(skin * shade + grain, 0, 255).astype(np.uint8)
     return out
 
 
@@ -209,7 +207,7 @@ def inject(video: Video, kind: str, seed: int = 0, located: tuple[np.ndarray, np
             path = shake_path(len(frames), seed, SHAKE_STEP * s, SHAKE_JERK * s, SHAKE_MAX * s)
             out = [shifted_frame(f, p) for f, p in zip(frames, path)]
         elif kind == "occluded_mouth":
-            out = [_occlude(f, b, m) for f, b, m in zip(frames, boxes, marks)]
+            out = [_occlude(f, b, m, seed + i) for i, (f, b, m) in enumerate(zip(frames, boxes, marks))]
         else:
             # Room for the copy beside the face on every frame: the frame is widened by as much as
             # the face ever lacks, so the copy is whole wherever the face stands.
