@@ -83,6 +83,32 @@ def test_a_new_pack_reruns_encode_not_crop(cropped, tmp_path):
     assert ws.record("crop", clip) == Workspace(cropped / "work").record("crop", clip), "crop must not rerun"
 
 
+def test_pack_on_the_command_line_is_taken_from_the_current_directory_and_kept_for_reruns(cropped, tmp_path,
+                                                                                          monkeypatch, capsys):
+    make_pack(tmp_path / "packs" / "mine", named_encoder(tmp_path / "named.onnx"))
+    work = tmp_path / "work"
+    shutil.copytree(cropped / "work", work)
+    recipe = tmp_path / "recipe.toml"
+    recipe.write_text(RECIPE.format(pack="standin"))
+    monkeypatch.chdir(tmp_path / "packs")  # where `export-deca --out mine` would have written it
+    args = ["run", "--pipeline", str(recipe), "--manifest", str(cropped / "manifest.csv"), "--workdir", str(work),
+            "--until", "encode"]
+    assert main(args + ["--pack", "nowhere"]) == 2
+    assert "nowhere" in capsys.readouterr().err
+    assert main(args + ["--pack", "mine"]) == 0
+    ws = Workspace(work)
+    clip = clips(ws)[0]
+    first = ws.record("encode", clip)
+    assert first["result"]["pack"]["name"] == "test-pack", first["result"]["pack"]
+    # `run --workdir W` alone: the recorded recipe, manifest and pack; nothing is stale.
+    capsys.readouterr()
+    assert main(["run", "--workdir", str(work), "--until", "encode"]) == 0
+    assert f"recorded recipe {recipe}" in capsys.readouterr().out
+    assert ws.record("encode", clip)["run"] == first["run"]
+    assert main(["run", "--workdir", str(tmp_path / "new"), "--until", "encode"]) == 2
+    assert "--pipeline and --manifest needed" in capsys.readouterr().err
+
+
 def test_model_missing_the_contract_is_refused_before_any_clip(cropped, tmp_path, capsys):
     pack = make_pack(tmp_path / "pack", bad_encoder(tmp_path / "bad.onnx"))
     work = tmp_path / "work"

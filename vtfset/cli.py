@@ -76,10 +76,12 @@ def _check_ray(workers: int | None) -> None:
 
 
 def execute(pipeline: Path, manifest: Path, workdir: Path, workers: int | None, until: str | None,
-            claim: bool = True, executor: str = "local", address: str | None = None) -> dict:
+            claim: bool = True, executor: str = "local", address: str | None = None, pack: str | None = None) -> dict:
     if executor == "ray":
         _check_ray(workers)
     config = load_config(pipeline)
+    if pack is not None:
+        config = _with_pack(config, pack)
     stages = recipe_stages(config)  # refuses a stage list the registry cannot run, before any work
     videos = load_manifest(manifest)  # refuses before the workspace is touched
     names = [s.name for s in stages]
@@ -90,7 +92,8 @@ def execute(pipeline: Path, manifest: Path, workdir: Path, workers: int | None, 
     try:
         summary = run_recipe(stages, config, videos, workdir, workers, until=until, claim=claim,
                              executor=executor, address=address,
-                             sources={"pipeline_file": str(pipeline), "manifest_file": str(manifest)},
+                             sources={"pipeline_file": str(pipeline.resolve()), "manifest_file": str(manifest.resolve()),
+                                      "pack": None if pack is None else config.encode.pack},
                              announce=lambda text: _say(f"vtfset {__version__}: {text} (from {manifest}, {pipeline})"))
     except RunRefused as e:
         _print_summary(ws, e.summary["stages"])
@@ -103,11 +106,44 @@ def _failed(summary: dict) -> int:
     return sum(c.get("failed", 0) for c in summary["stages"].values())
 
 
+def _with_pack(config, pack: str):
+    """The recipe with `encode.pack` set from the command line: a folder relative to the current
+    directory (as any path on a command line), or the bundled "standin"."""
+    import dataclasses
+
+    if pack != "standin":
+        folder = Path(pack).expanduser().resolve()
+        if not (folder / "pack.toml").is_file():
+            raise CliError(f"--pack {pack}: {folder / 'pack.toml'}: no such file (a model pack folder, as "
+                           "`vtfset models export-deca --out DIR` writes, or standin)")
+        pack = str(folder)
+    return dataclasses.replace(config, encode=dataclasses.replace(config.encode, pack=pack))
+
+
+def _recorded_sources(args: argparse.Namespace) -> tuple[str, str, str | None]:
+    """--pipeline, --manifest and --pack, each from the command line or, when left out, as the
+    workspace recorded them at its last run."""
+    if args.pipeline and args.manifest:
+        return args.pipeline, args.manifest, args.pack
+    snapshot = Workspace(args.workdir).load_snapshot()[0] if (Path(args.workdir) / "workspace.json").is_file() else {}
+    pipeline = args.pipeline or snapshot.get("pipeline_file")
+    manifest = args.manifest or snapshot.get("manifest_file")
+    if not pipeline or not manifest:
+        missing = " and ".join(f"--{k}" for k, v in (("pipeline", pipeline), ("manifest", manifest)) if not v)
+        raise CliError(f"{args.workdir}: {missing} needed (a new workspace; an existing one reruns with the recipe "
+                       "and manifest it recorded)")
+    _say(f"rerunning {args.workdir} with its recorded recipe {pipeline} and manifest {manifest}"
+         if not (args.pipeline or args.manifest) else f"{args.workdir}: recorded "
+         f"{'manifest ' + manifest if not args.manifest else 'recipe ' + pipeline}")
+    return pipeline, manifest, args.pack or snapshot.get("pack")
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     if args.address is not None and args.executor != "ray":
         raise CliError("--address names a Ray cluster; it needs --executor ray")
-    summary = execute(Path(args.pipeline), Path(args.manifest), Path(args.workdir), args.workers, args.until,
-                      executor=args.executor, address=args.address)
+    pipeline, manifest, pack = _recorded_sources(args)
+    summary = execute(Path(pipeline), Path(manifest), Path(args.workdir), args.workers, args.until,
+                      executor=args.executor, address=args.address, pack=pack)
     _say(f"status: vtfset status {args.workdir}")
     failed = _failed(summary)
     if failed and not args.allow_failures:
@@ -235,7 +271,9 @@ def cmd_models_export_deca(args: argparse.Namespace) -> int:
          f"detail decoder {differences['detail_decoder']:.2g} (allowed {report['tolerance']:g})")
     for role, path in report["files"].items():
         _say(f"  {role}: {path}")
-    _say(f"wrote the deca pack {report['out']} in {report['seconds']:.0f} s (use it with encode.pack = \"{report['out']}\")")
+    _say(f"wrote the deca pack {report['out']} in {report['seconds']:.0f} s; use it with\n"
+         f"  vtfset run --pipeline pipelines/vtfset.toml --manifest M --workdir W --pack {report['out']}\n"
+         f"(or in a recipe: [encode] pack = \"{Path(report['out']).resolve()}\")")
     return 0
 
 
@@ -499,9 +537,13 @@ def build_parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="run the pipeline over a manifest into a workspace (resumes)")
-    r.add_argument("--pipeline", required=True, help="recipe TOML, e.g. pipelines/vtfset.toml")
-    r.add_argument("--manifest", required=True, help="CSV or JSONL manifest (see manifests/README.md)")
+    r.add_argument("--pipeline", default=None, help="recipe TOML, e.g. pipelines/vtfset.toml (default: the one "
+                   "the workspace last ran)")
+    r.add_argument("--manifest", default=None, help="CSV or JSONL manifest, see manifests/README.md (default: the "
+                   "one the workspace last ran)")
     r.add_argument("--workdir", required=True, help="workspace folder (created if missing)")
+    r.add_argument("--pack", default=None, help="model pack folder, relative to the current directory (overrides "
+                   "the recipe's encode.pack; e.g. the folder `vtfset models export-deca --out` wrote)")
     r.add_argument("--executor", choices=["local", "ray"], default="local",
                    help="where items run: local process pool, or a Ray cluster (docs/distributed.md)")
     r.add_argument("--address", default=None,
