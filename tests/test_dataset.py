@@ -124,6 +124,29 @@ def test_three_subjects_fill_three_splits_and_two_cannot():
     assert assign_splits(_subjects(2), {"train": 0.9, "val": 0.1, "test": 0.0}, seed=0)
 
 
+def test_a_manifest_with_too_few_subjects_is_refused_before_any_media_work(tmp_path, capsys):
+    from vtfset.cli import main
+    from vtfset.manifest import Video, write_manifest_csv
+    from vtfset.recipes import recipe_path
+
+    for name in ("a", "b"):
+        (tmp_path / f"{name}.mp4").write_bytes(b"never opened: the run is refused first")
+    one = [Video("a", str(tmp_path / "a.mp4"), "alice"), Video("b", str(tmp_path / "b.mp4"), "alice")]
+    write_manifest_csv(tmp_path / "one.csv", one)
+    work = tmp_path / "work"
+    assert main(["run", "--pipeline", str(recipe_path("demo")), "--manifest", str(tmp_path / "one.csv"),
+                 "--workdir", str(work)]) == 2
+    err = capsys.readouterr().err
+    assert "1 subject(s)" in err and "would be empty" in err, err
+    assert not list(work.glob("probe/*/record.json")), "no video may be probed before the refusal"
+    pinned = [Video("a", str(tmp_path / "a.mp4"), "alice", split="train"),
+              Video("b", str(tmp_path / "b.mp4"), "alice", split="test")]
+    write_manifest_csv(tmp_path / "pinned.csv", pinned)
+    assert main(["run", "--pipeline", str(recipe_path("demo")), "--manifest", str(tmp_path / "pinned.csv"),
+                 "--workdir", str(tmp_path / "work2")]) == 2
+    assert "subject alice" in capsys.readouterr().err
+
+
 # --- sample encoding -------------------------------------------------------------------------------
 
 def test_flac_and_npz_bytes_reproduce_and_round_trip(tmp_path):

@@ -34,7 +34,7 @@ def workspace(tmp_path_factory):
     root = tmp_path_factory.mktemp("ws")
     files = write_fixture_clip(root / "fixture", FixtureClip(frames=8, size=96), clip_id=CLIPS[0], subject="s1")
     config = RenderConfig(sample_frames=2, worst_frames=1, worst_min_gap_s=0.05, detail_subdivisions=1,
-                          sheet_panel_px=96)
+                          sheet_panel_px=96, full_video=True)
     record = render_clip(files, RenderModel.from_pack(load_pack("standin")), config, root / "render" / CLIPS[0])
     index = [{**clip_entry(CLIPS[0], record, f"render/{CLIPS[0]}"), "suspicion": 3.0}]
     for k, clip in enumerate(CLIPS[1:], 1):
@@ -178,6 +178,56 @@ def test_a_reviewer_rejects_by_keyboard_notes_and_sees_both_after_reload(server,
     decisions = load_decisions(root / "qa" / "decisions.jsonl")
     assert decisions[CLIPS[1]].verdict == "reject" and decisions[CLIPS[1]].note == note
     assert CLIPS[0] not in decisions
+
+
+def test_files_are_served_by_byte_range_for_the_video_player(server, workspace):
+    srv, root = server
+    _, index = workspace
+    video = index[0]["video"]
+    size = (root / video).stat().st_size
+    status, body = request(srv, "GET", f"/files/{video}", headers={"Range": "bytes=0-9"})
+    assert status == 206 and body == (root / video).read_bytes()[:10]
+    status, body = request(srv, "GET", f"/files/{video}", headers={"Range": f"bytes=-{size + 5}"})
+    assert status == 206 and len(body) == size
+    assert request(srv, "GET", f"/files/{video}", headers={"Range": f"bytes={size}-"})[0] == 416
+    assert request(srv, "GET", f"/files/{video}", headers={"Range": "bytes=0-1,4-5"}) == (200, (root / video).read_bytes())
+
+
+def test_on_a_phone_every_control_fits_and_the_overlay_video_plays_with_sound(server, workspace, tmp_path):
+    import av
+    from playwright import sync_api
+
+    srv, root = server
+    _, index = workspace
+    with av.open(str(root / index[0]["video"])) as c:
+        assert c.streams.audio, "the overlay video carries the clip's sound"
+    url = f"http://127.0.0.1:{srv.server_address[1]}/"
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 360, "height": 740})
+            page.goto(url)
+            page.wait_for_selector(f'#clip-list li[data-clip="{CLIPS[0]}"].current')
+            assert page.evaluate("document.documentElement.scrollWidth") <= 360, "nothing runs off the screen"
+            for button in ("#accept", "#reject", "#save-note"):
+                box = page.locator(button).bounding_box()
+                assert box is not None and box["x"] >= 0 and box["x"] + box["width"] <= 360, (button, box)
+            sync_api.expect(page.locator("#player")).to_be_visible()
+            page.wait_for_function("document.getElementById('player').readyState >= 1", timeout=20_000)
+            assert page.evaluate("document.getElementById('player').duration") > 0
+            page.evaluate("""() => new Promise((done) => { const v = document.getElementById('player');
+                             v.addEventListener('seeked', done, { once: true }); v.currentTime = 0.1; })""")
+            links = page.locator("#frames a")
+            assert links.count() == len(index[0]["frames"]) > 0
+            href = links.first.get_attribute("href")
+            assert page.request.get(url.rstrip("/") + href).status == 200  # a frame at full size
+            page.keyboard.press("Tab")  # keyboard focus is drawn
+            assert page.evaluate("getComputedStyle(document.activeElement).outlineStyle") != "none"
+            shot = Path(os.environ.get("VTFSET_REVIEW_PHONE_SCREENSHOT", tmp_path / "review-phone.png"))
+            page.screenshot(path=str(shot), full_page=True)
+            assert shot.stat().st_size > 10_000
+        finally:
+            browser.close()
 
 
 def test_qa_on_a_workspace_without_renders_says_what_to_run_first(tmp_path, capsys):

@@ -80,6 +80,22 @@ def clip_entry(clip: str, record: dict, render_dir: str, subject: str | None = N
     return entry
 
 
+def byte_range(header: str | None, size: int) -> tuple[int, int] | tuple[()] | None:
+    """A single `Range: bytes=a-b` (or `a-`, or `-n`) as (first, last) inclusive; () when it cannot be
+    satisfied; None for no header or one this server does not serve ranges for (several ranges):
+    then the whole file is sent."""
+    if not header or not header.startswith("bytes=") or "," in header:
+        return None
+    start, _, end = header[len("bytes="):].strip().partition("-")
+    if not (start.isdigit() or start == "") or not (end.isdigit() or end == "") or (start == end == ""):
+        return None
+    if start == "":
+        first, last = max(0, size - int(end)), size - 1
+    else:
+        first, last = int(start), min(size - 1, int(end)) if end else size - 1
+    return (first, last) if first <= last and first < size else ()
+
+
 def _safe_relative(path: str) -> str | None:
     """A normalised relative POSIX path, or None for anything that could step outside."""
     if not path or "\x00" in path or "\\" in path or path.startswith("/") or "%" in path:
@@ -154,10 +170,12 @@ class ReviewHandler(BaseHTTPRequestHandler):
             sys.stderr.write(f"{self.address_string()} {format % args}\n")
 
     # --- responses ---
-    def _send(self, status: int, body: bytes, content_type: str) -> None:
+    def _send(self, status: int, body: bytes, content_type: str, headers: dict[str, str] | None = None) -> None:
         self.send_response(status)
         self.send_header("Content-Type", content_type)
         self.send_header("Content-Length", str(len(body)))
+        for k, v in (headers or {}).items():
+            self.send_header(k, v)
         for k, v in SECURITY_HEADERS.items():
             self.send_header(k, v)
         self.end_headers()
@@ -213,7 +231,16 @@ class ReviewHandler(BaseHTTPRequestHandler):
         if path is None:
             return self._error(HTTPStatus.NOT_FOUND, "not found")
         content_type = CONTENT_TYPES.get(path.suffix.lower(), "application/octet-stream")
-        self._send(HTTPStatus.OK, path.read_bytes(), content_type)
+        body = path.read_bytes()
+        wanted = byte_range(self.headers.get("Range"), len(body))
+        if wanted is None:
+            return self._send(HTTPStatus.OK, body, content_type, {"Accept-Ranges": "bytes"})
+        if wanted == ():
+            return self._send(HTTPStatus.REQUESTED_RANGE_NOT_SATISFIABLE, b"", content_type,
+                              {"Content-Range": f"bytes */{len(body)}"})
+        first, last = wanted  # the video player seeks by asking for byte ranges
+        self._send(HTTPStatus.PARTIAL_CONTENT, body[first:last + 1], content_type,
+                   {"Accept-Ranges": "bytes", "Content-Range": f"bytes {first}-{last}/{len(body)}"})
 
     def do_POST(self) -> None:
         if not self._host_ok():

@@ -53,10 +53,13 @@ def stages_until(stages: list[Stage], until: str | None) -> list[Stage]:
     return stages[: names.index(until) + 1]
 
 
-def _prepare_all(stages: list[Stage], config: Any, ws: Workspace) -> tuple[dict[str, dict], dict[str, str]]:
+def _prepare_all(stages: list[Stage], config: Any, ws: Workspace, videos: list[Video]) -> tuple[dict[str, dict],
+                                                                                              dict[str, str]]:
     prepared, refused = {}, {}
     for stage in stages:
         try:
+            if stage.check is not None:
+                stage.check(ConfigView(config, stage.sections), videos)
             prepared[stage.name] = prepare(stage, config, ws)
         except StageRefused as e:
             refused[stage.name] = str(e)
@@ -67,7 +70,7 @@ def run_stages(stages: list[Stage], config: Any, videos: list[Video], ws: Worksp
                until: str | None = None, stream=None) -> dict:
     """Run every stage in order (up to `until`); return per-stage counts after the run."""
     selected = stages_until(stages, until)
-    prepared, refused = _prepare_all(selected, config, ws)
+    prepared, refused = _prepare_all(selected, config, ws, videos)
     if refused:
         summary = {s.name: ({"refused": refused[s.name]} if s.name in refused else {"not_run": True})
                    for s in selected}

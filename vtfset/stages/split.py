@@ -12,7 +12,7 @@ from collections import defaultdict
 from pathlib import Path
 
 from ..dataset.split import SplitError, SubjectInfo, assign_splits, split_sizes
-from ..runner import Budget, ConfigView, Item, ItemError, PerGroup, Result, Stage
+from ..runner import Budget, ConfigView, Item, ItemError, PerGroup, Result, Stage, StageRefused
 
 VERSION = "1"
 
@@ -23,6 +23,24 @@ def _pinned(clips: list[Item], subject: str) -> str | None:
         raise ItemError("conflicting_split", f"subject {subject}: the manifest puts its videos in different "
                                              f"splits ({', '.join(sorted(pins))}); a subject must stay in one")
     return next(iter(pins), None)
+
+
+def check(config: ConfigView, videos: list) -> None:
+    """Refuse before any media work a split the manifest's subjects cannot fill (every split with a
+    positive ratio needs a subject of its own) or a subject pinned to two splits. Which subjects
+    yield clips is known only later; this refuses only what no video's outcome could change."""
+    pins: dict[str, set[str]] = defaultdict(set)
+    for v in videos:
+        pins[v.subject_id] |= {v.split} if v.split else set()
+    for subject, pinned in sorted(pins.items()):
+        if len(pinned) > 1:
+            raise StageRefused(f"split: subject {subject}: the manifest puts its videos in different splits "
+                               f"({', '.join(sorted(pinned))}); a subject must stay in one")
+    subjects = {s: SubjectInfo(clips=1, seconds=1.0, forced_split=next(iter(p), None)) for s, p in pins.items()}
+    try:
+        assign_splits(subjects, config.split.ratios(), config.split.seed, "subjects")
+    except SplitError as e:
+        raise StageRefused(f"split: the manifest has {len(subjects)} subject(s): {e}") from None
 
 
 def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, out: Path, budget: Budget) -> dict:
@@ -48,4 +66,4 @@ def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, ou
 # Over the rendered clips, not the reviewed ones: a reviewer's decision must not move subjects
 # between splits (nor rerun every split's shards); the shard stage applies the decisions.
 STAGE = Stage(name="split", version=VERSION, run=run, config=("split",), after=("render", "crop"),
-              items=PerGroup("render", by="dataset"))
+              items=PerGroup("render", by="dataset"), check=check)

@@ -101,6 +101,13 @@ function renderCurrent() {
     const img = $(key);
     if (c && c[key]) img.src = fileUrl(c[key]); else img.removeAttribute("src");
   }
+  const player = $("player");
+  player.pause();
+  $("player-box").hidden = !(c && c.video);
+  if (c && c.video) player.src = fileUrl(c.video); else player.removeAttribute("src");
+  const frames = (c && c.frames) || [];
+  $("frames").replaceChildren(...frames.map((f, i) => el("a", { href: fileUrl(f), target: "_blank", rel: "noopener", text: `${i + 1}` })));
+  $("frames-box").hidden = frames.length === 0;
   $("status").textContent = "";
 }
 
