@@ -17,7 +17,7 @@ from vtfset.config import PipelineConfig
 from vtfset.face.mesh import MODEL_ENV, FaceMesh, MeshUnavailable
 from vtfset.geometry import apply_transforms
 from vtfset.manifest import Video, write_manifest_csv
-from vtfset.qa.metrics import euler_degrees, jaw_degrees
+from vtfset.pose import euler_degrees, jaw_degrees
 from vtfset.runner import Budget, ConfigView, Result, StageRefused
 from vtfset.stages import agree, crop, encode, mesh, smooth
 from vtfset.synth.corpus import CorpusConfig, write_corpus

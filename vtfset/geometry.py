@@ -9,7 +9,6 @@ Pixel convention: OpenCV's, the centre of pixel i at i, except where a function 
 from __future__ import annotations
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
 # The DECA encoder's input side.
 DECA_INPUT_SIZE = 224
@@ -24,6 +23,8 @@ def deca_squares(boxes: np.ndarray, scale: float, shift: float, sigma_frames: fl
     """Per-frame crop square (cx, cy, side) from face boxes, as DECA's bbox mode: side = mean box side
     x `scale`, centre moved down by `shift` x the mean side; optionally smoothed over time
     (zero-phase Gaussian) so the crop glides instead of shaking with the detector's noise."""
+    from scipy.ndimage import gaussian_filter1d  # scipy loads at first use, not with vtfset
+
     side = face_side(boxes)
     cx = (boxes[:, 0] + boxes[:, 2]) / 2
     cy = (boxes[:, 1] + boxes[:, 3]) / 2 + shift * side

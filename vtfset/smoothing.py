@@ -18,8 +18,6 @@ introduces (minus its weighted mean offset, in frames; the record's `lag_frames`
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import savgol_filter
-from scipy.spatial.transform import Rotation
 
 VECTOR_GROUPS = ("exp", "detail", "cam", "light")
 ROTATION_GROUPS = {"global": slice(0, 3), "jaw": slice(3, 6)}  # within `pose`
@@ -64,6 +62,7 @@ def smooth_rotations(rotvecs: np.ndarray, offsets: np.ndarray, weights: np.ndarr
     if n == 0:
         return rotvecs
     w = _window_weights(n, offsets, weights)
+    from scipy.spatial.transform import Rotation  # scipy loads with the first clip, not with vtfset
     q = Rotation.from_rotvec(rotvecs.astype(np.float64)).as_quat()
     m = np.einsum("ts,si,sj->tij", w, q, q)  # one 4x4 per frame
     _, vectors = np.linalg.eigh(m)
@@ -82,6 +81,7 @@ def savgol(x: np.ndarray, length: int, order: int) -> np.ndarray:
     if len(x) <= order + 1:
         return x
     length = min(length, len(x) if len(x) % 2 else len(x) - 1)
+    from scipy.signal import savgol_filter
     return savgol_filter(x.astype(np.float64), length, min(order, length - 1), axis=0, mode="interp").astype(x.dtype)
 
 

@@ -23,7 +23,7 @@ import numpy as np
 from ..encoder.packs import load_pack
 from ..fit import fit_clip, pack_head
 from ..manifest import load_manifest
-from ..qa.metrics import euler_degrees, jaw_degrees
+from ..pose import euler_degrees, jaw_degrees
 from ..recipes import load_recipe
 from ..runner import cores
 from ..stages import finished

@@ -19,10 +19,11 @@ from collections import Counter
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from vtfset import __version__
 
+from ..heads.layout import GLOBAL_ROTATION
+from ..pose import jaw_degrees
 from .config import StatsConfig
 from .format import decode_npz
 from .shards import iter_tar_samples, read_index
@@ -38,8 +39,10 @@ def clip_motion(arrays: dict[str, np.ndarray]) -> dict[str, float]:
     pose = np.asarray(arrays["pose"], dtype=np.float64)
     if len(pose) == 0:
         return {"jaw_range_deg": 0.0, "pose_range_deg": 0.0, "detail_std": 0.0}
-    jaw = np.degrees(np.linalg.norm(pose[:, 3:6], axis=1))
-    head = Rotation.from_rotvec(pose[:, :3])
+    from scipy.spatial.transform import Rotation  # loaded by the first statistics, not with vtfset
+
+    jaw = jaw_degrees(pose)
+    head = Rotation.from_rotvec(pose[:, GLOBAL_ROTATION])
     away = (head.mean().inv() * head).magnitude()
     return {"jaw_range_deg": float(jaw.max() - jaw.min()), "pose_range_deg": float(np.degrees(away.max())),
             "detail_std": float(np.asarray(arrays["detail"], dtype=np.float64).std(axis=0).mean())}

@@ -30,7 +30,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from vtfset.heads.model import HeadModel, HeadModelError, LandmarkEmbedding
 
@@ -72,6 +71,8 @@ def _views(head: HeadModel, n: int, rng: np.random.Generator, config: DeriveConf
     else:
         rest = head.template[head.template[:, 2] > np.median(head.template[:, 2])]
     width = float(np.ptp(rest[:, 0]))
+    from scipy.spatial.transform import Rotation  # scipy loads with the first derivation, not with vtfset
+
     for _ in range(n):
         angles = rng.uniform(-1, 1, 3) * [config.pitch_deg, config.yaw_deg, config.roll_deg]
         rotvec = Rotation.from_euler("xyz", angles, degrees=True).as_rotvec()

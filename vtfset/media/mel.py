@@ -8,7 +8,6 @@ the same triangular filterbank.
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import get_window
 
 
 def hz_to_mel(hz: np.ndarray) -> np.ndarray:
@@ -38,4 +37,6 @@ def power_spectrogram(samples: np.ndarray, n_fft: int, hop: int) -> np.ndarray:
     count = len(x) // hop + 1
     padded = np.pad(x, (n_fft // 2, n_fft))
     frames = padded[np.arange(count)[:, None] * hop + np.arange(n_fft)[None]]
+    from scipy.signal import get_window  # scipy.signal takes most of a second to import
+
     return np.abs(np.fft.rfft(frames * get_window("hann", n_fft)[None], axis=1)) ** 2

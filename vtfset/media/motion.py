@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 
 WIDTH = 160  # pixels of the grey copy phase correlation runs on
 MIN_RESPONSE = 0.05  # a weaker phase-correlation peak (a cut, a blank frame) counts as no motion
@@ -73,6 +72,8 @@ def follow_smooth(square: np.ndarray, sigma_frames: float, follow: float) -> np.
     follow)^4). The fourth power makes it a switch: on the steady astronaut video m is ~0.008 (the
     detector's noise and the interpolation's corners), under hand-held shake ~0.03, and the default
     0.012 keeps ~85% of sigma on the first and ~3% on the second. follow <= 0: the plain Gaussian."""
+    from scipy.ndimage import gaussian_filter1d
+
     square = np.asarray(square, dtype=np.float64)
     if sigma_frames <= 0 or len(square) < 3:
         return square.copy()

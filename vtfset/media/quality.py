@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import cv2
 import numpy as np
-from skimage.measure import blur_effect
 
 FROZEN_PATCH_PX = 64  # side of the grey face patch consecutive frames are compared on
 
@@ -38,6 +37,8 @@ def face_patch(grey: np.ndarray, box: np.ndarray, side: int) -> np.ndarray:
 
 def blur(grey: np.ndarray, box: np.ndarray, face_px: int) -> float:
     """Crete's blur of the face, scaled to `face_px`: about 0.35-0.6 for sharp real faces at 96 px."""
+    from skimage.measure import blur_effect
+
     return float(blur_effect(face_patch(grey, box, face_px)))
 
 

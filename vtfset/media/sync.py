@@ -41,7 +41,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d, uniform_filter1d
 
 from ..face.mesh import LIP_SHAPE, lip_shape
 from .mel import mel_filterbank, power_spectrogram
@@ -127,6 +126,8 @@ def sha256(path: str | Path) -> str:
 
 def standardise(x: np.ndarray, frames: int) -> np.ndarray:
     """Each column high-passed (its moving mean over `frames` removed) and scaled to unit variance."""
+    from scipy.ndimage import uniform_filter1d
+
     x = np.asarray(x, dtype=np.float64)
     if frames >= 2 and len(x) >= 2:
         x = x - uniform_filter1d(x, size=min(frames, len(x)), axis=0, mode="nearest")
@@ -143,6 +144,8 @@ def with_context(x: np.ndarray, context: int) -> np.ndarray:
 
 def audio_features(samples: np.ndarray, rate: int, frames: int, fps: float, features: Features) -> np.ndarray:
     """N x (n_mels + 2): log-mel bands, log energy and spectral flux over each frame's span."""
+    from scipy.ndimage import uniform_filter1d
+
     power = power_spectrogram(samples, features.n_fft, features.hop)
     mel = np.log(power @ mel_filterbank(features.n_mels, features.n_fft, rate, features.f_min, features.f_max).T
                  + LOG_FLOOR)
@@ -156,6 +159,8 @@ def audio_features(samples: np.ndarray, rate: int, frames: int, fps: float, feat
 
 def lip_features(points: np.ndarray, features: Features, valid: np.ndarray | None = None) -> np.ndarray:
     """N x len(LIP_SHAPE); frames whose mesh was not measured are filled from their neighbours."""
+    from scipy.ndimage import gaussian_filter1d
+
     lips = lip_shape(points)
     n = len(lips)
     if valid is not None and valid.any() and not valid.all():

@@ -10,18 +10,22 @@ overlay videos) and the review browser's (decision log, local web server).
 See docs/qa-guide.md.
 """
 
-from .bench import bench_render
-from .config import FlagThresholds, RenderConfig
-from .decisions import (VERDICTS, Decision, DecisionError, DecisionLogWarning, append_decision, decisions_path,
-                        export, load_decisions, write_export)
-from .inputs import ClipFiles, ClipInputError
-from .panels import RenderModel
-from .render import render_clip
-from .server import ClipsIndexError, NoRenderRecords, clip_entry, make_server, serve
+from importlib import import_module
 
-__all__ = [
-    "VERDICTS", "ClipFiles", "ClipInputError", "ClipsIndexError", "Decision", "DecisionError", "DecisionLogWarning",
-    "FlagThresholds", "RenderConfig", "RenderModel", "append_decision", "bench_render", "clip_entry",
-    "decisions_path", "export", "load_decisions", "make_server", "render_clip", "serve", "write_export",
-    "NoRenderRecords",
-]
+# Where each public name lives. They load on first use (PEP 562), so that importing a light part
+# of vtfset.qa (its metrics, the decision log) never loads the renderer, matplotlib or the server.
+_EXPORTS = {
+    "bench_render": ".bench", "FlagThresholds": ".config", "RenderConfig": ".config",
+    **{name: ".decisions" for name in ("VERDICTS", "Decision", "DecisionError", "DecisionLogWarning",
+                                       "append_decision", "decisions_path", "export", "load_decisions",
+                                       "write_export")},
+    "ClipFiles": ".inputs", "ClipInputError": ".inputs", "RenderModel": ".panels", "render_clip": ".render",
+    **{name: ".server" for name in ("ClipsIndexError", "NoRenderRecords", "clip_entry", "make_server", "serve")},
+}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(import_module(_EXPORTS[name], __name__), name)

@@ -21,11 +21,11 @@ side in crop pixels, so a 100 px face and a 400 px face are judged alike):
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from vtfset.heads import HeadModel, crop_to_pixels, project_orthographic
-from vtfset.heads.layout import GLOBAL_ROTATION, JAW_ROTATION
-from vtfset.heads.render import View, frame_view
+from vtfset.heads.layout import GLOBAL_ROTATION
+from vtfset.heads.view import View, frame_view
+from vtfset.pose import euler_degrees, jaw_degrees
 
 from .config import FlagThresholds
 from .inputs import ClipArrays
@@ -94,17 +94,6 @@ def second_difference(points: np.ndarray) -> np.ndarray:
     if len(points) > 2:
         out[1:-1] = np.linalg.norm(points[2:] - 2 * points[1:-1] + points[:-2], axis=-1).mean(-1)
     return out
-
-
-def euler_degrees(rotvecs: np.ndarray) -> np.ndarray:
-    """N x 3 axis-angle to (pitch, yaw, roll) in degrees: rotations about x, y, z in the synthetic
-    corpus's convention (scipy's extrinsic "xyz")."""
-    return Rotation.from_rotvec(np.asarray(rotvecs, dtype=np.float64)).as_euler("xyz", degrees=True)
-
-
-def jaw_degrees(pose: np.ndarray) -> np.ndarray:
-    """Jaw opening: the angle of the jaw rotation, degrees."""
-    return np.degrees(np.linalg.norm(np.asarray(pose, dtype=np.float64)[:, JAW_ROTATION], axis=1))
 
 
 def bridged_frames(detected: np.ndarray) -> np.ndarray:

@@ -5,15 +5,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
+import numpy as np
 
-matplotlib.use("Agg")  # no display: the render stage runs in workers and on servers
-import matplotlib.pyplot as plt  # noqa: E402 - after the backend choice
-import numpy as np  # noqa: E402
-
-from vtfset.heads.layout import GLOBAL_ROTATION  # noqa: E402
-
-from .metrics import euler_degrees, jaw_degrees  # noqa: E402
+from vtfset.heads.layout import GLOBAL_ROTATION
+from vtfset.pose import euler_degrees, jaw_degrees
 
 RAW_STYLE = {"color": "0.6", "lw": 0.8, "label": "raw"}
 SMOOTH_STYLE = {"color": "tab:blue", "lw": 1.4, "label": "smoothed"}
@@ -39,6 +34,11 @@ def trajectory_plot(path: Path, title: str, times: np.ndarray, raw_pose: np.ndar
     t = times - times[0]
     raw_angles, smooth_angles = euler_degrees(raw_pose[:, GLOBAL_ROTATION]), euler_degrees(smoothed_pose[:, GLOBAL_ROTATION])
     rows = 5 if envelope is not None else 4
+    import matplotlib  # loaded by the first plot, not by every process that imports QA
+
+    matplotlib.use("Agg")  # no display: the render stage runs in workers and on servers
+    import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(rows, 1, figsize=(8, 1.55 * rows + 0.6), sharex=True, layout="constrained")
     try:
         for ax, k, name in zip(axes, (1, 0, 2), ("yaw", "pitch", "roll")):

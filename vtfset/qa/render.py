@@ -35,11 +35,7 @@ from .plot import audio_envelope, trajectory_plot
 from .sheet import Tile, contact_sheet, write_exr, write_image
 
 VERSION = "1"
-SHEET = "sheet"
-PLOT = "trajectory.png"
-VIDEO = "overlay.mp4"
-METRICS = "qa.json"
-FRAMES_DIR = "frames"
+from .files import FRAMES_DIR, METRICS, PLOT, SHEET, VIDEO  # noqa: E402,F401 - the render stage's names
 
 
 def crop_frames(path: Path, wanted: set[int] | None, threads: int = 0) -> Iterator[tuple[int, np.ndarray]]:

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..qa.metrics import euler_degrees, jaw_degrees
+from ..pose import euler_degrees, jaw_degrees
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
 from . import track
 

@@ -18,11 +18,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..encoder.packs import load_pack
+from ..qa.files import FRAMES_DIR, METRICS, PLOT, SHEET, VIDEO
 from ..qa.inputs import ClipFiles, ClipInputError
-from ..qa.panels import PanelRenderer, RenderModel
 from ..qa.upstream import upstream_flags, upstream_metrics
-from ..qa.render import FRAMES_DIR, METRICS, PLOT, SHEET, VIDEO, render_clip
 from ..runner import DIR, Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage
 from . import track
 
@@ -38,9 +36,13 @@ OUTPUTS = {
 
 
 @lru_cache(maxsize=2)
-def _renderer(pack: str, threads: int, subdivisions: int) -> PanelRenderer:
-    """The pack's head model, detail decoder and a renderer of them, made once per worker process
-    and kept for every clip it renders (never closed: the process's exit frees the GL context)."""
+def _renderer(pack: str, threads: int, subdivisions: int):
+    """The pack's head model, detail decoder and a renderer of them (a PanelRenderer), made once per
+    worker process and kept for every clip it renders (never closed: the process's exit frees the
+    GL context). pyrender and EGL load here, in the workers, not wherever the stage is declared."""
+    from ..encoder.packs import load_pack
+    from ..qa.panels import PanelRenderer, RenderModel
+
     return PanelRenderer(RenderModel.from_pack(load_pack(pack, verify=False), threads=threads), subdivisions)
 
 
@@ -58,6 +60,8 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     if config.render.draw_landmarks:
         with np.load(inputs["mesh"].path("mesh")) as z:
             points = z["landmarks"]
+    from ..qa.render import render_clip
+
     try:
         renderer = _renderer(config.encode.pack, budget.threads, config.render.detail_subdivisions)
         result = render_clip(files, renderer.model, config.render, out, crop_size=crop.result["size"],

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vtfset.heads.render import View, frame_view
+from vtfset.heads.view import View, frame_view
 from vtfset.synth.scene import box_to_frame
 
 TRUTH_VERSION = 1

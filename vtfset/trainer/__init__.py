@@ -8,12 +8,17 @@
 See docs/trainer.md.
 """
 
-from vtfset.trainer.animate import AnimateConfig, animate, read_audio
-from vtfset.trainer.checkpoint import load_model
-from vtfset.trainer.config import PRESETS, TrainConfig, load_config, preset
-from vtfset.trainer.errors import TrainerError
-from vtfset.trainer.eval import evaluate, format_report
-from vtfset.trainer.train import train
+from importlib import import_module
 
-__all__ = ["AnimateConfig", "PRESETS", "TrainConfig", "TrainerError", "animate", "evaluate", "format_report",
-           "load_config", "load_model", "preset", "read_audio", "train"]
+# Each public name loads its module on first use (PEP 562): `vtfset.trainer.errors` (the CLI's
+# error type) must not load torch.
+_EXPORTS = {"AnimateConfig": "animate", "animate": "animate", "read_audio": "animate", "load_model": "checkpoint",
+            "PRESETS": "config", "TrainConfig": "config", "load_config": "config", "preset": "config",
+            "TrainerError": "errors", "evaluate": "eval", "format_report": "eval", "train": "train"}
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(import_module(f"vtfset.trainer.{_EXPORTS[name]}"), name)
