@@ -60,6 +60,18 @@ def test_the_dataset_validates_and_has_every_clip_once_in_one_split(built, capsy
     assert sum(e["samples"] for e in index["splits"].values()) == len(finished(root / "w", "crop")) == 4
 
 
+def test_the_trainer_takes_the_workspace_as_its_shards(built, tmp_path, capsys):
+    root, _ = built
+    config = tmp_path / "small.toml"
+    config.write_text('name = "small"\n[vqvae]\nd_model = 16\nlayers = 1\nheads = 2\ncodebook_size = 16\n'
+                      'code_dim = 8\n[transformer]\nd_model = 16\nlayers = 1\nheads = 2\n'
+                      '[vqvae_optim]\nepochs = 1\n[transformer_optim]\nepochs = 1\n')
+    assert main(["train", "--shards", str(root / "w"), "--config", str(config), "--out", str(tmp_path / "run")]) == 0
+    train_clips = read_index(dataset_of(root / "w"))["splits"]["train"]["samples"]
+    assert f"train small: {train_clips} clips" in capsys.readouterr().out
+    assert (tmp_path / "run" / "model.pt").is_file()
+
+
 def test_webdataset_and_tarfile_readers_give_the_stages_arrays(built):
     root, _ = built
     dataset = dataset_of(root / "w")

@@ -17,7 +17,7 @@ from .manifest import ManifestError, load_manifest
 from .recipes import recipe_path
 from .runner import Interrupted, RunRefused, StageRefused, cores, pipeline_status
 from .runner.session import load_workspace, run_recipe
-from .stages import finished, finished_outputs, recipe_stages, stage_names
+from .stages import dataset_root, finished, finished_outputs, recipe_stages, stage_names
 from .stages.identity import FLAG as IDENTITY_FLAG
 from .bench import KINDS as BENCH_KINDS
 from .atomic import dumps
@@ -324,23 +324,10 @@ def cmd_models_embed_mesh(args: argparse.Namespace) -> int:
     return 0
 
 
-def _dataset_root(path: str) -> Path:
-    """A dataset folder, or a workspace whose stats stage finished one."""
-    root = Path(path)
-    if Workspace(root).is_workspace():
-        folders = finished_outputs(root, "stats", "index")
-        if not folders:
-            raise CliError(f"{root}: the workspace has no finished dataset yet; run the pipeline through stats")
-        return folders[0].parent
-    if not (root / "index.json").is_file():
-        raise CliError(f"{root}: no index.json (expected a dataset folder, e.g. W/stats/dataset, or a workspace)")
-    return root
-
-
 def cmd_shards_validate(args: argparse.Namespace) -> int:
     from .dataset.validate import iter_problems
 
-    root = _dataset_root(args.dir)
+    root = dataset_root(args.dir)
     problems = 0
     for problem in iter_problems(root):
         problems += 1
@@ -352,7 +339,7 @@ def cmd_shards_validate(args: argparse.Namespace) -> int:
 def cmd_stats(args: argparse.Namespace) -> int:
     from .dataset.stats import dataset_stats, to_markdown
 
-    root = _dataset_root(args.dir)
+    root = dataset_root(args.dir)
     stats = dataset_stats(root, name=args.name)
     print(dumps(stats, indent=2) if args.format == "json" else to_markdown(stats))
     return 0

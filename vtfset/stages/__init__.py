@@ -10,7 +10,7 @@ from pathlib import Path
 from ..config import ConfigError, assemble
 from ..runner import Result, Stage, done_items
 from ..runner.session import load_workspace
-from ..workspace import Workspace
+from ..workspace import Workspace, WorkspaceError
 from . import agree, crop, encode, fit, identity, mesh, probe, render, review, shard, smooth, split, stats, track
 
 RECIPE: list[Stage] = [
@@ -100,3 +100,18 @@ def finished(workdir: str | Path, stage: str) -> dict[str, Result]:
 def finished_outputs(workdir: str | Path, stage: str, role: str) -> list[Path]:
     """The `role` files of every up-to-date finished item of `stage`, sorted by item id."""
     return [result.path(role) for _, result in sorted(finished(workdir, stage).items())]
+
+
+def dataset_root(path: str | Path, require_index: bool = True) -> Path:
+    """A dataset folder (its index.json), or a workspace whose stats stage finished one: every
+    command that reads a dataset takes either. `require_index=False`: any other folder is passed
+    on as it is (the trainer reads shard folders that have no index, and says so itself)."""
+    root = Path(path)
+    if Workspace(root).is_workspace():
+        folders = finished_outputs(root, "stats", "index")
+        if not folders:
+            raise WorkspaceError(f"{root}: the workspace has no finished dataset yet; run the pipeline through stats")
+        return folders[0].parent
+    if require_index and not (root / "index.json").is_file():
+        raise WorkspaceError(f"{root}: no index.json (expected a dataset folder, e.g. W/stats/dataset, or a workspace)")
+    return root

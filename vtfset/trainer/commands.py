@@ -11,7 +11,8 @@ from pathlib import Path
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("train", help="train the VividTalker model (VQ-VAEs, then the window transformer)")
-    p.add_argument("--shards", required=True, help="shard root (its train/ split is read)")
+    p.add_argument("--shards", required=True, help="a dataset folder (W/stats/dataset) or a workspace; its train/ "
+                   "split is read")
     p.add_argument("--config", default="tiny", help="tiny, paper, <preset>-wo-dis|-wo-wint|-wo-both, or a .toml file")
     p.add_argument("--out", required=True, help="run folder (resumed when it holds checkpoints)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when present, else cpu)")
@@ -19,7 +20,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser("eval", help="evaluate a run on a split, beside the mean-motion and retrieval baselines")
     p.add_argument("--run", required=True)
-    p.add_argument("--shards", required=True)
+    p.add_argument("--shards", required=True, help="a dataset folder (W/stats/dataset) or a workspace")
     p.add_argument("--split", default="test")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.set_defaults(func=cmd_eval)
@@ -35,9 +36,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     from vtfset.trainer.config import load_config
     from vtfset.trainer.train import train
 
+    from vtfset.stages import dataset_root
+
     config = load_config(args.config)
     started = time.perf_counter()
-    path = train(Path(args.shards), config, Path(args.out), log=lambda line: print(line, flush=True), device=args.device)
+    path = train(dataset_root(args.shards, require_index=False), config, Path(args.out), log=lambda line: print(line, flush=True), device=args.device)
     print(f"trained {config.name} in {time.perf_counter() - started:.0f} s: {path} "
           f"(log {Path(args.out) / 'train-log.jsonl'}); evaluate with: vtfset eval --run {args.out} --shards {args.shards}")
     return 0
@@ -46,7 +49,9 @@ def cmd_train(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from vtfset.trainer.eval import evaluate, format_report
 
-    report = evaluate(Path(args.run), Path(args.shards), split=args.split)
+    from vtfset.stages import dataset_root
+
+    report = evaluate(Path(args.run), dataset_root(args.shards, require_index=False), split=args.split)
     print(json.dumps(report, indent=2, sort_keys=True) if args.json else format_report(report))
     return 0
 
