@@ -196,3 +196,24 @@ def test_int8_variant_is_calibrated_on_crops_and_selectable(cropped, tmp_path):
         for name in OUTPUTS:
             scale = np.abs(f[name]).max() + 1e-6
             assert np.abs(q[name] - f[name]).max() < 0.1 * scale, name  # close to fp32, not equal
+
+
+def test_auto_precision_runs_int8_only_on_a_cpu_with_vnni_or_amx(cropped, tmp_path, monkeypatch):
+    from vtfset.config import parse_config
+    from vtfset.encoder import precision
+    from vtfset.runner import ConfigView
+    from vtfset.stages import encode
+
+    plain = make_pack(tmp_path / "plain", named_encoder(tmp_path / "named.onnx"))
+    with_int8 = make_pack(tmp_path / "with-int8", named_encoder(tmp_path / "named8.onnx"))
+    assert main(["models", "quantize", str(with_int8), "--crops", str(cropped / "work"), "--frames", "16"]) == 0
+
+    def asked(pack: Path) -> str:
+        config = parse_config({"encode": {"pack": str(pack)}})  # precision left at its default, "auto"
+        return encode.prepare(ConfigView(config, encode.STAGE.sections), tmp_path)["precision"]
+
+    for flags, with_pack, expected in ((set(), with_int8, "fp32"), ({"avx512_vnni"}, with_int8, "int8"),
+                                       ({"amx_int8"}, with_int8, "int8"), ({"avx_vnni"}, plain, "fp32")):
+        monkeypatch.setattr(precision, "cpu_features", lambda flags=flags: frozenset(flags | {"avx2"}))
+        assert asked(with_pack) == expected, (flags, with_pack.name)
+    assert precision.effective("fp32", True) == "fp32" and precision.effective("int8", False) == "int8"

@@ -298,7 +298,7 @@ def cmd_models_quantize(args: argparse.Namespace) -> int:
 
     target = quantize_pack(resolve(args.pack), finished_outputs(args.crops, "crop", "video"), args.frames)
     _say(f"int8 encoder: {target} (listed in {target.parent / 'pack.toml'} as encoder_int8); "
-         "select it with encode.precision = \"int8\"")
+         "encode.precision = \"auto\" (the default) runs it where the CPU has VNNI or AMX, \"int8\" everywhere")
     return 0
 
 

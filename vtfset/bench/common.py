@@ -30,7 +30,10 @@ def machine() -> str:
                 break
     except OSError:
         pass
-    return f"{cpu}, {cores()} cores, Python {platform.python_version()}"
+    from ..encoder.precision import int8_features
+
+    int8 = ", ".join(int8_features()) or "no VNNI/AMX"
+    return f"{cpu} ({int8}), {cores()} cores, Python {platform.python_version()}"
 
 
 def median_rate(repeats: int, body) -> float:

@@ -22,6 +22,7 @@ from ..encoder.contract import OUTPUTS as CONTRACT_OUTPUTS
 from ..encoder.contract import ContractError, Encoder
 from ..encoder.frames import batches, prefetch
 from ..encoder.packs import PackError, load_pack
+from ..encoder.precision import effective
 from ..geometry import rescale_transform
 from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage, StageRefused
 from . import track
@@ -30,20 +31,27 @@ VERSION = "3"  # 2: crop224_from_crop (was crop224_from_crop512); 3: the pack in
 OUTPUTS = {"coefficients": File("coefficients.npz", "npz")}
 
 
-def _role(config: ConfigView) -> str:
-    return "encoder_int8" if config.encode.precision == "int8" else "encoder"
+def _role(precision: str) -> str:
+    return "encoder_int8" if precision == "int8" else "encoder"
+
+
+def _pack_and_precision(config: ConfigView, verify: bool = True):
+    """The pack, and the precision its encoder runs at ("auto" resolved for this machine)."""
+    asked = config.encode.precision
+    pack = load_pack(config.encode.pack, verify=verify, need=(_role(asked),))
+    return pack, effective(asked, "encoder_int8" in pack.files)
 
 
 def prepare(config: ConfigView, workspace: Path) -> dict:
     """Refuse a damaged pack, a model that misses the contract, or a recipe that frames faces
     differently from how the pack's encoder was trained, before any clip runs."""
     try:
-        pack = load_pack(config.encode.pack, need=(_role(config),))
+        pack, precision = _pack_and_precision(config)
     except PackError as e:
         raise StageRefused(f"encode: {e}") from None
-    model = pack.path(_role(config))
+    model = pack.path(_role(precision))
     try:
-        Encoder.load(model, threads=1, half=config.encode.precision == "fp16")
+        Encoder.load(model, threads=1, half=precision == "fp16")
     except ContractError as e:
         raise StageRefused(f"encode: {e}") from None
     except Exception as e:  # noqa: BLE001 - onnxruntime raises several unrelated types for bad files
@@ -56,7 +64,8 @@ def prepare(config: ConfigView, workspace: Path) -> dict:
                                "use the pack's framing or a pack made for yours")
     # Only the files encode reads decide its staleness: a Face Mesh embedding added to the pack
     # (the fit stage's) reruns the fit, not every clip's encoder pass.
-    return {"pack": pack.provenance(roles=(_role(config),)), "precision": config.encode.precision}
+    # The precision run, not the one asked: "auto" on another CPU may run another model.
+    return {"pack": pack.provenance(roles=(_role(precision),)), "precision": precision}
 
 
 @lru_cache(maxsize=2)
@@ -69,9 +78,9 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     crop = inputs["crop"]
     expected = crop.result["frames"]
     # prepare() verified the checksums in the parent; the workers need not hash the model again.
-    pack = load_pack(config.encode.pack, verify=False, need=(_role(config),))
-    path = pack.path(_role(config))
-    encoder = _encoder(str(path), config.encode.threads or budget.threads, config.encode.precision == "fp16")
+    pack, precision = _pack_and_precision(config, verify=False)
+    path = pack.path(_role(precision))
+    encoder = _encoder(str(path), config.encode.threads or budget.threads, precision == "fp16")
     parts: dict[str, list[np.ndarray]] = {name: [] for name in CONTRACT_OUTPUTS}
     n = 0
     video = crop.path("video")
@@ -98,7 +107,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     np.savez(out / OUTPUTS["coefficients"].name, **coefficients, crop224_from_crop=s,
              crop224_from_source=np.einsum("ij,njk->nik", s, source_to_crop))
     return {"frames": n, "fps": crop.result["fps"], "model": Path(encoder.path).name,
-            "precision": config.encode.precision, "pack": pack.provenance()}
+            "precision": precision, "pack": pack.provenance()}
 
 
 STAGE = Stage(name="encode", version=VERSION, run=run, config=("encode", "crop"), after=("crop",),
