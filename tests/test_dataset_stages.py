@@ -162,3 +162,36 @@ def test_qa_calibrate_reports_every_metric_and_writes_a_fragment_the_recipe_acce
     strict = json.loads(capsys.readouterr().out)["suggested"]
     assert strict["render.thresholds.jitter"] >= fragment["render"]["thresholds"]["jitter"]
     assert strict["sync.min_confidence"] <= fragment["sync"]["min_confidence"]  # lower is worse: a lower bar
+
+
+def test_no_command_overwrites_the_decision_log_or_follows_a_link_out_of_the_workspace(built, tmp_path, capsys):
+    root, args = built
+    work = tmp_path / "w"
+    shutil.copytree(root / "w", work)
+    clip = sorted(finished(work, "review"))[0]
+    log = work / "qa" / "decisions.jsonl"
+    log.parent.mkdir(exist_ok=True)
+    log.write_text(json.dumps({"clip": clip, "verdict": "reject", "note": "", "time": "2026-12-17T00:00:00Z",
+                               "reviewer": "ana"}) + "\n")
+    kept = log.read_bytes()
+    assert main(["qa", "export", str(work), "--out", str(log)]) == 2  # the export never replaces the log
+    assert "decision log" in capsys.readouterr().err and log.read_bytes() == kept
+    out = tmp_path / "export.json"
+    assert main(["qa", "export", str(work), "--out", str(out)]) == 0
+    assert main(["qa", "export", str(work), "--out", str(out)]) == 2  # an existing file needs --force
+    assert main(["qa", "export", str(work), "--out", str(out), "--force"]) == 0
+    assert json.loads(out.read_text())["rejected"] == [clip]
+    # A log that is a link (to a file outside the workspace) or unreadable is an error, never "unreviewed".
+    outside = tmp_path / "elsewhere.jsonl"
+    log.rename(outside)
+    log.symlink_to(outside)
+    capsys.readouterr()
+    assert main(["qa", "export", str(work)]) == 2
+    assert "symbolic link" in capsys.readouterr().err
+    assert main(args[:-1] + [str(work)]) == 2  # the review stage refuses the run before any work
+    assert "review:" in capsys.readouterr().err
+    from vtfset.qa.decisions import DecisionLogError
+
+    with pytest.raises(DecisionLogError, match="symbolic link"):
+        append_decision(log, Decision(clip, "accept", "", "2026-12-17T00:00:01Z", "ana"))
+    assert outside.read_bytes() == kept  # nothing was written through the link

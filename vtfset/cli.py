@@ -226,6 +226,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
         raise CliError("--subjects and --utterances must be at least 1 and --seconds MIN MAX positive, MIN <= MAX")
     config = CorpusConfig(subjects=args.subjects, utterances=args.utterances, fps=args.fps, size=(width, height),
                           seed=args.seed, seconds=tuple(args.seconds))
+    ratios = dict(zip(("train", "val", "test"), args.split))
+    if args.truth_shards:
+        _check_truth_shards(Path(args.truth_shards), args.subjects, ratios, args.seed)
     started = time.perf_counter()
     try:
         manifest = write_corpus(args.out, config, progress=lambda vid, seconds: _say(f"{vid}: {seconds:.1f} s"))
@@ -236,10 +239,24 @@ def cmd_synth(args: argparse.Namespace) -> int:
     if args.truth_shards:
         from .dataset.from_truth import write_truth_shards
 
-        shards = write_truth_shards(args.out, args.truth_shards, seed=args.seed)
+        shards = write_truth_shards(args.out, args.truth_shards, ratios=ratios, seed=args.seed)
         counts = ", ".join(f"{split} {sum(s.split == split for s in shards)}" for split in ("train", "val", "test"))
         _say(f"truth shards (the corpus's own coefficients, no pipeline): {args.truth_shards} ({counts} shard(s))")
     return 0
+
+
+def _check_truth_shards(folder: Path, subjects: int, ratios: dict[str, float], seed: int) -> None:
+    """Before any video is rendered: the truth shards' folder is new or empty (stale shards of an
+    older corpus would be read beside the new ones), and the subjects can fill every split."""
+    from .dataset.split import SplitError, SubjectInfo, assign_splits
+
+    if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+        raise CliError(f"--truth-shards {folder}: exists and is not an empty folder; choose a new one (its old "
+                       "shards would be read beside the new)")
+    try:
+        assign_splits({f"s{i}": SubjectInfo(1, 1.0) for i in range(subjects)}, ratios, seed, "subjects")
+    except SplitError as e:
+        raise CliError(f"--truth-shards with --subjects {subjects}: {e} (or give --split TRAIN VAL TEST)") from None
 
 
 def cmd_models_check(args: argparse.Namespace) -> int:
@@ -381,8 +398,14 @@ def cmd_qa_export(args: argparse.Namespace) -> int:
     from .qa.decisions import decisions_path, export, load_decisions, write_export
 
     index = _clips_index(args.workdir)
-    lists = export(load_decisions(decisions_path(args.workdir)), [e["clip"] for e in index])
-    out = write_export(Path(args.out) if args.out else Path(args.workdir) / "qa" / "export.json", lists)
+    log = decisions_path(args.workdir)
+    target = Path(args.out) if args.out else Path(args.workdir) / "qa" / "export.json"
+    if target.resolve() == log.resolve() or (target.exists() and target.samefile(log)):
+        raise CliError(f"--out {target}: that is the workspace's decision log; the export goes anywhere else")
+    if args.out and target.exists() and not args.force:
+        raise CliError(f"{target} exists: choose another --out, or --force to replace it")
+    lists = export(load_decisions(log), [e["clip"] for e in index])
+    out = write_export(target, lists)
     _say(f"{out}: " + ", ".join(f"{len(v)} {k}" for k, v in lists.items()) +
          "; the shard stage leaves rejected clips out on the next `vtfset run`")
     return 0
@@ -562,7 +585,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="each video's length is drawn from this range")
     y.add_argument("--seed", type=int, default=0)
     y.add_argument("--truth-shards", default=None, metavar="DIR",
-                   help="also write the corpus's ground truth as train/val/test shards here (for the trainer)")
+                   help="also write the corpus's ground truth as train/val/test shards here (for the trainer); "
+                        "a new or empty folder")
+    y.add_argument("--split", type=float, nargs=3, default=(0.8, 0.1, 0.1), metavar=("TRAIN", "VAL", "TEST"),
+                   help="the truth shards' split shares (subject-disjoint; a 0 leaves that split out)")
     y.set_defaults(fn=cmd_synth)
     mo = sub.add_parser("models", help="check, build and export encoder model packs")
     models = mo.add_subparsers(dest="models_command", required=True)
@@ -608,7 +634,8 @@ def build_parser() -> argparse.ArgumentParser:
     qs.set_defaults(fn=cmd_qa_serve)
     qe = qa.add_parser("export", help="write the accepted / rejected / unreviewed lists")
     qe.add_argument("workdir")
-    qe.add_argument("--out", default=None, help="JSON file (default W/qa/export.json)")
+    qe.add_argument("--out", default=None, help="JSON file (default W/qa/export.json, replaced each time)")
+    qe.add_argument("--force", action="store_true", help="replace an existing --out")
     qe.set_defaults(fn=cmd_qa_export)
 
     qc = qa.add_parser("calibrate", help="every QA metric's distribution and flag rate, and thresholds to paste")

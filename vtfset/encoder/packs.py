@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import os
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
@@ -139,12 +140,14 @@ def write_pack(root: Path, kind: str, name: str, version: str, files: dict[str, 
     """Write pack.toml for files (role -> path relative to root) already in the folder."""
     if kind not in KINDS:
         raise PackError(f"kind {kind!r}: expected one of {', '.join(KINDS)}")
-    lines = [f'kind = "{kind}"', f'name = "{name}"', f'version = "{version}"', ""]
-    lines += ["[framing]"] + [f"{k} = {v!r}" for k, v in (framing or DECA_FRAMING).items()] + [""]
-    for role in ROLES:
-        if role in files:
-            digest = sha256_of(root / files[role])
-            lines += [f"[files.{role}]", f'path = "{files[role]}"', f'sha256 = "{digest}"', ""]
+    import tomli_w  # a TOML writer: a name or path with a quote or a backslash stays one string
+
+    table = {"kind": kind, "name": name, "version": version,
+             "framing": {k: float(v) for k, v in (framing or DECA_FRAMING).items()},
+             "files": {role: {"path": files[role], "sha256": sha256_of(root / files[role])}
+                       for role in ROLES if role in files}}
     path = root / "pack.toml"
-    path.write_text("\n".join(lines), encoding="utf-8")
+    partial = root / "pack.toml.partial"
+    partial.write_text(tomli_w.dumps(table), encoding="utf-8")
+    os.replace(partial, path)  # a reader never sees half a pack.toml
     return path

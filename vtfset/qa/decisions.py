@@ -15,6 +15,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import stat
 import warnings
 from dataclasses import asdict, dataclass
 from datetime import datetime, timezone
@@ -70,7 +71,7 @@ def append_decision(path: str | os.PathLike[str], decision: Decision,
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     line = (json.dumps(asdict(decision), ensure_ascii=False, sort_keys=True) + "\n").encode("utf-8")
-    fd = os.open(path, os.O_RDWR | os.O_APPEND | os.O_CREAT, 0o644)  # read: to check the last byte
+    fd = _open_log(path, os.O_RDWR | os.O_APPEND | os.O_CREAT)  # read: to check the last byte
     try:
         # The lock makes the check of the last byte and the write one step among writers that use
         # this function: without it a writer could see another's line half copied and take it for
@@ -89,18 +90,41 @@ def append_decision(path: str | os.PathLike[str], decision: Decision,
     return decision
 
 
+class DecisionLogError(OSError):
+    """The decision log exists but cannot be used: the clips' verdicts are unknown, not "unreviewed"."""
+
+
+def _open_log(path: Path, flags: int) -> int:
+    """The log's descriptor, refusing a symbolic link (which could point anywhere outside the
+    workspace) and anything that is not a readable plain file."""
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW, 0o644)
+    except OSError as e:
+        if path.is_symlink():
+            raise DecisionLogError(f"{path}: is a symbolic link; the decision log must be a plain file in the "
+                                   "workspace (replace the link by the file it points to)") from None
+        raise DecisionLogError(f"{path}: cannot open the decision log ({e.strerror}); the verdicts it holds are "
+                               "unknown until it can be read") from None
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise DecisionLogError(f"{path}: is not a plain file; the decision log must be one")
+    return fd
+
+
 def _ends_mid_line(fd: int) -> bool:
     size = os.fstat(fd).st_size
     return size > 0 and os.pread(fd, 1, size - 1) != b"\n"
 
 
 def load_decisions(path: str | os.PathLike[str]) -> dict[str, Decision]:
-    """The last decision per clip; a missing file is no decisions. Bad lines are skipped with a warning."""
+    """The last decision per clip; a missing file is no decisions. Bad lines are skipped with a
+    warning; a log that exists but cannot be read (or is a link, or no plain file) is an error
+    (DecisionLogError), never "every clip unreviewed"."""
     path = Path(path)
-    if not path.is_file():
+    if not path.exists() and not path.is_symlink():
         return {}
     latest: dict[str, Decision] = {}
-    with path.open("rb") as f:
+    with os.fdopen(_open_log(path, os.O_RDONLY), "rb") as f:
         for number, raw in enumerate(f, 1):
             if not raw.strip():
                 continue

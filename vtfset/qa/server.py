@@ -37,7 +37,8 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import unquote, urlsplit
 
-from .decisions import VERDICTS, Decision, DecisionError, append_decision, decisions_path, load_decisions, now
+from .decisions import (VERDICTS, Decision, DecisionError, DecisionLogError, append_decision, decisions_path,
+                        load_decisions, now)
 
 STATIC = Path(__file__).resolve().parent / "static"
 STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
@@ -142,6 +143,7 @@ class ReviewState:
         self.reviewer = reviewer
         self.log = decisions_path(self.root)
         self.lock = threading.Lock()
+        load_decisions(self.log)  # an unusable log refuses the server at its start, in one line
 
     def decisions(self) -> dict[str, Decision]:
         with self.lock:
@@ -200,6 +202,12 @@ class ReviewHandler(BaseHTTPRequestHandler):
         if not self._host_ok():
             return self._error(HTTPStatus.FORBIDDEN, "unexpected Host header")
         raw_path = urlsplit(self.path).path
+        try:
+            return self._get(raw_path)
+        except DecisionLogError as e:  # the log became unreadable while serving: say so, keep serving
+            return self._error(HTTPStatus.INTERNAL_SERVER_ERROR, str(e))
+
+    def _get(self, raw_path: str) -> None:
         if raw_path in STATIC_FILES:
             name, content_type = STATIC_FILES[raw_path]
             return self._send(HTTPStatus.OK, (STATIC / name).read_bytes(), content_type)
@@ -269,6 +277,8 @@ class ReviewHandler(BaseHTTPRequestHandler):
                 append_decision(self.state.log, decision, self.state.known)
         except DecisionError as e:
             return self._error(HTTPStatus.BAD_REQUEST, str(e))
+        except DecisionLogError as e:
+            return self._error(HTTPStatus.INTERNAL_SERVER_ERROR, f"not saved: {e}")
         decisions = self.state.decisions()
         self._json(HTTPStatus.OK, {"decision": decision.__dict__, "progress": self.state.progress(decisions)})
 

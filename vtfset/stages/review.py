@@ -11,8 +11,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..qa.decisions import decisions_path, load_decisions
-from ..runner import FACT, FACTS, Budget, ConfigView, Item, Result, Stage
+from ..qa.decisions import DecisionLogError, decisions_path, load_decisions
+from ..runner import FACT, FACTS, Budget, ConfigView, Item, Result, Stage, StageRefused
 from . import track
 
 VERSION = "1"
@@ -21,7 +21,10 @@ UNREVIEWED = "unreviewed"
 
 
 def prepare(config: ConfigView, workspace: Path) -> dict:
-    decisions = load_decisions(decisions_path(workspace))
+    try:
+        decisions = load_decisions(decisions_path(workspace))
+    except DecisionLogError as e:
+        raise StageRefused(f"review: {e}") from None
     return {FACTS: {clip: {"verdict": d.verdict, "note": d.note, "reviewer": d.reviewer, "time": d.time}
                     for clip, d in decisions.items()}}
 

@@ -8,6 +8,8 @@ import json
 import time
 from pathlib import Path
 
+VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv")
+
 
 def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("train", help="train the VividTalker model (VQ-VAEs, then the window transformer)")
@@ -28,7 +30,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("animate", help="animate the stand-in head from an audio file with a trained run")
     p.add_argument("--run", required=True)
     p.add_argument("--audio", required=True, help="any audio file PyAV reads (wav, flac, mp3, m4a; any rate)")
-    p.add_argument("--out", required=True, help="output .mp4 (the coefficients go to the same name .npz)")
+    p.add_argument("--out", required=True, help="output video, .mp4 (the coefficients go to the same name .npz)")
+    p.add_argument("--force", action="store_true", help="replace an existing video and its .npz")
     p.set_defaults(func=cmd_animate)
 
 
@@ -58,7 +61,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 def cmd_animate(args: argparse.Namespace) -> int:
     from vtfset.trainer.animate import animate
+    from vtfset.trainer.errors import TrainerError
 
+    out = Path(args.out)
+    if out.suffix.lower() not in VIDEO_SUFFIXES:
+        raise TrainerError(f"--out {out}: expected a video file name ({', '.join(VIDEO_SUFFIXES)}); the "
+                           "coefficients are written beside it as .npz")
+    existing = [p for p in (out, out.with_suffix(".npz")) if p.exists()]
+    if existing and not args.force:
+        raise TrainerError(f"{existing[0]} exists: choose another --out, or --force to replace it")
     video, npz = animate(Path(args.run), Path(args.audio), Path(args.out))
     print(f"animated {args.audio}: video {video}, coefficients {npz}")
     return 0
