@@ -195,3 +195,36 @@ def test_no_command_overwrites_the_decision_log_or_follows_a_link_out_of_the_wor
     with pytest.raises(DecisionLogError, match="symbolic link"):
         append_decision(log, Decision(clip, "accept", "", "2026-12-17T00:00:01Z", "ana"))
     assert outside.read_bytes() == kept  # nothing was written through the link
+
+
+def test_the_trainer_reads_only_what_the_index_lists_and_vouches_for(built, tmp_path):
+    from vtfset.trainer.config import FeatureConfig
+    from vtfset.trainer.data import load_clips
+    from vtfset.trainer.errors import TrainerError
+
+    root, _ = built
+    dataset = tmp_path / "dataset"
+    shutil.copytree(dataset_of(root / "w"), dataset)
+    features = FeatureConfig()
+    index = read_index(dataset)
+    assert len(load_clips(dataset, "train", features)) == index["splits"]["train"]["samples"]
+
+    test_shard = next(dataset / s["path"] for s in index["shards"] if s["split"] == "test")
+    leaked = dataset / "train" / "train-leaked.tar"
+    shutil.copy(test_shard, leaked)  # a test shard copied into train/: never trained on
+    with pytest.raises(TrainerError, match="train-leaked.tar: in .* but not in"):
+        load_clips(dataset, "train", features)
+    leaked.unlink()
+
+    train_shard = next(dataset / s["path"] for s in index["shards"] if s["split"] == "train")
+    original = train_shard.read_bytes()
+    train_shard.write_bytes(original[:-1] + bytes([original[-1] ^ 1]))  # one flipped bit
+    with pytest.raises(TrainerError, match="sha256"):
+        load_clips(dataset, "train", features)
+    train_shard.write_bytes(original)
+
+    shared = json.loads((dataset / "index.json").read_text())
+    shared["splits"]["test"]["subject_ids"].append(shared["splits"]["train"]["subject_ids"][0])
+    (dataset / "index.json").write_text(json.dumps(shared))
+    with pytest.raises(TrainerError, match="subject-disjoint"):
+        load_clips(dataset, "test", features)
