@@ -384,7 +384,21 @@ def test_commands_train_and_eval_on_shards(samples, tmp_path, capsys):
     assert args.func(args) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["split"] == "test" and report["clips"] == 2 and "nearest_neighbour" in report
+    # The field's vertex-space figures beside the coefficient ones, for the model and every baseline.
+    for row in ("model", "mean_motion", "nearest_neighbour", "vqvae_reconstruction"):
+        assert report[row]["lve_mm"] > 0 and report[row]["mod_mm"] >= 0 and report[row]["fdd_mm"] >= 0, row
+    assert "ba" in report["model"] and "ba" in report["real"] and "millimetres" in report["vertex_metrics"]
     # Training again with another config into the same run folder is refused, not silently mixed.
     args = parser.parse_args(["train", "--shards", str(shards), "--config", "tiny", "--out", str(run_dir)])
     with pytest.raises(TrainerError, match="another config"):
         args.func(args)
+
+
+def test_ablation_rows_give_the_mean_and_spread_over_seeds():
+    from vtfset.trainer.ablation import markdown, summarise
+
+    row = summarise([{"mouth_l2": 1.0, "below_mean": 0.30, "ba": None}, {"mouth_l2": 3.0, "below_mean": 0.34, "ba": 0.5}])
+    assert row["mouth_l2"] == 2.0 and row["mouth_l2_sd"] == pytest.approx(2 ** 0.5)
+    assert row["below_mean_min"] == 0.30 and "ba" not in row  # a figure one seed lacks is not averaged
+    table = markdown({"rows": {"full": row}, "real": {"diversity": 1.0, "audio_jaw_r": 0.9, "ba": 0.4}})
+    assert "| 2 ± 1.4 |" in table and "| 32.0% ± 2.8 |" in table

@@ -57,6 +57,7 @@ class Clip:
     motion: np.ndarray  # N x 184 float32, raw units
     audio: np.ndarray  # 16 kHz mono float32
     mel: np.ndarray  # N x n_mels float32, raw log-mel
+    head: str = "unknown"  # the head the coefficients drive: "standin", or the pack's kind (deca: FLAME)
 
     @property
     def frames(self) -> int:
@@ -93,7 +94,16 @@ def clip_from_sample(sample: dict, features: FeatureConfig) -> Clip:
     motion = motion_from_npz(sample["npz"], f"sample {key}")
     audio = np.asarray(sample["audio"], np.float32).reshape(-1)
     return Clip(key=key, subject=str(meta.get("subject", key)), split=str(meta.get("split", "train")),
-                motion=motion, audio=audio, mel=log_mel_frames(audio, len(motion), features))
+                motion=motion, audio=audio, mel=log_mel_frames(audio, len(motion), features), head=head_of(meta))
+
+
+def head_of(meta: dict) -> str:
+    """Which head a sample's coefficients drive, from its json's pack: a pipeline sample names the
+    pack's kind, a truth sample the corpus's head."""
+    pack = meta.get("pack") if isinstance(meta.get("pack"), dict) else {}
+    if pack.get("kind") == "standin" or str(pack.get("head") or "").startswith("standin"):
+        return "standin"
+    return str(pack.get("kind") or "unknown")
 
 
 def iter_shard_samples(root: str | Path, split: str) -> Iterator[dict]:

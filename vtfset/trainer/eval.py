@@ -105,21 +105,51 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
         report["mean_motion"] = all_metrics(mean, real, envelopes, fps, scale)
         train = load_clips(samples, "train", config.features)
         retrieval = NearestNeighbour(train, normaliser, config.window)
-        report["nearest_neighbour"] = all_metrics([retrieval.predict(c.mel) for c in clips], real, envelopes, fps, scale)
-    report["vqvae_reconstruction"] = all_metrics([reconstruct_clip(model, c.motion) for c in clips], real, envelopes,
-                                                 fps, scale)
+        retrieved = [retrieval.predict(c.mel) for c in clips]
+        report["nearest_neighbour"] = all_metrics(retrieved, real, envelopes, fps, scale)
+    reconstructed = [reconstruct_clip(model, c.motion) for c in clips]
+    report["vqvae_reconstruction"] = all_metrics(reconstructed, real, envelopes, fps, scale)
     report["real"] = {"diversity": diversity(real, scale)}
     report["real"]["audio_jaw_r"], report["real"]["audio_jaw_lag_s"] = audio_jaw_correlation(real, envelopes, fps)
+    _vertex_rows(report, clips, {"model": predicted, "mean_motion": mean if baselines else None,
+                                 "nearest_neighbour": retrieved if baselines else None,
+                                 "vqvae_reconstruction": reconstructed})
     return report
 
 
+def _vertex_rows(report: dict, clips: list[Clip], rows: dict[str, list[np.ndarray] | None]) -> None:
+    """LVE, FDD, MOD (mm) and BA beside each row's coefficient figures, on the head the clips' coefficients
+    drive; on a head without region masks the report says why they are missing."""
+    heads = sorted({c.head for c in clips})
+    if heads != ["standin"]:
+        report["vertex_metrics"] = (f"unavailable: the clips drive {', '.join(heads)}; LVE, FDD and MOD need the "
+                                    "head's lip and upper-face regions, which vtfset defines for the stand-in head "
+                                    "only (FLAME's region masks are not read yet)")
+        return
+    from vtfset.heads.standin import load_standin
+    from vtfset.trainer.vertex_metrics import VertexMetrics, standin_regions
+
+    standin = load_standin()
+    metrics = VertexMetrics(standin.head, standin_regions(standin.head, standin.vertex_part))
+    real, mels = [c.motion for c in clips], [c.mel for c in clips]
+    for name, predicted in rows.items():
+        if predicted is not None:
+            report[name].update(metrics(predicted, real, mels))
+    report["real"]["ba"] = metrics.real_beat_alignment(real, mels)
+    report["vertex_metrics"] = "stand-in head, neutral identity, no head rotation; millimetres"
+
+
 def format_report(report: dict) -> str:
-    columns = ["pose_l2", "mouth_l2", "jaw_l2", "lips_l2", "detail_l2", "frechet", "diversity", "audio_jaw_r"]
+    columns = ["pose_l2", "mouth_l2", "jaw_l2", "lips_l2", "detail_l2", "frechet", "diversity", "audio_jaw_r",
+               "lve_mm", "fdd_mm", "mod_mm", "ba"]
     lines = [f"eval {report['config']} on {report['split']}: {report['clips']} clips, {report['frames']} frames, "
              f"subjects {', '.join(report['subjects'])}",
              f"{'':<18}" + "".join(f"{c:>12}" for c in columns)]
     for name in ("model", "mean_motion", "nearest_neighbour", "vqvae_reconstruction", "real"):
         if name in report:
             row = report[name]
-            lines.append(f"{name:<18}" + "".join(f"{row[c]:>12.4f}" if c in row else f"{'':>12}" for c in columns))
+            lines.append(f"{name:<18}" + "".join(f"{row[c]:>12.4f}" if row.get(c) is not None else f"{'':>12}"
+                                                 for c in columns))
+    if "vertex_metrics" in report:
+        lines.append(f"lve_mm, fdd_mm, mod_mm, ba: {report['vertex_metrics']}")
     return "\n".join(lines)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from vtfset.heads.layout import N_SHAPE
-from vtfset.heads.standin import N_ALBEDO
+from vtfset.heads.standin import N_ALBEDO, STANDIN_NAME
 from vtfset.heads.standin_detail import N_DETAIL
 from vtfset.synth import motion, speech
 
@@ -68,7 +68,7 @@ def synthetic_samples(config: SyntheticConfig = SyntheticConfig()) -> list[dict]
             meta = {"key": key, "video_id": f"{subject}-u{u + 1:02d}", "clip_id": key, "subject": subject,
                     "split": split, "fps": config.fps, "sample_rate": rate, "frames": n, "audio_samples": len(audio),
                     "start_s": 0.0, "end_s": seconds, "source": "synthetic (in memory)", "coefficients": "truth",
-                    "pack": {"name": "none (ground truth)"}, "fingerprints": {},
+                    "pack": {"name": "none (ground truth)", "head": STANDIN_NAME}, "fingerprints": {},
                     "qa": {"verdict": "unreviewed", "flags": []}}
             samples.append({"__key__": key, "json": meta, "npz": npz, "audio": audio, "sample_rate": rate})
     return samples

@@ -1,0 +1,74 @@
+"""The vertex-space metrics (vtfset/trainer/vertex_metrics.py) against values worked out by hand on
+a tiny mesh, and on the stand-in head where a known jaw opening gives a known error."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from vtfset.trainer import vertex_metrics as vm
+
+
+def test_lip_vertex_error_is_the_largest_lip_distance_per_frame():
+    real = np.zeros((2, 4, 3))
+    predicted = real.copy()
+    predicted[0, 0] = [3, 4, 0]  # 5 away: a lip vertex
+    predicted[0, 1] = [0, 0, 1]  # 1 away: a lip vertex, not the largest
+    predicted[1, 3] = [9, 0, 0]  # 9 away, but not a lip vertex
+    predicted[1, 2] = [0, 2, 0]
+    per_frame = vm.lip_vertex_error(predicted, real, np.array([0, 1, 2]))
+    assert per_frame.tolist() == [5.0, 2.0]  # LVE = their mean, 3.5
+
+
+def test_upper_face_dynamics_deviation_compares_each_vertex_spread_over_time():
+    template = np.zeros((2, 3))
+    real = np.zeros((3, 2, 3))
+    real[:, 0, 0] = [0, 1, 2]  # distances 0, 1, 2: std sqrt(2/3)
+    predicted = np.zeros((3, 2, 3))
+    predicted[:, 0, 0] = [1, 1, 1]  # still (std 0), away from the template
+    predicted[:, 1, 1] = [0, 0, 3]  # distances 0, 0, 3: std sqrt(2)
+    fdd = vm.upper_face_dynamics_deviation(predicted, real, template, np.array([0, 1]))
+    assert fdd == pytest.approx((math.sqrt(2 / 3) + math.sqrt(2)) / 2)
+
+
+def test_mouth_opening_difference_uses_the_inner_lips_midpoints():
+    regions = vm.FaceRegions(lips=np.array([0, 1, 2, 3]), upper_face=np.array([], int),
+                             upper_lip=np.array([0, 1]), lower_lip=np.array([2, 3]))
+    vertices = np.zeros((1, 4, 3))
+    vertices[0, :2, 1] = [1.0, 3.0]  # upper lip's mean y 2
+    vertices[0, 2:, 1] = [-1.0, -1.0]  # lower lip's -1: opening 3
+    assert vm.mouth_opening(vertices, regions).tolist() == [3.0]
+
+
+def test_beat_alignment_scores_each_head_beat_by_its_nearest_audio_beat():
+    assert vm.beat_alignment(np.array([10, 20]), np.array([10, 23])) == pytest.approx((1 + math.exp(-9 / 18)) / 2)
+    assert vm.beat_alignment(np.array([], int), np.array([5])) is None
+    # Kinematic beats: where the head's angular speed has a local minimum (a nod's ends).
+    t = np.arange(60)
+    pose = np.zeros((60, 6))
+    pose[:, 0] = 0.2 * np.sin(2 * np.pi * t / 20)  # a nod every 20 frames: speed minima at its turns
+    beats = vm.head_beats(pose)
+    assert set(np.round(beats % 10)) <= {4, 5, 6}, beats  # the sine's extremes, frames 5, 15, 25, ...
+    # Audio beats: onsets, peaks of the positive spectral flux.
+    mel = np.zeros((60, 4))
+    mel[[10, 30, 50]] = 5.0
+    assert vm.audio_beats(mel).tolist() == [10, 30, 50]
+
+
+def test_on_the_stand_in_a_wrong_jaw_opening_is_millimetres_of_lip_error():
+    from vtfset.heads.standin import load_standin
+
+    standin = load_standin()
+    regions = vm.standin_regions(standin.head, standin.vertex_part)
+    assert len(regions.lips) > 20 and len(regions.upper_face) > 50
+    metrics = vm.VertexMetrics(standin.head, regions)
+    real = np.zeros((4, 184))
+    real[:, 3] = 0.2  # the jaw open 0.2 rad (11.5 degrees) throughout
+    report = metrics([np.zeros((4, 184))], [real], [np.zeros((4, 8))])
+    closed, opened = metrics.pose(np.zeros((1, 184))), metrics.pose(real[:1])
+    assert report["mod_mm"] == pytest.approx(float(vm.mouth_opening(opened, regions)[0] - vm.mouth_opening(closed, regions)[0]))
+    assert 10 < report["mod_mm"] < 30 and report["lve_mm"] >= report["mod_mm"] / 2
+    assert report["fdd_mm"] == pytest.approx(0.0, abs=1e-9)  # the jaw moves no upper-face vertex
+    assert metrics([real], [real], [np.zeros((4, 8))])["lve_mm"] == 0.0

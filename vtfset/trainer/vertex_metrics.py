@@ -1,0 +1,172 @@
+"""Metrics in vertex space, the field's units: the motion posed on the head mesh and compared
+there, as FaceFormer, CodeTalker, SelfTalk and DiffPoseTalk report them.
+
+For each clip, the predicted and the real motion are posed on the same head (the neutral identity,
+shape 0, and no head rotation: the lips are judged apart from where the head points), giving
+vertex sequences P and R (frames x vertices x 3, millimetres):
+
+- LVE, lip vertex error (FaceFormer): per frame the largest distance over the lip vertices,
+      LVE = mean_t max_{v in lips} ||P_tv - R_tv||,
+  averaged over all frames of all clips.
+- FDD, upper-face dynamics deviation (CodeTalker): a vertex's dynamics is the standard deviation
+  over time of its displacement from the neutral template T,
+      dyn(M)_v = std_t ||M_tv - T_v||,
+      FDD = mean_{v in upper face} |dyn(P)_v - dyn(R)_v|,
+  per clip, averaged over clips. It asks whether the brows and eyes move as much as the real ones.
+- MOD, mouth opening difference (SelfTalk's mouth-opening measure, taken as an error): the
+  opening is the distance between the upper and the lower inner lip,
+      MOD = mean_t |open(P_t) - open(R_t)|.
+- BA, beat alignment (Bailando's, as DiffPoseTalk applies it to head pose): the head's kinematic
+  beats B_h are the local minima of its angular speed (where a nod or turn ends), the audio's beats
+  B_a the peaks of its onset strength (spectral flux of the log-mel frames); each head beat scores
+  how near the nearest audio beat is,
+      BA = mean_{t in B_h} exp(-min_{s in B_a} (t - s)^2 / (2 sigma^2)),   sigma = 3 frames.
+  Higher is better; the real motion's BA is the reference.
+
+Regions: the stand-in head defines its own (`standin_regions`), from its iBUG-68 landmarks on the
+template. A FLAME head needs FLAME's region masks (FLAME_masks.pkl from the FLAME download), which
+vtfset does not read yet: on FLAME coefficients these metrics are reported as unavailable, never
+guessed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from vtfset.heads.layout import GLOBAL_ROTATION, JAW_ROTATION, N_EXPRESSION, N_POSE, N_SHAPE
+from vtfset.heads.model import HeadModel
+from vtfset.trainer.data import GROUPS
+
+MM = 1000.0  # the heads are in metres
+BEAT_SIGMA_FRAMES = 3.0
+LIP_MARGIN_M = 0.004  # lip vertices: within this of the outer lip contour's box
+VERTEX_CHUNK = 256  # frames posed at once
+OPEN_JAW_RAD = 0.25  # how far the jaw is opened to tell the upper inner lip from the lower
+
+
+@dataclass(frozen=True)
+class FaceRegions:
+    lips: np.ndarray  # vertex indices
+    upper_face: np.ndarray  # vertex indices: forehead, brows, eyelids
+    upper_lip: np.ndarray  # vertex indices whose mean is the upper inner lip's midpoint
+    lower_lip: np.ndarray
+
+
+def lip_vertex_error(predicted: np.ndarray, real: np.ndarray, lips: np.ndarray) -> np.ndarray:
+    """Per frame: the largest distance over the lip vertices (frames)."""
+    return np.linalg.norm(predicted[:, lips] - real[:, lips], axis=-1).max(axis=1)
+
+
+def dynamics(vertices: np.ndarray, template: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """Per region vertex: the standard deviation over time of its distance from the template."""
+    return np.linalg.norm(vertices[:, region] - template[region], axis=-1).std(axis=0)
+
+
+def upper_face_dynamics_deviation(predicted: np.ndarray, real: np.ndarray, template: np.ndarray,
+                                  upper_face: np.ndarray) -> float:
+    return float(np.abs(dynamics(predicted, template, upper_face) - dynamics(real, template, upper_face)).mean())
+
+
+def mouth_opening(vertices: np.ndarray, regions: FaceRegions) -> np.ndarray:
+    return np.linalg.norm(vertices[:, regions.upper_lip].mean(1) - vertices[:, regions.lower_lip].mean(1), axis=-1)
+
+
+def local_minima(x: np.ndarray) -> np.ndarray:
+    """Frames where x is below both neighbours (the ends excluded)."""
+    if len(x) < 3:
+        return np.zeros(0, dtype=int)
+    return np.flatnonzero((x[1:-1] < x[:-2]) & (x[1:-1] <= x[2:])) + 1
+
+
+def head_beats(pose: np.ndarray) -> np.ndarray:
+    """The head's kinematic beats: local minima of its angular speed (global rotation, rad/frame)."""
+    speed = np.linalg.norm(np.diff(np.asarray(pose, dtype=np.float64)[:, GLOBAL_ROTATION], axis=0), axis=1)
+    return local_minima(speed) + 1  # speed[k] is between frames k and k + 1
+
+
+def audio_beats(mel: np.ndarray) -> np.ndarray:
+    """The audio's beats: peaks of its onset strength (the log-mel frames' positive spectral flux)
+    above the clip's mean strength."""
+    flux = np.concatenate([[0.0], np.maximum(np.diff(np.asarray(mel, dtype=np.float64), axis=0), 0).sum(1)])
+    peaks = local_minima(-flux)
+    return peaks[flux[peaks] > flux.mean()]
+
+
+def beat_alignment(motion_beats: np.ndarray, music_beats: np.ndarray, sigma: float = BEAT_SIGMA_FRAMES) -> float | None:
+    """Bailando's BA of one clip; None when it has no head beat or no audio beat to compare."""
+    if len(motion_beats) == 0 or len(music_beats) == 0:
+        return None
+    nearest = np.abs(np.asarray(motion_beats, float)[:, None] - np.asarray(music_beats, float)[None]).min(1)
+    return float(np.mean(np.exp(-nearest ** 2 / (2 * sigma ** 2))))
+
+
+def standin_regions(head: HeadModel, part: np.ndarray, skin: int = 0) -> FaceRegions:
+    """The stand-in's regions from its iBUG-68 landmarks on the template: the lips are the skin
+    vertices in the outer lip contour's box (points 48-59) widened by LIP_MARGIN_M; the upper face
+    the skin in front of the ears above the nose's middle (point 29) and between the eyes' outer
+    corners' width; the inner lips' midpoints (62, 66) are their three nearest vertices each."""
+    template = head.template
+    marks = head.landmarks68.locate(template[None])[0]
+    outer = marks[48:60]
+    lo, hi = outer.min(0) - LIP_MARGIN_M, outer.max(0) + LIP_MARGIN_M
+    is_skin = part == skin
+    front = template[:, 2] > outer[:, 2].min() - 0.03
+    lips = np.flatnonzero(is_skin & front & (template[:, 0] >= lo[0]) & (template[:, 0] <= hi[0])
+                          & (template[:, 1] >= lo[1]) & (template[:, 1] <= hi[1]))
+    eye_width = np.abs(marks[[36, 45], 0]).max()
+    upper = np.flatnonzero(is_skin & (template[:, 1] > marks[29, 1]) & (np.abs(template[:, 0]) <= eye_width)
+                           & (template[:, 2] > marks[[36, 45], 2].min() - 0.02))
+
+    # The template's lips meet, so the inner lip points are found with the jaw open, where the
+    # upper and the lower lip are apart.
+    pose = np.zeros((1, N_POSE))
+    pose[0, JAW_ROTATION.start] = OPEN_JAW_RAD
+    opened = head.vertices(np.zeros((1, N_SHAPE)), np.zeros((1, N_EXPRESSION)), pose)[0]
+    marks_open = head.landmarks68.locate(opened[None])[0]
+
+    def nearest(point: np.ndarray) -> np.ndarray:
+        return np.argsort(np.linalg.norm(np.where(is_skin[:, None], opened, np.inf) - point, axis=1))[:3]
+
+    return FaceRegions(lips=lips, upper_face=upper, upper_lip=nearest(marks_open[62]),
+                       lower_lip=nearest(marks_open[66]))
+
+
+class VertexMetrics:
+    """LVE, FDD and MOD (millimetres) and BA of predicted against real motion on one head."""
+
+    def __init__(self, head: HeadModel, regions: FaceRegions):
+        self.head, self.regions = head, regions
+
+    def pose(self, motion: np.ndarray) -> np.ndarray:
+        """Motion (frames x 184: global 3, jaw 3, exp 50, ...) on the neutral head, no head
+        rotation: frames x V x 3 in millimetres."""
+        n = len(motion)
+        exp = np.asarray(motion[:, GROUPS["exp"]], dtype=np.float64)
+        pose = np.zeros((n, N_POSE))
+        pose[:, JAW_ROTATION] = motion[:, GROUPS["jaw"]]
+        out = np.empty((n, self.head.n_vertices, 3))
+        for a in range(0, n, VERTEX_CHUNK):
+            b = min(n, a + VERTEX_CHUNK)
+            out[a:b] = self.head.vertices(np.zeros((b - a, N_SHAPE)), exp[a:b], pose[a:b])
+        return out * MM
+
+    def __call__(self, predicted: list[np.ndarray], real: list[np.ndarray], mels: list[np.ndarray]) -> dict:
+        lve, mod, fdd, ba = [], [], [], []
+        template = self.head.template * MM
+        for p, r, mel in zip(predicted, real, mels):
+            n = min(len(p), len(r))
+            pv, rv = self.pose(p[:n]), self.pose(r[:n])
+            lve.append(lip_vertex_error(pv, rv, self.regions.lips))
+            mod.append(np.abs(mouth_opening(pv, self.regions) - mouth_opening(rv, self.regions)))
+            fdd.append(upper_face_dynamics_deviation(pv, rv, template, self.regions.upper_face))
+            score = beat_alignment(head_beats(p[:n]), audio_beats(mel[:n]))
+            if score is not None:
+                ba.append(score)
+        return {"lve_mm": float(np.mean(np.concatenate(lve))), "fdd_mm": float(np.mean(fdd)),
+                "mod_mm": float(np.mean(np.concatenate(mod))), "ba": float(np.mean(ba)) if ba else None}
+
+    def real_beat_alignment(self, real: list[np.ndarray], mels: list[np.ndarray]) -> float | None:
+        scores = [s for r, mel in zip(real, mels) if (s := beat_alignment(head_beats(r), audio_beats(mel))) is not None]
+        return float(np.mean(scores)) if scores else None
