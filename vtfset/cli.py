@@ -18,7 +18,7 @@ from .recipes import recipe_path
 from .runner import Interrupted, RunRefused, StageRefused, cores, pipeline_status
 from .runner.session import load_workspace, run_recipe
 from .stages import dataset_root, finished, finished_outputs, recipe_stages, stage_names
-from .stages.identity import FLAG as IDENTITY_FLAG
+from .stages.identity import clip_flags, far_clips
 from .bench import KINDS as BENCH_KINDS
 from .atomic import dumps
 from .workspace import Workspace, WorkspaceError
@@ -369,14 +369,12 @@ def _clips_index(workdir: str) -> list[dict]:
     if not renders:
         raise NoRenderRecords(f"{workdir}: no finished render records; run the pipeline through the render stage "
                               f"first (vtfset run ... --until render)")
-    far = {clip for subject in finished(workdir, "identity").values()
-           for clip, figures in subject.result["clips"].items() if figures["flagged"]}
+    far = far_clips(r.result for r in finished(workdir, "identity").values())
     index = []
     for clip, result in sorted(renders.items()):
         entry = clip_entry(clip, result.result, str(result.dir.relative_to(Path(workdir).resolve())),
                            result.result.get("subject"))
-        if clip in far:  # the subject's other clips say this one is someone else
-            entry["flags"] = sorted(set(entry.get("flags", [])) | {IDENTITY_FLAG})
+        entry["flags"] = clip_flags(entry.get("flags", []), clip in far)  # the subject's other clips disagree
         index.append(entry)
     return index
 

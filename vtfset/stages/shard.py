@@ -18,7 +18,7 @@ from ..dataset.config import SampleConfig
 from ..dataset.format import SampleError, build_sample
 from ..dataset.shards import ShardWriter, admit_clips, shard_order
 from ..runner import DIR, Budget, ConfigView, File, Item, Listed, Result, Stage
-from .identity import FLAG as IDENTITY_FLAG
+from .identity import clip_flags
 
 VERSION = "4"  # 4: the fit (motion, declared arrays); 2: samples say whether they are synthetic; 3: audio-visual sync and encoder agreement
 OUTPUTS = {"shards": File("shards", DIR)}
@@ -34,9 +34,7 @@ def _arrays(path: Path) -> dict[str, np.ndarray]:
 def _sample(clip: Item, split: str, inputs: dict[str, dict[str, Result]], config: ConfigView) -> dict[str, bytes]:
     crop, encoded, smoothed = inputs["crop"][clip.id], inputs["encode"][clip.id], inputs["smooth"][clip.id]
     identity, review = inputs["identity"][clip.video.subject_id], inputs["review"][clip.id]
-    flags = list(review.result["flags"])
-    if identity.result["clips"].get(clip.id, {}).get("flagged"):
-        flags.append(IDENTITY_FLAG)
+    flags = clip_flags(review.result["flags"], bool(identity.result["clips"].get(clip.id, {}).get("flagged")))
     meta = {
         "key": clip.id, "video_id": clip.video.video_id, "clip_id": clip.id, "subject": clip.video.subject_id,
         "split": split, "fps": crop.result["fps"], "sample_rate": crop.result["sample_rate"],
