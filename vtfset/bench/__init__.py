@@ -40,6 +40,6 @@ def main(kind: str, as_json: bool, folder: Path, repeats: int, encoder: str = "s
 
         result, text = bench_media(folder, repeats), media_text
     print(json.dumps(result, indent=2) if as_json else text(result))
-    if not as_json:
+    if not as_json and folder.is_dir():  # the render bench works in a temporary folder of its own
         print(f"inputs and workspaces: {folder}")
     return 0

@@ -153,6 +153,7 @@ def write_plots(stats: dict, out: str | Path) -> list[Path]:
 
     matplotlib.use("Agg")
     from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -167,6 +168,7 @@ def write_plots(stats: dict, out: str | Path) -> list[Path]:
         axes.bar(edges[:-1], histogram["counts"], width=np.diff(edges), align="edge", edgecolor="black")
         axes.set_xlabel(label)
         axes.set_ylabel("clips")
+        axes.yaxis.set_major_locator(MaxNLocator(integer=True))  # clips come whole
         axes.set_title(f"{stats['name']}: {sum(histogram['counts'])} clips")
         figure.tight_layout()
         path = out / filename

@@ -18,7 +18,7 @@ from ..dataset.shards import ShardInfo, write_index
 from ..dataset.stats import PLOTS, write_stats
 from ..runner import DIR, Budget, ConfigView, File, Item, PerGroup, Result, Stage
 
-VERSION = "1"
+VERSION = "2"  # 2: whole clip counts on the histograms' axis
 SPLITS = ("train", "val", "test")
 OUTPUTS = {
     "index": File("index.json", "json"),
