@@ -20,6 +20,6 @@ for kind in blur frozen shake second_face occluded_mouth still; do
   [ -f "$out/$kind/manifest.csv" ] || continue
   case $kind in occluded_mouth|still) until=mesh ;; *) until=crop ;; esac
   "$vtfset" run --pipeline "$recipe" --manifest "$out/$kind/manifest.csv" --workdir "$out/work-$kind" \
-    --until "$until" --allow-failures > "$out/work-$kind.log"
+    --until "$until" --allow-failures > "$out/work-$kind.log" 2>&1
   echo "$kind: $("$vtfset" qa calibrate "$out/work-$kind" --early | grep '^flags raised')"
 done
