@@ -117,3 +117,17 @@ def test_a_new_stage_of_each_kind_is_one_declaration(tmp_path):
     r = toystages.run(ws.root, videos, workers=1, stages=toystages.STAGES + extra)
     assert [r["stages"][s.name]["done"] for s in extra] == [6, 3, 1]
     assert ws.record("count_all", "dataset")["result"] == {"n": 6}
+
+
+def test_the_architecture_doc_lists_every_stage_of_the_registry_in_its_order():
+    import re
+    from pathlib import Path
+
+    from vtfset.stages import RECIPE
+
+    doc = (Path(__file__).resolve().parent.parent / "docs" / "architecture.md").read_text()
+    table = doc.split("## Stages", 1)[1].split("\n\n", 1)[1].split("\n\n", 1)[0]
+    listed = re.findall(r"^\| `([a-z_]+)` \|", table, flags=re.M)
+    assert listed == [s.name for s in RECIPE], listed
+    for stage in RECIPE:  # each row names the stage's own module
+        assert f"`stages/{stage.run.__module__.rsplit('.', 1)[1]}.py`" in table, stage.name
