@@ -8,6 +8,10 @@ the crop follows: vtfset/media/motion.py), then each frame is warped into the cr
 replicated borders. The 3x3 transform from source pixels (of the upright frame) to crop pixels is
 kept per frame, so anything found in the crop maps back to the source.
 
+On the way it measures two picture checks on the source frames (vtfset/media/quality.py): the
+face's blur and the longest span over which the face does not change, flagging `blurred_face` and
+`frozen_picture` past `crop.max_blur` and `crop.max_frozen_s`.
+
 Outputs: `crop.mp4` (H.264), `crop.npz` (transform N x 3 x 3, landmarks N x 5 x 2 in crop pixels,
 box N x 4 in source pixels, frame_index, time, detected: whether the detector ran on the frame
 and found the face, rather than the landmarks being interpolated), `audio.wav` (16-bit PCM mono).

@@ -7,6 +7,10 @@ of a shot, tracks link its detections, the dominant speaker of each shot is kept
 where that face is large and confident enough become clips of 2-20 s. Every frame not in a clip is
 counted with its reason, and so is every dropped track.
 
+Each clip's entry also carries two picture checks: the share of its detector frames with a second
+face (another track's face at least `track.second_face_ratio` of the speaker's size) and the
+camera's shake over its frames, flagged `second_face` and `camera_shake` past their thresholds.
+
 Outputs: `tracks.npz` (per kept track: frame indices, boxes, landmarks, scores, in source pixels of
 the upright frame) and the record's result, whose `clips` list names the crop stage's items.
 """
