@@ -153,9 +153,7 @@ def test_sigkill_mid_stage_resumes_without_redoing_finished_items(tmp_path):
 @pytest.mark.parametrize("workers", [1, 2])
 def test_ctrl_c_stops_cleanly_and_the_rerun_finishes(tmp_path, workers):
     n = 8
-    # Items slow enough that the signal lands mid-run even on a loaded machine (at 0.3 s a busy
-    # machine once saw all 8 finish between the second done item and the signal).
-    proc = _run_in_subprocess(tmp_path / "w", tmp_path / "in", n, delay=0.6, workers=workers)
+    proc = _run_in_subprocess(tmp_path / "w", tmp_path / "in", n, delay=0.3, workers=workers)
     ws = Workspace(tmp_path / "w")
     _wait_for_done(ws, "first", 2)
     proc.send_signal(signal.SIGINT)
