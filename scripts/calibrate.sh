@@ -22,8 +22,7 @@ done
 [ "$found" -ge 3 ] || { echo "$dir: $found video(s); calibration needs at least 3" >&2; exit 2; }
 if [ -z "$recipe" ]; then
   recipe="$work.recipe.toml"
-  sed 's/^model = "synthetic"/model = "real"/; /^min_correlation = /d; /^min_confidence = /d' \
-    "$(dirname "$0")/../pipelines/demo.toml" > "$recipe"
+  "$(dirname "$0")/real-recipe.sh" "$recipe"
 fi
 "$vtfset" run --pipeline "$recipe" --manifest "$manifest" --workdir "$work" --until render --allow-failures
 "$vtfset" qa sync-model --workdir "$work"

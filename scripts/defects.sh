@@ -12,8 +12,7 @@ vtfset=${VTFSET:-vtfset}
 mkdir -p "$out"
 if [ -z "$recipe" ]; then
   recipe="$out/recipe.toml"
-  sed 's/^model = "synthetic"/model = "real"/; /^min_correlation = /d; /^min_confidence = /d' \
-    "$(dirname "$0")/../pipelines/demo.toml" > "$recipe"
+  "$(dirname "$0")/real-recipe.sh" "$recipe"
 fi
 "$vtfset" qa defects --manifest "$manifest" --out "$out" || true  # a video it cannot read is skipped
 for kind in blur frozen shake second_face occluded_mouth still; do

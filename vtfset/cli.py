@@ -398,7 +398,7 @@ def cmd_qa_export(args: argparse.Namespace) -> int:
     index = _clips_index(args.workdir)
     log = decisions_path(args.workdir)
     target = Path(args.out) if args.out else Path(args.workdir) / "qa" / "export.json"
-    if target.resolve() == log.resolve() or (target.exists() and target.samefile(log)):
+    if target.resolve() == log.resolve() or (target.exists() and log.exists() and target.samefile(log)):
         raise CliError(f"--out {target}: that is the workspace's decision log; the export goes anywhere else")
     if args.out and target.exists() and not args.force:
         raise CliError(f"{target} exists: choose another --out, or --force to replace it")

@@ -132,9 +132,10 @@ def _vertex_rows(report: dict, clips: list[Clip], rows: dict[str, list[np.ndarra
     standin = load_standin()
     metrics = VertexMetrics(standin.head, standin_regions(standin.head, standin.vertex_part))
     real, mels = [c.motion for c in clips], [c.mel for c in clips]
+    real_vertices = [metrics.pose(r) for r in real]  # posed once, compared with every row
     for name, predicted in rows.items():
         if predicted is not None:
-            report[name].update(metrics(predicted, real, mels))
+            report[name].update(metrics(predicted, real, mels, real_vertices))
     report["real"]["ba"] = metrics.real_beat_alignment(real, mels)
     report["vertex_metrics"] = "stand-in head, neutral identity, no head rotation; millimetres"
 

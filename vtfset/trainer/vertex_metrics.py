@@ -152,12 +152,16 @@ class VertexMetrics:
             out[a:b] = self.head.vertices(np.zeros((b - a, N_SHAPE)), exp[a:b], pose[a:b])
         return out * MM
 
-    def __call__(self, predicted: list[np.ndarray], real: list[np.ndarray], mels: list[np.ndarray]) -> dict:
+    def __call__(self, predicted: list[np.ndarray], real: list[np.ndarray], mels: list[np.ndarray],
+                 real_vertices: list[np.ndarray] | None = None) -> dict:
+        """`real_vertices`: `pose(r)` of each real clip, when several rows are compared with them."""
         lve, mod, fdd, ba = [], [], [], []
         template = self.head.template * MM
-        for p, r, mel in zip(predicted, real, mels):
+        posed = real_vertices or [None] * len(real)
+        for p, r, mel, rv in zip(predicted, real, mels, posed):
             n = min(len(p), len(r))
-            pv, rv = self.pose(p[:n]), self.pose(r[:n])
+            pv = self.pose(p[:n])
+            rv = self.pose(r[:n]) if rv is None else rv[:n]
             lve.append(lip_vertex_error(pv, rv, self.regions.lips))
             mod.append(np.abs(mouth_opening(pv, self.regions) - mouth_opening(rv, self.regions)))
             fdd.append(upper_face_dynamics_deviation(pv, rv, template, self.regions.upper_face))
