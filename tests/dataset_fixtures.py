@@ -32,7 +32,7 @@ def clip_specs(subjects: int = 4, clips_per_subject: int = 2, frames: tuple[int,
     specs = []
     for s in range(subjects):
         for c in range(clips_per_subject):
-            specs.append(ClipSpec(f"sub{s:02d}-v{c:02d}-c00", f"sub{s:02d}", splits[s % len(splits)],
+            specs.append(ClipSpec(f"sub{s:02d}-v{c:02d}-000", f"sub{s:02d}", splits[s % len(splits)],
                                   int(rng.integers(frames[0], frames[1] + 1))))
     return specs
 

@@ -4,15 +4,13 @@ vtfset.synth.astronaut moved by a camera shake, a damped random walk with jerks 
 
 from __future__ import annotations
 
-from fractions import Fraction
 from pathlib import Path
 
-import av
 import cv2
 import numpy as np
 from skimage import data
 
-from vtfset.media.audio import mux_audio
+from vtfset.media.encode import VideoWriter
 from vtfset.synth.astronaut import FACE_SIDE, AstronautVideo, _camera, audio, frame_at
 
 
@@ -23,11 +21,7 @@ def write_shaky(path: Path, spec: AstronautVideo, shake: np.ndarray | None) -> n
     w, h = spec.size
     times = spec.frame_times()
     centres = []
-    with av.open(str(path), "w") as out:
-        vs = out.add_stream("libx264", rate=Fraction(spec.fps).limit_denominator(1001))
-        vs.width, vs.height, vs.pix_fmt = w, h, "yuv420p"
-        vs.options = {"crf": "20", "preset": "ultrafast"}
-        aus = out.add_stream("aac", rate=spec.sample_rate, layout="mono")
+    with VideoWriter(path, w, h, spec.fps, crf=20, preset="ultrafast", audio_rate=spec.sample_rate) as video:
         for i, t in enumerate(times):
             img = frame_at(spec, float(t), photo, phase)
             dx, dy, zoom = _camera(float(t), phase)
@@ -39,11 +33,6 @@ def write_shaky(path: Path, spec: AstronautVideo, shake: np.ndarray | None) -> n
                 img = cv2.warpAffine(img, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 centre = centre + shake[i]
             centres.append(centre)
-            frame = av.VideoFrame.from_ndarray(img, format="rgb24")
-            frame.pts = i
-            for packet in vs.encode(frame):
-                out.mux(packet)
-        for packet in vs.encode():
-            out.mux(packet)
-        mux_audio(out, aus, audio(spec))
+            video.write(img)
+        video.audio(audio(spec))
     return np.asarray(centres)

@@ -171,7 +171,7 @@ def test_flac_and_npz_bytes_reproduce_and_round_trip(tmp_path):
 
 
 def test_build_sample_refuses_misaligned_audio_and_bad_keys(tmp_path):
-    spec = ClipSpec("k1-c00", "s1", "train", 30)
+    spec = ClipSpec("k1-000", "s1", "train", 30)
     members = clip_members(spec, tmp_path)
     assert set(members) == {"json", "npz", "flac"}
     meta = json.loads(members["json"])
@@ -217,7 +217,7 @@ def test_rebuild_gives_identical_sha256(dataset, tmp_path):
 
 
 def test_a_failing_writer_leaves_no_partial_shard(tmp_path):
-    specs = [ClipSpec(f"s{i}-c00", "s", "train", 30) for i in range(4)]
+    specs = [ClipSpec(f"s{i}-000", "s", "train", 30) for i in range(4)]
     members = {s.key: clip_members(s, tmp_path) for s in specs}
     with pytest.raises(RuntimeError, match="disk gone"):
         with ShardWriter(tmp_path / "out" / "train", "train", ShardConfig(max_samples=2)) as writer:
@@ -238,12 +238,12 @@ _KILLED_WRITER = textwrap.dedent("""
     from dataset_fixtures import ClipSpec, clip_members
     from vtfset.dataset.shards import ShardWriter
     work = Path({work!r})
-    specs = [ClipSpec(f"s{{i}}-c00", "s", "train", 30) for i in range(3)]
+    specs = [ClipSpec(f"s{{i}}-000", "s", "train", 30) for i in range(3)]
     with ShardWriter(Path({out!r}) / "train", "train") as writer:
         for spec in specs:
             writer.write(spec.key, clip_members(spec, work))
             print("wrote", spec.key, flush=True)
-            if spec.key == "s1-c00":
+            if spec.key == "s1-000":
                 time.sleep(60)  # killed here, mid-shard
 """)
 
@@ -255,7 +255,7 @@ def test_sigkill_mid_shard_leaves_no_final_shard_and_a_rerun_gives_the_same_byte
     process = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
     try:
         for line in process.stdout:
-            if "s1-c00" in line:
+            if "s1-000" in line:
                 break
         os.kill(process.pid, signal.SIGKILL)
     finally:
@@ -266,7 +266,7 @@ def test_sigkill_mid_shard_leaves_no_final_shard_and_a_rerun_gives_the_same_byte
     assert left and all(name.startswith(".train-000000.tar.") and name.endswith(".tmp") for name in left)
 
     # The rerun clears the stale temporary file and writes what an uninterrupted run writes.
-    specs = [ClipSpec(f"s{i}-c00", "s", "train", 30) for i in range(3)]
+    specs = [ClipSpec(f"s{i}-000", "s", "train", 30) for i in range(3)]
     for target in (out, tmp_path / "clean"):
         with ShardWriter(target / "train", "train") as writer:
             for spec in specs:
@@ -276,7 +276,7 @@ def test_sigkill_mid_shard_leaves_no_final_shard_and_a_rerun_gives_the_same_byte
 
 
 def test_duplicate_keys_are_refused_by_the_writer(tmp_path):
-    spec = ClipSpec("dup-c00", "s", "train", 10)
+    spec = ClipSpec("dup-000", "s", "train", 10)
     members = clip_members(spec, tmp_path)
     with pytest.raises(SampleError, match="written twice"):
         with ShardWriter(tmp_path / "o" / "train", "train") as writer:
@@ -403,8 +403,8 @@ def test_one_flipped_byte_is_caught(dataset, tmp_path):
 
 
 def test_a_subject_leak_and_a_duplicate_key_are_caught(tmp_path):
-    specs = [ClipSpec("a-v00-c00", "alice", "train", 12), ClipSpec("b-v00-c00", "bob", "val", 12),
-             ClipSpec("a-v01-c00", "alice", "test", 12), ClipSpec("c-v00-c00", "carol", "test", 12)]
+    specs = [ClipSpec("a-v00-000", "alice", "train", 12), ClipSpec("b-v00-000", "bob", "val", 12),
+             ClipSpec("a-v01-000", "alice", "test", 12), ClipSpec("c-v00-000", "carol", "test", 12)]
     write_dataset(tmp_path / "leak", specs, tmp_path / "w")
     problems = validate(tmp_path / "leak")
     leaks = [p for p in problems if p.kind == "leak"]
@@ -412,10 +412,10 @@ def test_a_subject_leak_and_a_duplicate_key_are_caught(tmp_path):
     assert "train" in leaks[0].message and len(problems) == 1
 
     # The same key in two splits: a duplicate (and, here, a leak of its subject).
-    specs = [ClipSpec("same-c00", "dan", "train", 12), ClipSpec("same-c00", "erin", "val", 12)]
+    specs = [ClipSpec("same-000", "dan", "train", 12), ClipSpec("same-000", "erin", "val", 12)]
     write_dataset(tmp_path / "dup", specs, tmp_path / "w")
     problems = validate(tmp_path / "dup")
-    assert [(p.kind, p.shard, p.key) for p in problems] == [("duplicate", "val/val-000000.tar", "same-c00")]
+    assert [(p.kind, p.shard, p.key) for p in problems] == [("duplicate", "val/val-000000.tar", "same-000")]
 
 
 def _write_raw(root: Path, members_by_key: dict[str, dict[str, bytes]], split: str = "train") -> None:
@@ -443,7 +443,7 @@ def _write_raw(root: Path, members_by_key: dict[str, dict[str, bytes]], split: s
 
 
 def test_schema_shape_nonfinite_and_alignment_problems_name_shard_and_key(tmp_path):
-    good = clip_members(ClipSpec("ok-c00", "s1", "train", 15), tmp_path)
+    good = clip_members(ClipSpec("ok-000", "s1", "train", 15), tmp_path)
     arrays = dict(np.load(__import__("io").BytesIO(good["npz"])))
     meta = json.loads(good["json"])
 
@@ -453,47 +453,47 @@ def test_schema_shape_nonfinite_and_alignment_problems_name_shard_and_key(tmp_pa
     wide = {**arrays, "pose": np.zeros((15, 5), np.float32)}
     no_raw = {k: v for k, v in arrays.items() if k != "raw_detail"}
     samples = {
-        "nan-c00": {**good, "json": encode_json({**meta, "key": "nan-c00"}), "npz": encode_npz(nan)},
-        "wide-c00": {**good, "json": encode_json({**meta, "key": "wide-c00"}), "npz": encode_npz(wide)},
-        "noraw-c00": {**good, "json": encode_json({**meta, "key": "noraw-c00"}), "npz": encode_npz(no_raw)},
-        "long-c00": {**good, "json": encode_json({**meta, "key": "long-c00", "frames": 16}),
+        "nan-000": {**good, "json": encode_json({**meta, "key": "nan-000", "video_id": "nan"}), "npz": encode_npz(nan)},
+        "wide-000": {**good, "json": encode_json({**meta, "key": "wide-000", "video_id": "wide"}), "npz": encode_npz(wide)},
+        "noraw-000": {**good, "json": encode_json({**meta, "key": "noraw-000", "video_id": "noraw"}), "npz": encode_npz(no_raw)},
+        "long-000": {**good, "json": encode_json({**meta, "key": "long-000", "video_id": "long", "frames": 16}),
                      "npz": encode_npz(arrays)},
-        "nojson-c00": {"npz": good["npz"], "flac": good["flac"], "json": b"{not json"},
-        "leaky-c00": {**good, "json": encode_json({**meta, "key": "leaky-c00", "split": "val"})},
+        "nojson-000": {"npz": good["npz"], "flac": good["flac"], "json": b"{not json"},
+        "leaky-000": {**good, "json": encode_json({**meta, "key": "leaky-000", "video_id": "leaky", "split": "val"})},
         "dot": {**good, "json": encode_json({**meta, "key": "dot"}), "v2.npz": good["npz"]},
     }
     _write_raw(tmp_path / "bad", samples)
     problems = {(p.key, p.kind): p for p in validate(tmp_path / "bad")}
     assert all(p.shard == "train/train-000000.tar" for p in problems.values())
-    assert "row 7" in problems[("nan-c00", "nonfinite")].message
-    assert "pose is float32 (15, 5), expected float32 (15, 6)" in problems[("wide-c00", "array")].message
-    assert "lacks raw_detail" in problems[("noraw-c00", "array")].message
-    assert ("long-c00", "alignment") in problems  # 16 frames claimed, 15 frames of audio
-    assert ("nojson-c00", "schema") in problems
-    assert "split 'val' in a shard of split 'train'" in problems[("leaky-c00", "schema")].message
+    assert "row 7" in problems[("nan-000", "nonfinite")].message
+    assert "pose is float32 (15, 5), expected float32 (15, 6)" in problems[("wide-000", "array")].message
+    assert "lacks raw_detail" in problems[("noraw-000", "array")].message
+    assert ("long-000", "alignment") in problems  # 16 frames claimed, 15 frames of audio
+    assert ("nojson-000", "schema") in problems
+    assert "split 'val' in a shard of split 'train'" in problems[("leaky-000", "schema")].message
     assert "member dot.v2.npz: a dot in its key" in problems[("dot", "member")].message
 
 
 def test_arrays_a_sample_declares_are_checked_and_undeclared_ones_refused(tmp_path):
-    good = clip_members(ClipSpec("ok-c00", "s1", "train", 15), tmp_path)
+    good = clip_members(ClipSpec("ok-000", "s1", "train", 15), tmp_path)
     arrays = dict(np.load(__import__("io").BytesIO(good["npz"])))
     meta = json.loads(good["json"])
     listed = {"fit_residual_px": {"dtype": "float32", "shape": [], "stage": "fit"}}
     extra = {**arrays, "fit_residual_px": np.ones(15, np.float32)}
     samples = {
-        "declared-c00": {**good, "json": encode_json({**meta, "key": "declared-c00", "arrays": listed}),
+        "declared-000": {**good, "json": encode_json({**meta, "key": "declared-000", "video_id": "declared", "arrays": listed}),
                          "npz": encode_npz(extra)},
-        "undeclared-c00": {**good, "json": encode_json({**meta, "key": "undeclared-c00"}), "npz": encode_npz(extra)},
-        "short-c00": {**good, "json": encode_json({**meta, "key": "short-c00", "arrays": listed}),
+        "undeclared-000": {**good, "json": encode_json({**meta, "key": "undeclared-000", "video_id": "undeclared"}), "npz": encode_npz(extra)},
+        "short-000": {**good, "json": encode_json({**meta, "key": "short-000", "video_id": "short", "arrays": listed}),
                       "npz": encode_npz({**arrays, "fit_residual_px": np.ones(14, np.float32)})},
-        "missing-c00": {**good, "json": encode_json({**meta, "key": "missing-c00", "arrays": listed})},
+        "missing-000": {**good, "json": encode_json({**meta, "key": "missing-000", "video_id": "missing", "arrays": listed})},
     }
     _write_raw(tmp_path / "declared", samples)
     problems = {(p.key, p.kind): p.message for p in validate(tmp_path / "declared")}
-    assert not [k for k in problems if k[0] == "declared-c00"], problems
-    assert "arrays the format does not define: ['fit_residual_px']" in problems[("undeclared-c00", "array")]
-    assert "fit_residual_px is float32 (14,), expected float32 (15,)" in problems[("short-c00", "array")]
-    assert "npz lacks fit_residual_px" in problems[("missing-c00", "array")]
+    assert not [k for k in problems if k[0] == "declared-000"], problems
+    assert "arrays the format does not define: ['fit_residual_px']" in problems[("undeclared-000", "array")]
+    assert "fit_residual_px is float32 (14,), expected float32 (15,)" in problems[("short-000", "array")]
+    assert "npz lacks fit_residual_px" in problems[("missing-000", "array")]
 
 
 def test_a_shard_missing_from_disk_or_the_index_is_reported(dataset, tmp_path):
@@ -529,7 +529,7 @@ def test_stats_on_the_tiny_set(dataset, tmp_path):
 
 
 def test_stats_say_no_motion_when_the_data_holds_none(tmp_path):
-    spec = ClipSpec("still-c00", "s1", "train", 20)
+    spec = ClipSpec("still-000", "s1", "train", 20)
     members = clip_members(spec, tmp_path, meta_extra={"synthetic": True})
     arrays = dict(np.load(__import__("io").BytesIO(members["npz"])))
     for name in ("pose", "detail", "raw_pose", "raw_detail"):
@@ -560,7 +560,7 @@ def test_truth_shards_of_a_tiny_synth_corpus(tmp_path):
     assert sorted(s.split for s in shards) == ["test", "train", "val"]
     assert validate(tmp_path / "shards") == []
     samples = {s["__key__"]: s for s in iter_samples(tmp_path / "shards")}
-    assert sorted(samples) == ["synth-s001-u01-c00", "synth-s002-u01-c00", "synth-s003-u01-c00"]
+    assert sorted(samples) == ["synth-s001-u01-000", "synth-s002-u01-000", "synth-s003-u01-000"]
 
     head = load_standin().head
     for key, sample in samples.items():
@@ -601,7 +601,7 @@ def test_qa_gate_keeps_rejected_clips_out_and_counts():
 def test_long_keys_reproduce_and_webdataset_reads_them(tmp_path):
     import webdataset as wds
 
-    spec = ClipSpec("v" * 150 + "-c00", "s", "train", 10)
+    spec = ClipSpec("v" * 150 + "-000", "s", "train", 10)
     members = clip_members(spec, tmp_path)
     digests = []
     for name in ("a", "b"):
@@ -634,12 +634,24 @@ def _tiny_mp4(frames: int) -> bytes:
 
 
 def test_an_mp4_member_travels_and_its_frame_count_is_checked(tmp_path):
-    spec = ClipSpec("vid-c00", "s1", "train", 10)
+    spec = ClipSpec("vid-000", "s1", "train", 10)
     right = clip_members(spec, tmp_path, mp4=_tiny_mp4(10))
-    wrong = clip_members(ClipSpec("bad-c00", "s1", "train", 10), tmp_path, mp4=_tiny_mp4(7))
-    _write_raw(tmp_path / "ds", {"bad-c00": wrong, "vid-c00": right})
+    wrong = clip_members(ClipSpec("bad-000", "s1", "train", 10), tmp_path, mp4=_tiny_mp4(7))
+    _write_raw(tmp_path / "ds", {"bad-000": wrong, "vid-000": right})
     problems = validate(tmp_path / "ds")
-    assert [(p.key, p.kind) for p in problems] == [("bad-c00", "member")]
+    assert [(p.key, p.kind) for p in problems] == [("bad-000", "member")]
     assert "7 frames, json frames 10" in problems[0].message
-    sample = next(s for s in iter_samples(tmp_path / "ds") if s["__key__"] == "vid-c00")
+    sample = next(s for s in iter_samples(tmp_path / "ds") if s["__key__"] == "vid-000")
     assert sample["mp4"] == right["mp4"]
+
+
+def test_a_key_that_is_not_its_clips_id_is_caught_from_format_version_3(tmp_path):
+    specs = [ClipSpec("sub-v00-000", "s1", "train", 12), ClipSpec("sub-v01-c00", "s1", "train", 12)]
+    write_dataset(tmp_path / "d", specs, tmp_path / "w")
+    problems = validate(tmp_path / "d")
+    assert [(p.kind, p.key) for p in problems] == [("schema", "sub-v01-c00")]
+    assert "sub-v01-<clip number, 3 digits>" in problems[0].message
+    # A version-2 dataset keyed the old way (truth shards used -c00) stays valid.
+    index = json.loads((tmp_path / "d" / "index.json").read_text())
+    (tmp_path / "d" / "index.json").write_text(json.dumps({**index, "format_version": 2}))
+    assert validate(tmp_path / "d") == []

@@ -179,6 +179,23 @@ def test_status_reports_the_encode_stage(cropped, capsys):
     assert stages["smooth"]["done"] == stages["encode"]["done"] == stages["crop"]["done"] > 0
 
 
+def test_status_and_dataset_queries_need_no_pack_once_run_and_verify_checks_it(cropped, tmp_path, capsys):
+    """A reviewer has the workspace, not the (licensed) pack: the queries plan from what the run's
+    prepare stored; --verify loads the pack again and so sees that it is gone."""
+    pack = make_pack(tmp_path / "pack", named_encoder(tmp_path / "named.onnx"))
+    code, ws = run_with(cropped, tmp_path, pack)
+    assert code == 0
+    shutil.rmtree(pack)
+    capsys.readouterr()
+    assert main(["status", str(ws.root), "--json"]) == 0
+    stages = json.loads(capsys.readouterr().out)["stages"]
+    assert stages["encode"]["done"] == stages["smooth"]["done"] == stages["crop"]["done"] > 0
+    assert sorted(finished(ws.root, "smooth")) == clips(ws)
+    assert main(["status", str(ws.root), "--json", "--verify"]) == 0
+    stages = json.loads(capsys.readouterr().out)["stages"]
+    assert "encode:" in stages["encode"]["refused"] and str(pack) in stages["encode"]["refused"]
+
+
 def test_int8_variant_is_calibrated_on_crops_and_selectable(cropped, tmp_path):
     pack = make_pack(tmp_path / "pack", named_encoder(tmp_path / "named.onnx"))
     assert main(["models", "quantize", str(pack), "--crops", str(cropped / "work"), "--frames", "32"]) == 0

@@ -12,7 +12,7 @@ from vtfset.face.retinaface import RetinaFace
 from vtfset.manifest import Video, write_manifest_csv
 from vtfset.media.audio import read_wav, sample_range
 from vtfset.media.decode import frames_at_rate, video_origin
-from vtfset.media.audio import mux_audio
+from vtfset.media.encode import VideoWriter
 from vtfset.synth.astronaut import AstronautVideo, chirp_phase, write_video
 from vtfset.stages import output_path
 from vtfset.workspace import Workspace
@@ -50,17 +50,11 @@ CUT_FRAME = 45
 
 def write_no_face(path: Path, seconds: float = 1.5, fps: int = 30) -> None:
     rng = np.random.default_rng(0)
-    with av.open(str(path), "w") as out:
-        vs = out.add_stream("libx264", rate=fps)
-        vs.width, vs.height, vs.pix_fmt = 320, 240, "yuv420p"
-        aus = out.add_stream("aac", rate=16000, layout="mono")
-        base = (rng.random((240, 320, 3)) * 255).astype(np.uint8)
+    base = (rng.random((240, 320, 3)) * 255).astype(np.uint8)
+    with VideoWriter(path, 320, 240, fps, crf=23, preset="medium", audio_rate=16000) as video:
         for i in range(int(seconds * fps)):
-            for p in vs.encode(av.VideoFrame.from_ndarray(np.roll(base, i, axis=1), format="rgb24")):
-                out.mux(p)
-        for p in vs.encode():
-            out.mux(p)
-        mux_audio(out, aus, np.zeros(int(seconds * 16000), np.float32))
+            video.write(np.roll(base, i, axis=1))
+        video.audio(np.zeros(int(seconds * 16000), np.float32))
 
 
 @pytest.fixture(scope="module")

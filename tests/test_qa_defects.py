@@ -7,7 +7,6 @@ does not move with its tone, so every clip here has no sync: the sync flags are 
 
 from __future__ import annotations
 
-from pathlib import Path
 
 import pytest
 

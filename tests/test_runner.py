@@ -14,6 +14,8 @@ from pathlib import Path
 import pytest
 import toystages
 from vtfset.config import MediaConfig, PipelineConfig, SmoothConfig
+from vtfset.runner import Budget, Executor, run_stages
+from vtfset.runner.execute import run_task
 from vtfset.workspace import Workspace
 
 TESTS = Path(__file__).parent
@@ -219,3 +221,38 @@ def test_stages_overlap_a_clip_goes_on_while_other_videos_wait(tmp_path, workers
         order = [(e["stage"], e["item"]) for e in events if e["event"] == "start"][:5]
         assert order == [("first", "v00"), ("second", "v00"), ("third", "v00-c0"), ("third", "v00-c1"),
                          ("first", "v01")]
+
+
+class OneAtATime(Executor):
+    """The smallest executor the contract allows: `workers` and `run`, no streaming."""
+    name = "one-at-a-time"
+
+    def __init__(self):
+        self.calls: list[set[str]] = []
+
+    @property
+    def workers(self) -> int:
+        return 1
+
+    def run(self, tasks, on_outcome, streaming=False):
+        assert not streaming  # streams is False: the run loop hands it one stage at a time
+        tasks = list(tasks)
+        self.calls.append({t.stage.name for t in tasks})
+        for task in tasks:
+            assert on_outcome(run_task(task, Budget(threads=1))) in (None, [])
+
+
+def test_an_executor_that_implements_the_base_class_runs_a_recipe_to_the_same_bytes(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 3)
+    toystages.run(tmp_path / "local", videos, workers=2)
+    ex = OneAtATime()
+    ws = Workspace(tmp_path / "mine")
+    with ws.lock(), ex:
+        summary = run_stages(toystages.STAGES, PipelineConfig(), videos, ws, ex)
+    assert {s: c["done"] for s, c in summary["stages"].items()} == {"first": 3, "second": 3, "third": 6,
+                                                                    "subject": 3, "dataset": 1}
+    assert [c for c in ex.calls if c] == [{"first"}, {"second"}, {"third"}, {"subject"}, {"dataset"}]
+    assert ex.describe() == "1 worker(s)"
+    assert tree(tmp_path / "mine") == tree(tmp_path / "local")
+    with pytest.raises(TypeError):  # an executor without run() is refused when it is made, not mid-run
+        type("NoRun", (Executor,), {"workers": 1})()

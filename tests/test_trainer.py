@@ -14,14 +14,14 @@ import pytest
 import torch
 
 from vtfset.trainer import checkpoint
-from vtfset.trainer.animate import animate, read_audio
+from vtfset.trainer.animation import animate, read_audio
 from vtfset.trainer.commands import add_commands
 from vtfset.trainer.config import (FeatureConfig, OptimConfig, TransformerConfig, VQConfig, load_config, preset)
 from vtfset.trainer.errors import TrainerError
 from vtfset.trainer.eval import evaluate
 from vtfset.trainer.features import group_windows, log_mel_frames, mel_filterbank
 from vtfset.trainer.synthetic import SyntheticConfig, synthetic_samples
-from vtfset.trainer.train import train
+from vtfset.trainer.training import train
 from vtfset.trainer.vqvae import MotionVQVAE, Quantizer
 from vtfset.trainer.window import FrameTransformer, WindowTransformer, window_mask
 

@@ -154,7 +154,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_status(args: argparse.Namespace) -> int:
     ws, config, videos, snapshot = load_workspace(args.workdir)
-    stages = pipeline_status(recipe_stages(config), config, videos, ws, until=snapshot.get("until"))
+    stages = pipeline_status(recipe_stages(config), config, videos, ws, until=snapshot.get("until"), verify=args.verify)
     if args.json:
         print(dumps({"workspace": str(ws.root), "recipe": config.name, "videos": len(videos),
                      "stages": stages}, sort_keys=False, indent=2))
@@ -566,6 +566,9 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("status", help="per-stage counts of done, failed, pending and blocked items")
     s.add_argument("workdir")
     s.add_argument("--json", action="store_true")
+    s.add_argument("--verify", action="store_true",
+                   help="check each stage's models and packs again (loads them: seconds) instead of trusting "
+                        "what the last run found")
     s.set_defaults(fn=cmd_status)
 
     d = sub.add_parser("demo", help="run every built stage on generated demo input")

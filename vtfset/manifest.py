@@ -23,6 +23,15 @@ SAFE_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]{0,127}$")
 SAFE_ID_TEXT = "1-128 letters, digits, '_' or '-', starting with a letter or digit (no dots, slashes or spaces)"
 
 
+def clip_id(video_id: str, number: int) -> str:
+    """A clip's id, which is also its shard key: the video's id and the clip's number, from 000."""
+    return f"{video_id}-{number:03d}"
+
+
+def is_clip_id(key: str, video_id: str) -> bool:
+    return re.fullmatch(re.escape(video_id) + r"-\d{3,}", key) is not None
+
+
 @dataclass(frozen=True)
 class Video:
     """One manifest row, with `path` resolved to an absolute path."""

@@ -31,6 +31,7 @@ from .manifest import SAFE_ID, SAFE_ID_TEXT
 RECORD = "record.json"
 FAILED = "_failed"
 RETIRED = "_retired"
+PREPARED = "_prepared.json"
 TMP = ".tmp"
 
 
@@ -89,6 +90,19 @@ class Workspace:
         target.parent.mkdir(parents=True, exist_ok=True)
         os.rename(self.item_dir(stage, item), target)
         return target
+
+    def prepared_path(self, stage: str) -> Path:
+        return self.root / stage / PREPARED
+
+    def save_prepared(self, stage: str, prepared: dict) -> None:
+        """What the stage's `prepare` found at the last run's start (the models' checksums, ...)."""
+        self.stage_dir(stage).mkdir(parents=True, exist_ok=True)
+        atomic_write_json(self.prepared_path(stage), prepared)
+
+    def load_prepared(self, stage: str) -> dict | None:
+        """The stage's stored prepared facts, or None when there are none (or they are damaged)."""
+        prepared = read_json(self.prepared_path(stage))
+        return prepared if isinstance(prepared, dict) else None
 
     def tmp_dir(self, stage: str) -> Path:
         return self.root / stage / TMP

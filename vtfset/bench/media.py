@@ -9,12 +9,12 @@ import subprocess
 import sys
 from pathlib import Path
 
-import av
 import numpy as np
 
 from ..config import PipelineConfig
 from ..face.retinaface import RetinaFace
 from ..media.decode import frames_at_rate, to_rgb, video_origin
+from ..media.encode import VideoWriter
 from ..media.warp import warp as warp_frame
 from ..runner import cores
 from .common import bench_video, machine, median_rate, run_media
@@ -52,17 +52,12 @@ def _parts(video: Path, repeats: int) -> dict:
     crops = [warp_frame(img, m, cfg.media.crop_size, cfg.crop.interpolation) for img in full]
 
     def encode() -> int:
-        with av.open(os.devnull, "w", format="mp4") as out:
-            s = out.add_stream("libx264", rate=30)
-            s.width = s.height = 512
-            s.pix_fmt = "yuv420p"
-            s.options = {"crf": str(cfg.crop.crf), "preset": cfg.crop.preset}
+        size = cfg.media.crop_size
+        with VideoWriter(os.devnull, size, size, cfg.media.fps, crf=cfg.crop.crf, preset=cfg.crop.preset,
+                         format="mp4") as out:
             for _ in range(3):
                 for img in crops:
-                    for p in s.encode(av.VideoFrame.from_ndarray(img, format="rgb24")):
-                        out.mux(p)
-            for p in s.encode():
-                out.mux(p)
+                    out.write(img)
         return 3 * len(crops)
 
     return {name: round(median_rate(repeats, fn), 1) for name, fn in

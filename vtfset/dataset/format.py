@@ -28,7 +28,8 @@ from .config import SampleConfig
 FORMAT_NAME = "vtfset-webdataset"
 # 2: samples may carry arrays their stages declare (listed in the json's "arrays"), "motion" says
 # whether the coefficients were fitted to the face mesh or are the encoder's.
-FORMAT_VERSION = 2
+# 3: every key is its clip's id, `<video_id>-NNN` (truth shards used `<video_id>-c00` before).
+FORMAT_VERSION = 3
 SAMPLE_RATE = 16000
 AUDIO_EXTENSIONS = ("flac", "wav")
 EXTENSIONS = ("json", "flac", "wav", "npz", "mp4")

@@ -20,7 +20,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from vtfset.manifest import load_manifest
+from vtfset.manifest import clip_id, load_manifest
 from vtfset.media.audio import read_span, sample_range
 from vtfset.synth.truth import load_truth
 
@@ -30,7 +30,6 @@ from .shards import ShardInfo, write_index, write_split
 from .split import SubjectInfo, assign_splits, split_sizes
 
 CROP_SIZE = 512
-CLIP_SUFFIX = "-c00"  # the whole video is the truth set's one clip
 
 
 def box_transforms(box: np.ndarray, size: int = CROP_SIZE) -> np.ndarray:
@@ -94,7 +93,7 @@ def write_truth_shards(corpus_dir: str | Path, out_root: str | Path, ratios: dic
                                                forced_split=row.split or (info.forced_split if info else None))
     assignment = assign_splits(subjects, ratios, seed, balance)
 
-    keys = {check_key(video + CLIP_SUFFIX): video for video in truths}
+    keys = {check_key(clip_id(video, 0)): video for video in truths}  # the whole video is one clip
     shards: list[ShardInfo] = []
     for split in ratios:
         split_keys = [k for k, video in keys.items() if assignment[rows[video].subject_id] == split]

@@ -25,9 +25,10 @@ from .format import (AUDIO_EXTENSIONS, COEFFICIENT_KINDS, COEFFICIENTS, DECLARED
                      FORMAT_VERSION,
                      IDENTITY_WIDTHS, PER_FRAME_EXTRA, QA_VERDICTS, RAW_PREFIX, REQUIRED_META, SAMPLE_RATE,
                      SampleError, check_key, decode_audio, decode_npz, expected_audio_samples)
+from ..manifest import is_clip_id
 from .shards import INDEX, TarMemberError, iter_tar_samples, read_index
 
-READABLE_VERSIONS = (1, FORMAT_VERSION)  # version 2 only adds optional, declared members
+READABLE_VERSIONS = (1, 2, FORMAT_VERSION)  # 2 only adds optional, declared members; 3 fixes the key
 AUDIO_TOLERANCE = 1  # samples: frames vs audio may differ by this rounding (docs/data-format.md)
 _TIME_TOLERANCE = 1e-9  # seconds
 
@@ -73,6 +74,7 @@ def iter_problems(root: str | Path) -> Iterator[Problem]:
     if index.get("format_version") not in READABLE_VERSIONS:
         yield Problem(INDEX, None, "index", f"format_version {index.get('format_version')!r}, "
                                             f"expected one of {READABLE_VERSIONS}")
+    version = index.get("format_version") if isinstance(index.get("format_version"), int) else FORMAT_VERSION
     listed = {entry.get("path") for entry in index.get("shards", []) if isinstance(entry, dict)}
     on_disk = {p.relative_to(root).as_posix() for p in root.glob("*/*.tar")}
     for path in sorted(on_disk - listed):
@@ -105,6 +107,11 @@ def iter_problems(root: str | Path) -> Iterator[Problem]:
                         keys[key] = shard
                     yield from check_sample(shard, split, key, members)
                     meta = _meta(members)
+                    if version >= 3 and meta is not None and isinstance(meta.get("video_id"), str) \
+                            and not is_clip_id(key, meta["video_id"]):
+                        yield Problem(shard, key, "schema", f"key {key!r}: expected the clip's id, "
+                                                            f"{meta['video_id']}-<clip number, 3 digits> "
+                                                            "(format version 3)")
                     if meta is not None and isinstance(meta.get("subject"), str):
                         subject = meta["subject"]
                         tally["subjects"].add(subject)

@@ -23,7 +23,7 @@ import av
 import cv2
 import numpy as np
 
-from ..media.audio import mux_audio
+from ..media.encode import VideoWriter
 from ..media.decode import to_rgb
 
 KINDS = ("blur", "frozen", "shake", "occluded_mouth", "second_face", "still")
@@ -65,19 +65,11 @@ def read_audio(path: str | Path) -> tuple[np.ndarray, int]:
 
 def write_video(path: str | Path, video: Video) -> Path:
     h, w = video.frames[0].shape[:2]
-    with av.open(str(path), "w") as out:
-        vs = out.add_stream("libx264", rate=video.fps)
-        vs.width, vs.height, vs.pix_fmt = w - w % 2, h - h % 2, "yuv420p"
-        vs.options = {"crf": str(CRF), "preset": "veryfast"}
-        aus = out.add_stream("aac", rate=video.sample_rate, layout="mono")
-        for i, img in enumerate(video.frames):
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img[:vs.height, :vs.width]), format="rgb24")
-            frame.pts = i
-            for packet in vs.encode(frame):
-                out.mux(packet)
-        for packet in vs.encode():
-            out.mux(packet)
-        mux_audio(out, aus, video.audio)
+    with VideoWriter(path, w - w % 2, h - h % 2, video.fps, crf=CRF, preset="veryfast",
+                     audio_rate=video.sample_rate) as out:
+        for img in video.frames:
+            out.write(img[:h - h % 2, :w - w % 2])
+        out.audio(video.audio)
     return Path(path)
 
 

@@ -9,10 +9,8 @@ camera or transform chain measures a large one.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from fractions import Fraction
 from pathlib import Path
 
-import av
 import numpy as np
 
 from vtfset.heads.layout import N_EXPRESSION, N_POSE, N_SHAPE
@@ -20,6 +18,7 @@ from vtfset.heads.render import HeadRenderer
 from vtfset.heads.standin import Standin, load_standin
 from vtfset.heads.standin_detail import N_DETAIL
 from vtfset.media.audio import write_wav
+from vtfset.media.encode import VideoWriter
 from vtfset.synth.scene import sample_light
 
 from .inputs import ClipFiles
@@ -84,22 +83,13 @@ def write_fixture_clip(folder: str | Path, spec: FixtureClip = FixtureClip(), st
 
     background = np.zeros((spec.size, spec.size, 3), dtype=np.uint8)
     background[..., 1] = np.linspace(60, 140, spec.size, dtype=np.uint8)[None]
-    with HeadRenderer(head.faces) as renderer, av.open(str(files.crop_video), "w") as container:
-        stream = container.add_stream("libx264", rate=Fraction(spec.fps).limit_denominator(1001))
-        stream.width = stream.height = spec.size
-        stream.pix_fmt = "yuv420p"
-        stream.options = {"crf": "18", "preset": "veryfast"}
+    with HeadRenderer(head.faces) as renderer, \
+            VideoWriter(files.crop_video, spec.size, spec.size, spec.fps, crf=18, preset="veryfast") as video:
         for k in range(n):
             vertices = head.vertices(coefficients["shape"][k:k + 1], coefficients["exp"][k:k + 1], pose[k:k + 1])[0]
             albedo = standin.albedo.colours(coefficients["tex"][k:k + 1])[0]
             r = renderer.render(vertices, albedo, coefficients["light"][k], crop_view(coefficients["cam"][k], m224, spec.size))
-            image = (background * (1 - r.mask[..., None]) + r.rgb).astype(np.uint8)
-            frame = av.VideoFrame.from_ndarray(image, format="rgb24")
-            frame.pts = k
-            for packet in stream.encode(frame):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
+            video.write((background * (1 - r.mask[..., None]) + r.rgb).astype(np.uint8))
     np.savez(files.crop_arrays, transform=transform, landmarks=detected.astype(np.float32),
              box=box.astype(np.float32), frame_index=np.arange(n, dtype=np.int32), time=t)
     samples = round(n / spec.fps * spec.sample_rate)

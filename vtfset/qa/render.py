@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-from fractions import Fraction
 from pathlib import Path
 from typing import Iterator
 
@@ -25,7 +24,7 @@ import numpy as np
 
 from vtfset.media.audio import read_wav
 from vtfset.media.decode import codec_threads
-from vtfset.media.audio import mux_audio
+from vtfset.media.encode import VideoWriter
 
 from .config import RenderConfig, image_extension
 from .inputs import ClipArrays, ClipFiles, ClipInputError, load_clip
@@ -232,29 +231,19 @@ def _overlay_video(path: Path, files: ClipFiles, arrays: ClipArrays, renderer: P
     """Every frame as crop | overlay, H.264, with the clip's audio (AAC) when it has one; returns renders."""
     tmp = path.with_name(f".{path.stem}.partial.mp4")
     sm = arrays.smoothed
-    n = 0
-    with av.open(str(tmp), "w") as container:
-        stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
-        stream.width, stream.height, stream.pix_fmt = 2 * crop_size, crop_size, "yuv420p"
-        stream.options = {"crf": str(config.video_crf), "preset": "veryfast", "threads": str(threads)}
-        sound = None
-        if files.audio is not None and Path(files.audio).is_file():
-            samples, rate = read_wav(files.audio)
-            sound = container.add_stream("aac", rate=rate, layout="mono")
+    sound = files.audio is not None and Path(files.audio).is_file()
+    samples, rate = read_wav(files.audio) if sound else (None, None)
+    with VideoWriter(tmp, 2 * crop_size, crop_size, fps, crf=config.video_crf, preset="veryfast", threads=threads,
+                     audio_rate=rate) as video:
         for k, crop in crop_frames(files.crop_video, None, threads):
             if k >= len(arrays):
                 break
             view = crop_view(sm["cam"][k], arrays.crop224_from_crop, crop_size)
             overlay = renderer.overlay(crop, renderer.posed(sm, k), sm["tex"][k], sm["light"][k], view,
                                        config.overlay_alpha)
-            frame = av.VideoFrame.from_ndarray(np.concatenate([crop, overlay], axis=1), format="rgb24")
-            frame.pts = n
-            for packet in stream.encode(frame):
-                container.mux(packet)
-            n += 1
-        for packet in stream.encode():
-            container.mux(packet)
-        if sound is not None:
-            mux_audio(container, sound, samples.astype(np.float32))
+            video.write(np.concatenate([crop, overlay], axis=1))
+        if sound:
+            video.audio(samples)
+        n = video.frames
     tmp.replace(path)
     return n

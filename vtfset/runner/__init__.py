@@ -1,11 +1,12 @@
 """Running stages: items, fingerprints, records, executors. Stages themselves live in vtfset/stages/."""
 
-from .local import Interrupted, LocalExecutor, cores, default_workers
+from .executor import Executor, Interrupted
+from .local import LocalExecutor, cores, default_workers
 from .plan import Planner
 from .run import RunRefused, done_items, pipeline_status, run_stages, stages_until
 from .stage import (DATASET, DIR, EMPTY, FACT, FACTS, Budget, ConfigView, File, Item, ItemError, Listed, PerClip, PerGroup, PerVideo,
                     Resources, Result, Ship, Stage, StageRefused)
 
-__all__ = ["DATASET", "DIR", "EMPTY", "FACT", "FACTS", "Budget", "ConfigView", "File", "Interrupted", "Item", "ItemError", "Listed", "LocalExecutor",
+__all__ = ["DATASET", "DIR", "EMPTY", "FACT", "FACTS", "Budget", "ConfigView", "Executor", "File", "Interrupted", "Item", "ItemError", "Listed", "LocalExecutor",
            "PerClip", "PerGroup", "PerVideo", "Planner", "Resources", "Result", "RunRefused", "Ship", "Stage", "StageRefused",
            "cores", "default_workers", "done_items", "pipeline_status", "run_stages", "stages_until"]

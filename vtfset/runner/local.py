@@ -20,14 +20,11 @@ from concurrent.futures.process import BrokenProcessPool
 from typing import Callable, Iterable, Iterator
 
 from .execute import Outcome, Task, record_failure, run_task
+from .executor import Executor, Interrupted, OnOutcome
 from .stage import Budget
 
 DEATHS_BEFORE_GIVING_UP = 2  # an item that killed its worker this often is not tried again in the run
 QUEUED_PER_WORKER = 2  # tasks submitted ahead per worker: enough to keep it busy, little for Ctrl-C to cancel
-
-
-class Interrupted(Exception):
-    """Ctrl-C: the run stopped; finished items are kept and a rerun resumes from them."""
 
 
 def cores() -> int:
@@ -78,7 +75,7 @@ def _signal_name(exitcode: int | None) -> str:
     return f"exit code {exitcode}"
 
 
-class LocalExecutor:
+class LocalExecutor(Executor):
     """Runs tasks in-process when workers == 1 (easy to debug), else in a spawned process pool.
 
     Spawned, not forked: stages use onnxruntime and torch, whose thread pools do not survive fork.
@@ -88,13 +85,14 @@ class LocalExecutor:
     streams = True  # run() takes the tasks that on_outcome returns: stages overlap (runner/run.py)
 
     def __init__(self, workers: int = 0):
-        self.workers = workers or default_workers()
+        self._workers = workers or default_workers()
         self._pool: ProcessPoolExecutor | None = None
         self._pool_size = 0
         self._context = multiprocessing.get_context("spawn")
 
-    def __enter__(self) -> "LocalExecutor":
-        return self
+    @property
+    def workers(self) -> int:
+        return self._workers
 
     def __exit__(self, *exc) -> None:
         self._discard_pool(wait=True)
@@ -107,8 +105,7 @@ class LocalExecutor:
         share = max(1, cores() // processes)
         return Budget(threads=share if processes == 1 else min(share, max(1, task.stage.resources.threads)))
 
-    def run(self, tasks: Iterable[Task], on_outcome: Callable[[Outcome], Iterable[Task] | None],
-            streaming: bool = False) -> None:
+    def run(self, tasks: Iterable[Task], on_outcome: OnOutcome, streaming: bool = False) -> None:
         """Run the tasks and every task that on_outcome returns for an outcome (the items a finished
         item made ready), those first, so a clip goes on through the stages while others wait.
         `streaming`: more tasks will come than are given, so the pool takes every worker."""

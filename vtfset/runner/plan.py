@@ -249,5 +249,29 @@ class Planner:
         self.planned[plan.stage.name] = {p.item.id: p.item for p in plan.items}
 
 
+PER_ITEM = "_per_item_facts"  # in a stored prepared: the stage's prepare also gave FACTS
+
+
 def prepare(stage: Stage, config: Any, ws: Workspace) -> dict:
+    """The stage's `prepare` (it may load its models: seconds), or {} for a stage without one."""
     return stage.prepare(ConfigView(config, stage.sections), ws.root) if stage.prepare is not None else {}
+
+
+def store_prepared(stage: Stage, prepared: dict, ws: Workspace) -> None:
+    """Keep what a run's `prepare` found in the workspace, for the queries that plan later."""
+    if stage.prepare is not None:
+        ws.save_prepared(stage.name, {k: v for k, v in prepared.items() if k != FACTS} | {PER_ITEM: FACTS in prepared})
+
+
+def known_prepared(stage: Stage, config: Any, ws: Workspace, verify: bool = False) -> dict:
+    """What a query plans with: the facts the last run's `prepare` stored, so `status`, the review
+    page and the dataset commands never load a model pack (a reviewer may not have it). A stage
+    whose prepare reads per-item facts from the workspace (the review decisions) is asked again,
+    as is one never run with this version; `verify` asks every stage again (and so sees a pack
+    that changed on disk since the run)."""
+    if stage.prepare is None:
+        return {}
+    stored = None if verify else ws.load_prepared(stage.name)
+    if stored is None or stored.get(PER_ITEM) is not False:
+        return prepare(stage, config, ws)
+    return {k: v for k, v in stored.items() if k != PER_ITEM}

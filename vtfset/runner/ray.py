@@ -32,6 +32,7 @@ from typing import Callable, Iterable
 
 from ..workspace import Workspace
 from .execute import Outcome, Task, record_failure, run_task
+from .executor import Executor, Interrupted
 from .stage import Budget, StageRefused
 
 RETRIES = 3  # extra attempts after a worker or node died mid-item: clusters lose nodes (spot VMs, OOM)
@@ -127,7 +128,7 @@ def _name(node: dict) -> str:
     return f"{node.get('NodeManagerAddress', '?')} (node {node.get('NodeID', '?')[:12]})"
 
 
-class RayExecutor:
+class RayExecutor(Executor):
     """Runs tasks on a Ray cluster: `address` as `ray.init` takes it (None: RAY_ADDRESS, a cluster
     `ray start` began on this machine, or else a new local one; "auto"; "ray://host:10001"; or
     "host:6379"). A Ray session already open in this process (a notebook, the tests) is used as it is
@@ -142,7 +143,7 @@ class RayExecutor:
         self.retries = retries
         self._owns_session = False
 
-    def __enter__(self) -> "RayExecutor":
+    def __enter__(self) -> RayExecutor:
         ray = self.ray
         if not ray.is_initialized():
             # Worker output goes to the Ray session's log files, not the console: each item's outcome,
@@ -237,7 +238,7 @@ class RayExecutor:
             size = int(cluster.cpus // options["num_cpus"])
         return max(1, min(size, tasks))
 
-    def run(self, tasks: Iterable[Task], on_outcome: Callable[[Outcome], None]) -> None:
+    def run(self, tasks: Iterable[Task], on_outcome: Callable[[Outcome], None], streaming: bool = False) -> None:
         tasks = list(tasks)
         if not tasks:
             return
@@ -295,8 +296,6 @@ class RayExecutor:
                         finished(ref)
                     on_outcome(self._outcome(ref, task))
         except KeyboardInterrupt:
-            from .local import Interrupted
-
             print(f"stopping: cancelling {len(in_flight)} item(s) in flight; finished items are kept",
                   flush=True)
             for ref in in_flight:

@@ -14,26 +14,16 @@ from __future__ import annotations
 import time
 import uuid
 from collections import Counter
-from typing import Any, Protocol
+from typing import Any
 
 from ..manifest import Video
 from ..workspace import Workspace
 from .execute import Outcome, Task
-from .plan import BLOCKED, DONE, FAILED, PENDING, PlannedItem, Planner, StagePlan, prepare
+from .executor import Executor
+from .plan import (BLOCKED, DONE, FAILED, PENDING, PlannedItem, Planner, StagePlan, known_prepared, prepare,
+                   store_prepared)
 from .progress import RunProgress
 from .stage import EMPTY, ConfigView, Item, PerClip, PerVideo, Stage, StageRefused
-
-
-class Executor(Protocol):
-    """Runs tasks somewhere and reports each outcome. It decides each task's Budget (threads, GPU)
-    from the task's declared `stage.resources` and what it has, and calls `run_task(task, budget)`.
-
-    An executor with `streams = True` also runs the tasks that `on_outcome` returns, and takes
-    `run(tasks, on_outcome, streaming=True)`; one without gets one stage's tasks per call."""
-
-    name: str
-
-    def run(self, tasks: list[Task], on_outcome) -> None: ...
 
 
 class RunRefused(StageRefused):
@@ -61,6 +51,7 @@ def _prepare_all(stages: list[Stage], config: Any, ws: Workspace, videos: list[V
             if stage.check is not None:
                 stage.check(ConfigView(config, stage.sections), videos)
             prepared[stage.name] = prepare(stage, config, ws)
+            store_prepared(stage, prepared[stage.name], ws)
         except StageRefused as e:
             refused[stage.name] = str(e)
     return prepared, refused
@@ -78,7 +69,7 @@ def run_stages(stages: list[Stage], config: Any, videos: list[Video], ws: Worksp
     run_id = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
     planner = Planner(stages, config, videos, ws)
     summary = {}
-    for segment in _segments(selected, getattr(executor, "streams", False)):
+    for segment in _segments(selected, executor.streams):
         ran = _run_segment(segment, planner, prepared, config, ws, executor, run_id, stream)
         for stage in segment:
             plan = planner.plan(stage, prepared[stage.name])
@@ -190,14 +181,15 @@ def describe_outputs(stage: Stage) -> dict:
 
 
 def pipeline_status(stages: list[Stage], config: Any, videos: list[Video], ws: Workspace,
-                    until: str | None = None) -> dict:
+                    until: str | None = None, verify: bool = False) -> dict:
     """Per stage: counts of done, failed, pending and blocked items, the commonest failure reasons and
-    the files each item holds. Stages after `until` (not asked for by the run) are left out."""
+    the files each item holds. Stages after `until` (not asked for by the run) are left out. It
+    plans from what the last run's prepare found (known_prepared); `verify` prepares afresh."""
     planner = Planner(stages, config, videos, ws)
     out = {}
     for stage in stages_until(stages, until):
         try:
-            prepared = prepare(stage, config, ws)
+            prepared = known_prepared(stage, config, ws, verify)
         except StageRefused as e:
             out[stage.name] = {"refused": str(e), "outputs": describe_outputs(stage)}
             planner.fresh[stage.name], planner.planned[stage.name] = {}, {}
@@ -213,6 +205,6 @@ def done_items(stages: list[Stage], config: Any, videos: list[Video], ws: Worksp
     the sources no longer yield, or a stale one, is not listed)."""
     planner = Planner(stages, config, videos, ws)
     for stage in stages_until(stages, stage_name):
-        plan = planner.plan(stage, prepare(stage, config, ws))
+        plan = planner.plan(stage, known_prepared(stage, config, ws))
         planner.settle(plan)
     return sorted(planner.fresh[stage_name])

@@ -36,8 +36,7 @@ def run_recipe(stages: list[Stage], config: PipelineConfig, videos: list[Video],
                          [v.to_dict() for v in videos])
         with make_executor(executor, workers if workers is not None else config.runner.workers, address) as ex:
             if announce is not None:
-                where = ex.describe() if hasattr(ex, "describe") else f"{ex.workers} worker(s)"
-                announce(f"{len(videos)} video(s), recipe {config.name!r}, {where}, workspace {ws.root}")
+                announce(f"{len(videos)} video(s), recipe {config.name!r}, {ex.describe()}, workspace {ws.root}")
             return run_stages(stages, config, videos, ws, ex, until=until, stream=stream)
 
 

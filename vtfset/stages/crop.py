@@ -19,7 +19,6 @@ and found the face, rather than the landmarks being interpolated), `audio.wav` (
 
 from __future__ import annotations
 
-from fractions import Fraction
 from pathlib import Path
 
 import av
@@ -28,6 +27,7 @@ import numpy as np
 from ..geometry import apply_transforms, crop_transforms, deca_squares
 from ..media.audio import AudioError, read_span, sample_range, write_wav
 from ..media.decode import DecodeError, frames_at_rate, to_rgb
+from ..media.encode import VideoWriter
 from ..media.motion import follow_smooth
 from ..media.quality import FrozenSpan, blur
 from ..media.warp import warp, warp_yuv420, yuv420_planes
@@ -57,15 +57,12 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     m = crop_transforms(square, size)
     origin = tracks.result["origin_s"]
 
-    with av.open(str(out / OUTPUTS["video"].name), "w") as container:
-        stream = container.add_stream("libx264", rate=Fraction(fps).limit_denominator(1001))
-        stream.width = stream.height = size
-        stream.pix_fmt = "yuv420p"
-        # One x264 thread, whatever the budget: its output depends on its thread count, and one
-        # thread makes the crop the same bytes on any machine and worker count (and costs the
-        # least CPU per frame: 3.6 ms against 5.8 with x264's own threads; media/decode.py).
-        stream.options = {"crf": str(cfg.crf), "preset": cfg.preset, "threads": "1"}
-        written, times, repeated, shown = 0, [], 0, None
+    # One x264 thread, whatever the budget: its output depends on its thread count, and one thread
+    # makes the crop the same bytes on any machine and worker count (and costs the least CPU per
+    # frame: 3.6 ms against 5.8 with x264's own threads; media/decode.py).
+    with VideoWriter(out / OUTPUTS["video"].name, size, size, fps, crf=cfg.crf, preset=cfg.preset,
+                     threads=1) as video:
+        times, repeated, shown = [], 0, None
         frozen, blurs, distinct = FrozenSpan(cfg.frozen_change), [], 0
         try:
             for gf in frames_at_rate(path, fps, origin, a, b, threads=budget.threads):
@@ -79,20 +76,14 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
                     distinct += 1
                 shown = gf.frame
                 out_frame = _crop_frame(gf.frame, m[gf.index - a], size, cfg.interpolation)
-                if written == 0:
-                    # The crop keeps the source's YUV values, so it is tagged with the source's colour
-                    # matrix and range: a reader converts it to the same RGB as the source.
-                    stream.codec_context.colorspace = out_frame.colorspace
-                    stream.codec_context.color_range = out_frame.color_range
-                out_frame.pts = written
-                for packet in stream.encode(out_frame):
-                    container.mux(packet)
-                written += 1
+                if video.frames == 0:
+                    # The crop keeps the source's YUV values, so it carries the source's colour tags.
+                    video.match_colour(out_frame)
+                video.write(out_frame)
                 times.append(gf.time)
         except DecodeError as e:
             raise ItemError("undecodable", str(e)) from None
-        for packet in stream.encode():
-            container.mux(packet)
+    written = video.frames
     if written != b - a:
         raise ItemError("video_ended_early", f"{path}: clip frames [{a}, {b}) at {fps} fps, "
                                              f"but the video gave {written}")

@@ -30,6 +30,7 @@ from ..media.clips import NO_FACE, NOT_DOMINANT, TIMESTAMP_GAP, SegmentRules, co
 from ..media.decode import DecodeError, frames_at_rate, to_rgb, upright_size, video_origin
 from ..media.motion import CameraMotion, off_line
 from ..media.quality import camera_shake
+from ..manifest import clip_id
 from ..media.shots import ShotDetector
 from ..runner import EMPTY, Budget, ConfigView, File, Item, ItemError, PerClip, Resources, Result, Stage
 
@@ -185,7 +186,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             if not pieces:
                 clip_drops["too_short"] += 1
             for ca, cb in pieces:
-                clips.append({"id": f"{item.id}-{len(clips):03d}", "track": ti,
+                clips.append({"id": clip_id(item.id, len(clips)), "track": ti,
                               "start_frame": t.first + ca, "stop_frame": t.first + cb,
                               **_checks(t, tracks, t.first + ca, t.first + cb, path, distinct, first, cfg)})
         for key, value in d.items():

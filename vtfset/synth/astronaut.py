@@ -14,12 +14,11 @@ from fractions import Fraction
 from pathlib import Path
 from typing import Iterator
 
-import av
 import cv2
 import numpy as np
 from skimage import data
 
-from ..media.audio import mux_audio
+from ..media.encode import VideoWriter
 
 FACE_CENTRE_XY = (225.0, 117.0)  # the astronaut's face box centre in the 512x512 photograph
 FACE_SIDE = 108.0  # its mean box side there (RetinaFace)
@@ -115,22 +114,11 @@ def write_video(path: str | Path, spec: AstronautVideo = AstronautVideo()) -> Pa
     path.parent.mkdir(parents=True, exist_ok=True)
     turns = round(spec.rotation / 90) % 4
     w, h = spec.size if turns % 2 == 0 else spec.size[::-1]
-    with av.open(str(path), "w") as out:
-        vs = out.add_stream("libx264", rate=Fraction(spec.fps).limit_denominator(1001))
-        vs.width, vs.height, vs.pix_fmt = w, h, "yuv420p"
-        vs.codec_context.time_base = TIME_BASE
-        vs.options = {"crf": "20", "preset": "veryfast"}
-        if spec.rotation:
-            vs.set_display_rotation(spec.rotation)
-        aus = out.add_stream("aac", rate=spec.sample_rate, layout="mono") if spec.audio != "none" else None
+    with VideoWriter(path, w, h, spec.fps, crf=20, preset="veryfast", time_base=TIME_BASE, rotation=spec.rotation,
+                     audio_rate=spec.sample_rate if spec.audio != "none" else None) as video:
         for t, img in frames(spec):
             # Stored turned clockwise so that the player's counter-clockwise display rotation makes it upright.
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(np.rot90(img, k=-turns)), format="rgb24")
-            frame.pts, frame.time_base = round(t / TIME_BASE), TIME_BASE
-            for packet in vs.encode(frame):
-                out.mux(packet)
-        for packet in vs.encode():
-            out.mux(packet)
-        if aus is not None:
-            mux_audio(out, aus, audio(spec))
+            video.write(np.rot90(img, k=-turns), pts=round(t / TIME_BASE))
+        if spec.audio != "none":
+            video.audio(audio(spec))
     return path

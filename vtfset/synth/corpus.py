@@ -16,7 +16,6 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import av
 import numpy as np
 
 from vtfset.heads.layout import N_SHAPE
@@ -24,7 +23,7 @@ from vtfset.heads.render import HeadRenderer, vertex_normals
 from vtfset.heads.standin import N_ALBEDO, Part, Standin, load_standin
 from vtfset.heads.standin_detail import N_DETAIL, DetailDecoder, sample_uv_map, vertex_uv
 from vtfset.manifest import Video, write_manifest_csv
-from vtfset.media.audio import mux_audio
+from vtfset.media.encode import VideoWriter
 from vtfset.synth import motion, scene, speech
 from vtfset.synth.truth import truth_view, write_truth
 
@@ -129,11 +128,8 @@ def _write_video(out: Path, vid: str, subject: Subject, rng: np.random.Generator
     path = out / "videos" / f"{vid}.mp4"
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(path.stem + ".partial.mp4")
-    with av.open(str(partial), "w") as container:
-        video = container.add_stream("libx264", rate=config.fps)
-        video.width, video.height, video.pix_fmt = width, height, "yuv420p"
-        video.options = {"crf": str(config.crf), "preset": config.preset}
-        sound = container.add_stream("aac", rate=config.speech.sample_rate, layout="mono")
+    with VideoWriter(partial, width, height, config.fps, crf=config.crf, preset=config.preset,
+                     audio_rate=config.speech.sample_rate) as video:
         for i in range(n_frames):
             vertices = head.vertices(shape[i:i + 1], track.exp[i:i + 1], track.pose[i:i + 1])[0]
             jaw = track.pose[i:i + 1, 3:]
@@ -147,12 +143,8 @@ def _write_video(out: Path, vid: str, subject: Subject, rng: np.random.Generator
             # The rendering is premultiplied by its coverage (antialiased edges over black).
             frame = rendering.rgb + background * (1 - rendering.mask[..., None])
             landmarks[i] = view.project(head.landmarks5.locate(vertices[None])[0])
-            for packet in video.encode(av.VideoFrame.from_ndarray(np.clip(frame, 0, 255).astype(np.uint8),
-                                                                  format="rgb24")):
-                container.mux(packet)
-        for packet in video.encode():
-            container.mux(packet)
-        mux_audio(container, sound, audio)
+            video.write(np.clip(frame, 0, 255).astype(np.uint8))
+        video.audio(audio)
     partial.replace(path)
 
     write_truth(out / "truth" / f"{vid}.npz", {

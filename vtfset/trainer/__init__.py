@@ -12,9 +12,9 @@ from importlib import import_module
 
 # Each public name loads its module on first use (PEP 562): `vtfset.trainer.errors` (the CLI's
 # error type) must not load torch.
-_EXPORTS = {"AnimateConfig": "animate", "animate": "animate", "read_audio": "animate", "load_model": "checkpoint",
+_EXPORTS = {"AnimateConfig": "animation", "animate": "animation", "read_audio": "animation", "load_model": "checkpoint",
             "PRESETS": "config", "TrainConfig": "config", "load_config": "config", "preset": "config",
-            "TrainerError": "errors", "evaluate": "eval", "format_report": "eval", "train": "train"}
+            "TrainerError": "errors", "evaluate": "eval", "format_report": "eval", "train": "training"}
 __all__ = sorted(_EXPORTS)
 
 

@@ -29,7 +29,7 @@ from vtfset.trainer.eval import evaluate
 from vtfset.trainer.features import audio_envelope
 from vtfset.trainer.metrics import all_metrics
 from vtfset.trainer.synthetic import SyntheticConfig, synthetic_samples
-from vtfset.trainer.train import train
+from vtfset.trainer.training import train
 
 COLUMNS = (("pose_l2", "pose L2 (rad)"), ("mouth_l2", "mouth L2 (jaw+exp)"), ("below_mean", "below mean"),
            ("jaw_l2", "jaw L2 (rad)"), ("lips_l2", "lips L2"), ("detail_l2", "detail L2"), ("frechet", "FD"),

@@ -37,7 +37,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
 
 def cmd_train(args: argparse.Namespace) -> int:
     from vtfset.trainer.config import load_config
-    from vtfset.trainer.train import train
+    from vtfset.trainer.training import train
 
     from vtfset.stages import dataset_root
 
@@ -60,7 +60,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_animate(args: argparse.Namespace) -> int:
-    from vtfset.trainer.animate import animate
+    from vtfset.trainer.animation import animate
     from vtfset.trainer.errors import TrainerError
 
     out = Path(args.out)

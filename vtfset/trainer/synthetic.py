@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from vtfset.heads.layout import N_SHAPE
+from vtfset.manifest import clip_id
 from vtfset.heads.standin import N_ALBEDO, STANDIN_NAME
 from vtfset.heads.standin_detail import N_DETAIL
 from vtfset.synth import motion, speech
@@ -56,7 +57,7 @@ def synthetic_samples(config: SyntheticConfig = SyntheticConfig()) -> list[dict]
             plan = speech.plan_utterance(seconds, rng, speech_config)
             audio = speech.synthesise(plan, seconds, voice, rng, speech_config)
             track = motion.generate_motion(plan, times, rng, mixing, offset)
-            key = f"{subject}-u{u + 1:02d}-c00"
+            key = clip_id(f"{subject}-u{u + 1:02d}", 0)
             npz = {
                 "shape": np.broadcast_to(shape, (n, N_SHAPE)).copy(), "tex": np.broadcast_to(tex, (n, N_ALBEDO)).copy(),
                 "exp": track.exp, "pose": track.pose, "detail": track.detail,

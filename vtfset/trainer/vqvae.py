@@ -153,7 +153,7 @@ class MotionVQVAE(nn.Module):
         z_e = self.encode(x)
         z_q, vq_loss, idx = self.quantizer(z_e)
         reconstruction = self.decode(z_q)
-        return reconstruction, torch.mean(torch.abs(reconstruction - x)), vq_loss, idx  # train.py balances groups
+        return reconstruction, torch.mean(torch.abs(reconstruction - x)), vq_loss, idx  # training.py balances groups
 
     @torch.no_grad()
     def latents(self, x: torch.Tensor) -> torch.Tensor:

@@ -18,7 +18,7 @@ from pathlib import Path
 import av
 import numpy as np
 
-from vtfset.media.audio import mux_audio
+from vtfset.media.encode import VideoWriter
 from vtfset.trainer import checkpoint
 from vtfset.trainer.data import motion_to_arrays
 from vtfset.trainer.errors import TrainerError
@@ -97,12 +97,8 @@ def render_video(arrays: dict[str, np.ndarray], audio: np.ndarray, fps: float, r
     background = np.array(config.background, np.float32)
     shape = np.zeros((1, head.shape_basis.shape[-1]), np.float32)
     partial = out.with_name(out.stem + ".partial.mp4")
-    with av.open(str(partial), "w") as container, HeadRenderer(head.faces) as renderer:
-        video = container.add_stream("libx264", rate=int(round(fps)))
-        video.width = video.height = config.size
-        video.pix_fmt = "yuv420p"
-        video.options = {"crf": str(config.crf), "preset": config.preset}
-        sound = container.add_stream("aac", rate=rate, layout="mono")
+    with VideoWriter(partial, config.size, config.size, fps, crf=config.crf, preset=config.preset,
+                     audio_rate=rate) as video, HeadRenderer(head.faces) as renderer:
         for i in range(len(arrays["pose"])):
             pose, exp = arrays["pose"][i:i + 1], arrays["exp"][i:i + 1]
             vertices = head.vertices(shape, exp, pose)[0]
@@ -110,11 +106,7 @@ def render_video(arrays: dict[str, np.ndarray], audio: np.ndarray, fps: float, r
             detailed = vertices + vertex_normals(vertices, head.faces) * (displacement * skin)[:, None]
             rendering = renderer.render(detailed, albedo, AMBIENT_LIGHT * 0.9, view)
             frame = rendering.rgb + background * (1 - rendering.mask[..., None])
-            for packet in video.encode(av.VideoFrame.from_ndarray(np.clip(frame, 0, 255).astype(np.uint8),
-                                                                  format="rgb24")):
-                container.mux(packet)
-        for packet in video.encode():
-            container.mux(packet)
-        mux_audio(container, sound, audio)
+            video.write(np.clip(frame, 0, 255).astype(np.uint8))
+        video.audio(audio)
     os.replace(partial, out)
     return out
