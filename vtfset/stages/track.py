@@ -18,6 +18,7 @@ the upright frame) and the record's result, whose `clips` list names the crop st
 from __future__ import annotations
 
 from collections import Counter
+from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
@@ -91,19 +92,31 @@ def _checks(own: Track, tracks: list[Track], a: int, b: int, path: np.ndarray, d
     return {"second_face_share": round(share, 4), "camera_shake": round(shake, 5), "flags": flags}
 
 
-def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
-    probe, cfg, fps = inputs["probe"].result, config.track, config.media.fps
-    path = item.video.path
-    if not probe["audio"] and cfg.require_audio:
-        raise ItemError("no_audio", f"{path}: no audio stream (set track.require_audio = false to keep it)")
-    origin = video_origin(path)
-    first, stop = _span(item, fps)
-    faces_detector = detector(cfg.detect_score, cfg.nms_iou, budget.threads)
+@dataclass
+class Scan:
+    """What one pass over a video's frames found: its face tracks, shot cuts, timestamp gaps and the
+    camera's path."""
+    first: int  # the span's first grid frame
+    frames: int  # grid frames in the span
+    size: tuple[int, int]  # upright frame size
+    tracks: list[Track]
+    cuts: list[int]  # grid frames that start a new shot
+    gaps: list[int]  # grid frames too far into a gap of the source's timestamps
+    camera_path: np.ndarray  # N x 2, the camera's cumulative motion in source pixels
+    distinct: list[int]  # grid frames that show a new source frame (repeats tell nothing of shake)
+
+
+def scan(path: str, fps: float, origin: float, first: int, stop: int | None, cfg, max_repeat_s: float,
+         threads: int) -> Scan:
+    """Decode the span once on the output grid: shot cuts on every new source frame, the face
+    detector every `detect_stride` frames of a shot (and on a shot's last frame), tracks linked
+    across detections, the camera's motion between frames."""
+    faces_detector = detector(cfg.detect_score, cfg.nms_iou, threads)
     shots = ShotDetector(cfg.shot_threshold, max(1, round(cfg.min_shot_s * fps)))
     tracker = Tracker(cfg.link_iou, cfg.link_landmarks, max(cfg.detect_stride, round(cfg.max_gap_s * fps)))
-    cuts, n, shot_start, size = [], 0, first, None
+    cuts, gaps, n, shot_start, size = [], [], 0, first, None
     camera, shake = CameraMotion(), []  # the camera's cumulative path, source pixels, per grid frame
-    distinct: list[int] = []  # grid frames that show a new source frame (repeats tell nothing of shake)
+    distinct: list[int] = []
     cached_source, small, scale = None, None, 1.0
     last: tuple[int, np.ndarray, float] | None = None  # the previous frame, if not yet detected on
 
@@ -114,11 +127,10 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             f.landmarks[:] /= image_scale
         tracker.update(index, found)
 
-    gaps: list[int] = []  # grid frames too far into a gap of the source's timestamps
     try:
-        for gf in frames_at_rate(path, fps, origin, first, stop, threads=budget.threads):
+        for gf in frames_at_rate(path, fps, origin, first, stop, threads=threads):
             n = gf.index + 1 - first
-            if gf.time - gf.source_time > config.media.max_repeat_s:
+            if gf.time - gf.source_time > max_repeat_s:
                 # No face is tracked across the gap: tracks end at its start, as at a cut.
                 if not gaps or gaps[-1] != gf.index - 1:
                     if last is not None:
@@ -160,17 +172,31 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
         detect(*last)
     if n == 0:
         raise ItemError("no_frames", f"{path}: no frames in the requested span")
-    tracks = tracker.finish()
-    kept, others = _keep(tracks, cfg.keep)
+    return Scan(first, n, size, tracker.finish(), cuts, gaps, np.asarray(shake, dtype=np.float64).reshape(-1, 2),
+                distinct)
 
+
+@dataclass
+class Segments:
+    clips: list[dict]  # each clip's id, track, frame span and picture checks
+    arrays: dict[str, np.ndarray]  # the kept tracks' per-frame boxes, landmarks, ... (tracks.npz)
+    tracks: list[dict]  # a summary of each kept track
+    frame_drops: Counter  # frames in no clip, by reason
+    drops: dict  # frames, tracks and clips dropped, by reason
+
+
+def segment(video_id: str, found: Scan, cfg, fps: float) -> Segments:
+    """Cut the kept tracks into clips (faces large and confident enough, min..max clip length), with
+    each clip's picture checks."""
+    first, n, path = found.first, found.frames, found.camera_path
+    kept, others = _keep(found.tracks, cfg.keep)
     rules = SegmentRules(cfg.min_face_px, cfg.min_score, max(1, round(cfg.min_clip_s * fps)),
                          max(1, round(cfg.max_clip_s * fps)))
     labels = np.full(n, NO_FACE, dtype=object)
-    labels[np.asarray(gaps, dtype=int) - first] = TIMESTAMP_GAP
+    labels[np.asarray(found.gaps, dtype=int) - first] = TIMESTAMP_GAP
     for t in others:
         labels[t.first - first:t.last + 1 - first] = NOT_DOMINANT
     clips, arrays, summaries, clip_drops = [], {}, [], Counter()
-    path = np.asarray(shake, dtype=np.float64).reshape(-1, 2)
     for ti, t in enumerate(kept):
         d = t.dense()
         if cfg.follow_camera and len(path):
@@ -186,27 +212,38 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             if not pieces:
                 clip_drops["too_short"] += 1
             for ca, cb in pieces:
-                clips.append({"id": clip_id(item.id, len(clips)), "track": ti,
+                clips.append({"id": clip_id(video_id, len(clips)), "track": ti,
                               "start_frame": t.first + ca, "stop_frame": t.first + cb,
-                              **_checks(t, tracks, t.first + ca, t.first + cb, path, distinct, first, cfg)})
+                              **_checks(t, found.tracks, t.first + ca, t.first + cb, path, found.distinct, first,
+                                        cfg)})
         for key, value in d.items():
             arrays[f"t{ti}_{key}"] = value
         summaries.append({"track": ti, "shot": t.shot, "first_frame": t.first, "last_frame": t.last,
                           "detections": len(t.frames), "mean_side_px": round(float(sides.mean()), 2)})
-    np.savez_compressed(out / OUTPUTS["tracks"].name, **arrays)
     frame_drops = count_drops(n, [(c["start_frame"] - first, c["stop_frame"] - first) for c in clips], labels)
     short_tracks = sum(1 for s in range(len(kept)) if not any(c["track"] == s for c in clips))
+    drops = {"frames": dict(sorted(frame_drops.items())),
+             "tracks": dict(Counter({NOT_DOMINANT: len(others), "no_clip": short_tracks})),
+             "clips": dict(clip_drops)}
+    return Segments(clips, arrays, summaries, frame_drops, drops)
+
+
+def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
+    probe, cfg, fps = inputs["probe"].result, config.track, config.media.fps
+    path = item.video.path
+    if not probe["audio"] and cfg.require_audio:
+        raise ItemError("no_audio", f"{path}: no audio stream (set track.require_audio = false to keep it)")
+    origin = video_origin(path)
+    first, stop = _span(item, fps)
+    found = scan(path, fps, origin, first, stop, cfg, config.media.max_repeat_s, budget.threads)
+    cut = segment(item.id, found, cfg, fps)
+    np.savez_compressed(out / OUTPUTS["tracks"].name, **cut.arrays)
     # A video that yields no clip is done, not failed; its commonest frame drop reason says why.
-    empty = {EMPTY: f"no_clips: {frame_drops.most_common(1)[0][0]}"} if not clips and frame_drops else {}
+    empty = {EMPTY: f"no_clips: {cut.frame_drops.most_common(1)[0][0]}"} if not cut.clips and cut.frame_drops else {}
     return {
-        "fps": fps, "origin_s": origin, "first_frame": first, "frames": n, "size": list(size),
-        "cuts": cuts, "gap_frames": len(gaps), "tracks": summaries, "clips": clips,
-        "drops": {
-            "frames": dict(sorted(frame_drops.items())),
-            "tracks": dict(Counter({NOT_DOMINANT: len(others), "no_clip": short_tracks})),
-            "clips": dict(clip_drops),
-        },
-        **empty,
+        "fps": fps, "origin_s": origin, "first_frame": first, "frames": found.frames, "size": list(found.size),
+        "cuts": found.cuts, "gap_frames": len(found.gaps), "tracks": cut.tracks, "clips": cut.clips,
+        "drops": cut.drops, **empty,
     }
 
 

@@ -1,0 +1,71 @@
+"""`vtfset demo`: the whole recipe on a generated corpus, then the trainer briefly on its shards, an
+evaluation and one animated test utterance; every step is a command a user can also run alone."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..recipes import recipe_path
+from ..stages import finished, finished_outputs
+from ..workspace import Workspace
+from .common import CliError, check_workers, say
+from .run import execute
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    d = sub.add_parser("demo", help="run every built stage on generated demo input")
+    d.add_argument("--workdir", default="vtfset-demo")
+    d.add_argument("--workers", type=int, default=None)
+    d.set_defaults(fn=cmd_demo)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from ..synth.corpus import CorpusConfig, write_corpus
+
+    workdir = Path(args.workdir)
+    check_workers(args.workers)
+    Workspace(workdir).check_claimable()  # before the demo's input is written into it
+    manifest = workdir / "input" / "manifest.csv"
+    if manifest.is_file():
+        say(f"demo input: reusing {manifest.parent}")
+    else:
+        say(f"demo input: writing a synthetic corpus (stand-in heads talking) to {manifest.parent}")
+        write_corpus(manifest.parent, CorpusConfig(subjects=3, utterances=2, seconds=(2.5, 3.5)),
+                     progress=lambda vid, seconds: say(f"  {vid}: {seconds:.1f} s"))
+    execute(recipe_path("demo"), manifest, workdir, args.workers, None, claim=False)
+    datasets = finished_outputs(workdir, "stats", "table")
+    if not datasets:
+        raise CliError(f"{workdir}: the demo's pipeline did not finish its dataset; see vtfset status {workdir}")
+    dataset = datasets[0].parent
+    say(f"\ndataset {dataset} (vtfset shards validate {workdir}):\n{datasets[0].read_text()}")
+    _demo_trainer(workdir, dataset)
+    say(f"demo done. outputs: {workdir.resolve()}   status: vtfset status {workdir} --json\n"
+         f"review the clips: vtfset qa serve {workdir}   (then open http://127.0.0.1:8765/)")
+    return 0
+
+
+DEMO_TRAIN_EPOCHS = 8  # a brief run: the demo shows the trainer working, docs/trainer.md measures it
+
+
+def _demo_trainer(workdir: Path, dataset: Path) -> None:
+    """Train the tiny model briefly on the demo's shards, evaluate it, animate one test utterance."""
+    import dataclasses
+
+    from ..trainer import animate, evaluate, format_report, load_config, train
+
+    tiny = load_config("tiny")
+    config = dataclasses.replace(
+        tiny, vqvae_optim=dataclasses.replace(tiny.vqvae_optim, epochs=DEMO_TRAIN_EPOCHS),
+        transformer_optim=dataclasses.replace(tiny.transformer_optim, epochs=DEMO_TRAIN_EPOCHS))
+    run = workdir / "train" / "tiny"
+    say(f"training the tiny VividTalker model for {DEMO_TRAIN_EPOCHS} + {DEMO_TRAIN_EPOCHS} epochs on {dataset}")
+    lines: list[str] = []
+    train(dataset, config, run, log=lines.append)
+    say(f"  {lines[-1] if lines else ''}\n  run: {run}")
+    say(format_report(evaluate(run, dataset, split="test")))
+    (split,) = finished(workdir, "split").values()
+    test_clip = next(s["members"][0] for s in split.result["splits"] if s["id"] == "test" and s["members"])
+    audio = finished(workdir, "crop")[test_clip].path("audio")
+    video, _ = animate(run, audio, workdir / "train" / f"animate-{test_clip}.mp4")
+    say(f"animated the test utterance {test_clip}: {video}")

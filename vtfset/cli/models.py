@@ -1,0 +1,127 @@
+"""`vtfset models ...`: checking, building, exporting and quantizing encoder model packs."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from ..stages import finished_outputs
+from .common import CliError, say
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    mo = sub.add_parser("models", help="check, build and export encoder model packs")
+    models = mo.add_subparsers(dest="models_command", required=True)
+    mc = models.add_parser("check", help="does an ONNX model meet the DECA-compatible encoder contract?")
+    mc.add_argument("model", help="an .onnx file")
+    mc.add_argument("--batch", type=int, default=8, help="frames in the timed batch")
+    mc.set_defaults(fn=cmd_models_check)
+    me = models.add_parser("export-deca", help="build a deca pack from DECA's checkpoint and FLAME's model")
+    me.add_argument("--checkpoint", required=True, help="DECA's deca_model.tar (yours; vtfset never ships it)")
+    me.add_argument("--flame", required=True, help="FLAME's generic_model.pkl (yours; vtfset never ships it)")
+    me.add_argument("--out", required=True, help="pack folder to create (must not exist or be empty)")
+    me.set_defaults(fn=cmd_models_export_deca)
+    mt = models.add_parser("train-standin", help="render the stand-in head and train the bundled stand-in encoder")
+    mt.add_argument("--seed", type=int, default=None, help="renders and training seed (default: the shipped one)")
+    mt.add_argument("--samples", type=int, default=None, help="training renders (default: the shipped recipe's)")
+    mt.add_argument("--epochs", type=int, default=None, help="stage 1 epochs (default: the shipped recipe's)")
+    mt.add_argument("--refine-epochs", type=int, default=None,
+                    help="stage 2 epochs, on the faces stage 1 aligns (0: stage 1 alone, as the v1 encoder)")
+    mt.add_argument("--out", default=None, help="pack folder to write (default: the bundled pack, vtfset/assets)")
+    mt.set_defaults(fn=cmd_models_train_standin)
+
+    mq = models.add_parser("quantize", help="add an int8 encoder to a pack, calibrated on a workspace's crops")
+    mq.add_argument("pack", help="a pack folder (or 'standin' for the bundled one)")
+    mq.add_argument("--crops", required=True, help="a workspace whose crop stage has finished clips")
+    mq.add_argument("--frames", type=int, default=256, help="calibration frames")
+    mq.set_defaults(fn=cmd_models_quantize)
+
+    mm = models.add_parser("embed-mesh", help="give a pack's head its Face Mesh embedding (measured, or a file)")
+    mm.add_argument("--pack", required=True, help="a pack folder (or 'standin' for the bundled one)")
+    mm.add_argument("--embedding", default=None,
+                    help="a published FLAME-to-MediaPipe embedding file to use instead of measuring (docs/deca.md)")
+    mm.add_argument("--views", type=int, default=48, help="renders the embedding is measured on")
+    mm.add_argument("--seed", type=int, default=0, help="seed of the render views")
+    mm.set_defaults(fn=cmd_models_embed_mesh)
+
+
+def cmd_models_check(args: argparse.Namespace) -> int:
+    from ..encoder.contract import check_model
+
+    if not Path(args.model).is_file():
+        raise CliError(f"{args.model}: no such file")
+    if args.batch < 1:
+        raise CliError(f"--batch {args.batch}: expected at least 1 frame")
+    report = check_model(args.model, batch=args.batch)
+    say(report.text())
+    return 0 if report.ok else 1
+
+
+def cmd_models_export_deca(args: argparse.Namespace) -> int:
+    from ..encoder.deca_export import DecaExportError, export_deca
+
+    say(f"exporting {args.checkpoint} and {args.flame} to a deca pack (two ResNet-50s: seconds to a minute)")
+    try:
+        report = export_deca(Path(args.checkpoint), Path(args.flame), Path(args.out))
+    except DecaExportError as e:
+        raise CliError(str(e)) from None
+    differences = report["max_abs_difference"]
+    say(f"loaded E_flame, E_detail and D_detail strictly from {args.checkpoint}"
+         + (f" (ignored entries: {', '.join(report['checkpoint']['ignored_entries'])})"
+            if report["checkpoint"]["ignored_entries"] else ""))
+    say(f"validated the FLAME model {args.flame}")
+    say(f"ONNX Runtime vs torch, max abs difference: encoder {differences['encoder']:.2g}, "
+         f"detail decoder {differences['detail_decoder']:.2g} (allowed {report['tolerance']:g})")
+    for role, path in report["files"].items():
+        say(f"  {role}: {path}")
+    say(f"wrote the deca pack {report['out']} in {report['seconds']:.0f} s; use it with\n"
+         f"  vtfset run --pipeline pipelines/vtfset.toml --manifest M --workdir W --pack {report['out']}\n"
+         f"(or in a recipe: [encode] pack = \"{Path(report['out']).resolve()}\")")
+    return 0
+
+
+def cmd_models_train_standin(args: argparse.Namespace) -> int:
+    from ..encoder.standin_train import config_from_args, train_standin
+
+    for name, value, least in (("--samples", args.samples, 1), ("--epochs", args.epochs, 1),
+                               ("--refine-epochs", args.refine_epochs, 0)):
+        if value is not None and value < least:
+            raise CliError(f"{name} {value}: expected at least {least}")
+    config = config_from_args(args.seed, args.samples, args.epochs, args.refine_epochs)
+    say(f"training the stand-in encoder: seed {config.seed}, {config.samples} renders, {config.epochs} + "
+         f"{config.refine_epochs} epochs (the shipped recipe takes about an hour on 2 cores)")
+    result = train_standin(config, out=Path(args.out) if args.out else None, log=say)
+    say(f"done: {result.onnx_path} (rendering {result.seconds_rendering:.0f} s, training {result.seconds_training:.0f} s)")
+    return 0
+
+
+def cmd_models_quantize(args: argparse.Namespace) -> int:
+    from ..encoder.packs import resolve
+    from ..encoder.quantize import quantize_pack
+
+    target = quantize_pack(resolve(args.pack), finished_outputs(args.crops, "crop", "video"), args.frames)
+    say(f"int8 encoder: {target} (listed in {target.parent / 'pack.toml'} as encoder_int8); "
+         "encode.precision = \"auto\" (the default) runs it where the CPU has VNNI or AMX, \"int8\" everywhere")
+    return 0
+
+
+def cmd_models_embed_mesh(args: argparse.Namespace) -> int:
+    from ..fit.embedding import DeriveConfig, embed_pack
+
+    source = Path(args.embedding) if args.embedding else None
+    if source is None:
+        say(f"measuring where Face Mesh's points sit on the head of {args.pack} ({args.views} renders)")
+    from ..encoder.packs import PackError
+    from ..fit import EmbeddingError
+    from ..heads import HeadModelError
+
+    try:
+        path, figures = embed_pack(args.pack, DeriveConfig(views=args.views, seed=args.seed), source)
+    except (PackError, EmbeddingError, HeadModelError) as e:
+        raise CliError(str(e)) from None
+    error = figures.get("held_out_error_px", {})
+    measured = (f"; held-out reprojection error median {error['median']} px, p95 {error['p95']} px (512 crop)"
+                if error.get("median") is not None else "")
+    say(f"Face Mesh embedding: {path} ({figures.get('points', 468)} points{measured}), listed in "
+         f"{path.parent / 'pack.toml'} as mesh_embedding")
+    return 0
