@@ -45,7 +45,7 @@ def test_bad_recipe_is_refused_with_file_key_value(tmp_path, body, expected, cap
     manifest.write_text("video_id,path,subject_id\na,a.mp4,s1\n")
     work = tmp_path / "work"
     code = main(["run", "--pipeline", str(recipe), "--manifest", str(manifest), "--workdir", str(work)])
-    assert code != 0
+    assert code == 2
     assert expected[0] in capsys.readouterr().err
     assert not work.exists()
 

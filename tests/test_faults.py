@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import toystages
+from processes import as_from_a_shell
 from encoder_fixtures import make_pack, named_encoder
 from vtfset.cli import main
 from vtfset.config import ConfigError, load_config
@@ -70,19 +71,42 @@ def _loading(pid: int, library: str) -> bool:
         return True  # it has exited already
 
 
+# Loading vtfset's command line takes seconds on a cold disk; here its import waits until the test has
+# sent Ctrl-C, so the signal always lands mid-import, never after a fast machine finished.
+SLOW_START = """
+import sys, time
+from pathlib import Path
+
+marker = Path(sys.argv.pop(1))
+
+
+class SlowDisk:
+    def find_spec(self, name, path=None, target=None):
+        if name == "vtfset.cli.common":  # deep in the command line's imports: numpy and av loaded
+            marker.write_text("loading")
+            time.sleep(60)
+        return None
+
+
+sys.meta_path.insert(0, SlowDisk())
+sys.argv[0] = "vtfset"
+from vtfset.entry import main
+sys.exit(main())
+"""
+
+
 def test_ctrl_c_while_the_command_starts_exits_130_with_one_line(tmp_path):
-    """Interrupted while vtfset's libraries load (once numpy is mapped: past the interpreter's own
-    start-up, which no program can guard, and inside vtfset's imports)."""
-    proc = subprocess.Popen([str(VTFSET), "status", str(tmp_path)], stderr=subprocess.PIPE, stdout=subprocess.PIPE)
-    deadline = time.time() + 30
-    while not _loading(proc.pid, "numpy") and time.time() < deadline:
-        time.sleep(0.001)
+    marker = tmp_path / "loading"
+    proc = subprocess.Popen([sys.executable, "-c", SLOW_START, str(marker), "status", str(tmp_path)],
+                            stderr=subprocess.PIPE, stdout=subprocess.PIPE, preexec_fn=as_from_a_shell)
+    deadline = time.time() + 60
+    while not marker.exists() and time.time() < deadline:
+        time.sleep(0.01)
+    assert _loading(proc.pid, "numpy"), "vtfset's libraries were not loading yet"
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=60)
-    if proc.returncode == 130:
-        assert b"Traceback" not in err and len(err.decode().strip().splitlines()) == 1
-    else:  # the machine was fast enough to finish first: the ordinary refusal
-        assert proc.returncode == 2
+    assert proc.returncode == 130, err.decode()
+    assert err.decode().strip().splitlines() == ["interrupted"]
 
 
 @pytest.mark.parametrize("workers", ["-1", "10000"])

@@ -194,9 +194,25 @@ def test_two_faces_keep_the_dominant_speaker(corpus):
 
 
 def test_rotated_phone_video_is_upright(corpus):
+    """The phone video is stored on its side with a display rotation; the crops show the face as
+    the player shows it: the crop of the upright picture through the crop's own transform."""
+    from vtfset.synth.astronaut import frames
+    from vtfset.media.warp import warp
+
     ws, _ = corpus
     track = ws.record("track", "phone")["result"]
     assert track["size"] == [360, 640]
+    clip = clips_of(ws, "phone")[0]
+    with np.load(output_path(ws.root, "crop", clip["id"], "arrays")) as z:
+        m = z["transform"][0]
+    upright = dict(frames(VIDEOS["phone"]))
+    source = list(upright.values())[clip["start_frame"]]
+    with av.open(str(output_path(ws.root, "crop", clip["id"], "video"))) as c:
+        crop = next(c.decode(video=0)).to_ndarray(format="rgb24").astype(np.float64)
+    expected = warp(source, m, 512, "linear").astype(np.float64)
+    sideways = warp(np.ascontiguousarray(np.rot90(source, k=-1)), m, 512, "linear").astype(np.float64)
+    assert np.abs(crop - expected).mean() < 6  # H.264's loss
+    assert np.abs(crop - sideways).mean() > 4 * np.abs(crop - expected).mean()
 
 
 def test_awkward_inputs_are_recorded_with_reasons(corpus):

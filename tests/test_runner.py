@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 import toystages
+from processes import as_from_a_shell
 from vtfset.config import MediaConfig, PipelineConfig, SmoothConfig
 from vtfset.runner import Budget, Executor, run_stages
 from vtfset.runner.execute import run_task
@@ -106,20 +107,11 @@ def test_unexpected_exception_is_recorded_with_its_type(tmp_path):
     assert "v00.bin" in failure["message"] and failure["traceback"]
 
 
-def _as_from_a_shell() -> None:
-    """The runner starts with Ctrl-C's default disposition, as from a terminal: an ignored SIGINT is
-    inherited through exec, and a process that starts with it ignored keeps ignoring it (as a
-    background job does). Something earlier in a full test session leaves this process's SIGINT
-    ignored, which would make the Ctrl-C test's runner deaf to it."""
-    signal.signal(signal.SIGINT, signal.SIG_DFL)
-    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
-
-
 def _run_in_subprocess(workdir: Path, inputs: Path, n: int, delay: float, workers: int = 2) -> subprocess.Popen:
     env = dict(os.environ, TOY_DELAY=str(delay), PYTHONPATH=str(TESTS))
     return subprocess.Popen([sys.executable, str(TESTS / "toystages.py"), str(workdir), str(inputs), str(n),
                              str(workers)], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            preexec_fn=_as_from_a_shell)
+                            preexec_fn=as_from_a_shell)
 
 
 def _wait_for_done(ws: Workspace, stage: str, count: int) -> None:

@@ -5,6 +5,7 @@ import dataclasses
 import json
 from collections import Counter
 
+import pytest
 import toystages
 from vtfset.config import EncodeConfig, PipelineConfig
 from vtfset.runner import Budget, File, PerClip, PerGroup, Resources, Stage
@@ -59,12 +60,21 @@ def test_speed_keys_rerun_nothing_and_result_keys_rerun(tmp_path):
     assert started(ws, r["run"]) == Counter({"speedy": 2})
 
 
-def test_the_executor_hands_each_task_its_thread_budget(tmp_path):
+@pytest.mark.parametrize("workers, declared, expected", [
+    (2, 1, 1),  # 8 cores over two workers: 4 each, but the stage can use 1 well
+    (2, 3, 3),  # ... and this one 3
+    (2, 6, 4),  # ... never more than a worker's share
+    (1, 1, 8),  # alone, a task gets every core
+])
+def test_the_executor_hands_each_task_its_thread_budget(tmp_path, monkeypatch, workers, declared, expected):
+    import vtfset.runner.local as local
+
+    monkeypatch.setattr(local, "cores", lambda: 8)  # the budget is decided in the runner, not the workers
     videos = toystages.make_videos(tmp_path / "in", 2)
     ws = Workspace(tmp_path / "w")
-    toystages.run(ws.root, videos, workers=2, stages=SPEEDY)
-    # Two workers share this process's cores; a stage that declares one thread gets at most one.
-    assert {ws.record("speedy", v.video_id)["result"]["threads"] for v in videos} == {1}
+    stages = [SPEEDY[0], dataclasses.replace(SPEEDY[1], resources=Resources(threads=declared))]
+    toystages.run(ws.root, videos, workers=workers, stages=stages)
+    assert {ws.record("speedy", v.video_id)["result"]["threads"] for v in videos} == {expected}
 
 
 def test_a_done_item_whose_declared_file_vanished_reruns(tmp_path):

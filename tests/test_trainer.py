@@ -266,6 +266,19 @@ def test_eval_reports_metrics_and_baselines(run, samples):
     assert report["mean_motion"]["diversity"] == 0.0 and report["mean_motion"]["audio_jaw_r"] == 0.0
     assert report["real"]["audio_jaw_r"] > 0.5  # the synthetic jaw follows the audio
 
+    # By hand: the mean-motion baseline's jaw and pose errors are the test frames' distance from the
+    # training frames' mean jaw and global rotation.
+    def frames(split, channels):
+        return np.concatenate([s["npz"]["pose"][:, channels] for s in samples if s["json"]["split"] == split])
+
+    for name, channels in (("jaw_l2", slice(3, 6)), ("pose_l2", slice(0, 3))):
+        train_mean = frames("train", channels).astype(np.float64).mean(0)
+        expected = np.linalg.norm(frames("test", channels) - train_mean, axis=1).mean()
+        assert report["mean_motion"][name] == pytest.approx(expected, rel=1e-4), name
+    # What the codebooks keep of the real motion is closer to it than the mean is; the real clips vary.
+    assert report["vqvae_reconstruction"]["mouth_l2"] < report["mean_motion"]["mouth_l2"]
+    assert report["real"]["diversity"] > 0 and report["model"]["seconds"] > 0
+
 
 # ---- animate ----
 
@@ -361,8 +374,11 @@ def test_configs_presets_ablations_and_toml(tmp_path):
     with pytest.raises(TrainerError, match="unknown key 'layerz'"):
         load_config(path)
     repo = Path(__file__).resolve().parent.parent / "pipelines"
-    for name in ("train-tiny", "train-paper", "train-tiny-wo-dis", "train-tiny-wo-wint", "train-tiny-wo-both"):
-        load_config(repo / f"{name}.toml")
+    # The shipped trainer recipes are the presets they name, key for key.
+    for name, same_as in (("train-tiny", "tiny"), ("train-paper", "paper"), ("train-tiny-wo-dis", "tiny-wo-dis"),
+                          ("train-tiny-wo-wint", "tiny-wo-wint"), ("train-tiny-wo-both", "tiny-wo-both")):
+        shipped, expected = load_config(repo / f"{name}.toml"), load_config(same_as)
+        assert dataclasses.replace(shipped, name=expected.name) == expected, name
 
 
 def test_commands_train_and_eval_on_shards(samples, tmp_path, capsys):

@@ -31,8 +31,9 @@ from ..pose import geodesic_degrees
 from ..recipes import load_recipe
 from ..runner import cores
 from ..stages import finished, finished_outputs
+from ..synth.corpus import CorpusConfig, write_corpus
 from ..synth.truth import load_truth, rebox_camera
-from .common import machine, run_workspace
+from .common import BENCH_CORPUS, machine, run_workspace
 
 
 def clip_errors(arrays: dict[str, np.ndarray], truth: dict[str, np.ndarray], frame_index: np.ndarray,
@@ -122,14 +123,13 @@ def _video_of(tracks: dict, clip: str) -> str:
     raise KeyError(f"clip {clip}: no finished track lists it")
 
 
-def bench_accuracy(folder: Path) -> dict:
+def bench_accuracy(folder: Path, corpus_config: CorpusConfig = BENCH_CORPUS) -> dict:
     from ..encoder.packs import PackError, load_pack
     from ..encoder.quantize import quantize_pack
-    from ..synth.corpus import CorpusConfig, write_corpus
 
     corpus = folder / "corpus"
     if not (corpus / "manifest.csv").is_file():
-        write_corpus(corpus, CorpusConfig(subjects=3, utterances=2, seconds=(3.0, 4.0), seed=11))
+        write_corpus(corpus, corpus_config)
     videos = load_manifest(corpus / "manifest.csv")
     work = folder / "work"
     base = load_recipe("demo")

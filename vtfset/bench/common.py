@@ -18,6 +18,7 @@ from ..runner import cores
 from ..runner.session import run_recipe
 from ..stages import recipe_stages
 from ..synth.astronaut import AstronautVideo, write_video
+from ..synth.corpus import CorpusConfig
 from ..workspace import Workspace
 
 
@@ -109,6 +110,7 @@ def run_workspace(config: PipelineConfig, videos: list[Video], workdir: Path, wo
         return time.perf_counter() - t0
 
 
+BENCH_CORPUS = CorpusConfig(subjects=3, utterances=2, seconds=(3.0, 4.0), seed=11)  # the accuracy and fit benches'
 MEDIA_UNTIL = "mesh"  # the media stages: probe, track, crop and the dense landmarks
 
 

@@ -75,7 +75,7 @@ def _encode_figures(name: str, model: Path, crop: Result, folder: Path, repeats:
             "stage_over_limit": round(stage_fps / limit[best], 3), "threads": threads}
 
 
-def bench_encoder(folder: Path, repeats: int = 3) -> dict:
+def bench_encoder(folder: Path, repeats: int = 3, deca_sized: bool = True) -> dict:
     """Bare session at its best batch (the limit), the encode stage end to end, and a naive
     one-frame-at-a-time loop, for the stand-in encoder and a DECA-sized model (random weights)."""
     from ..encoder.deca_export import export_random_deca_encoder
@@ -97,10 +97,11 @@ def bench_encoder(folder: Path, repeats: int = 3) -> dict:
         models["standin"] = load_pack("standin").path("encoder")
     except PackError as e:
         print(f"bench encoder: no stand-in encoder ({e})", file=sys.stderr)
-    deca = folder / "deca_sized_random.onnx"
-    if not deca.is_file():
-        export_random_deca_encoder(deca)
-    models["deca_sized"] = deca
+    if deca_sized:
+        deca = folder / "deca_sized_random.onnx"
+        if not deca.is_file():
+            export_random_deca_encoder(deca)
+        models["deca_sized"] = deca
     result = {"machine": machine(), "clip_frames": crop.result["frames"], "repeats": repeats, "models": {}}
     for name, model in models.items():
         fp32 = _encode_figures(f"{name}-fp32", model, crop, folder, repeats)

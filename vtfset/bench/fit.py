@@ -27,7 +27,7 @@ from ..pose import euler_degrees, jaw_degrees
 from ..recipes import load_recipe
 from ..runner import cores
 from ..stages import finished
-from .common import machine, run_workspace
+from .common import BENCH_CORPUS, machine, run_workspace
 
 CONTRACT = ("shape", "tex", "exp", "pose", "cam", "light", "detail")
 
@@ -39,12 +39,12 @@ def _r(a: np.ndarray, b: np.ndarray) -> float | None:
 
 
 def bench_fit(folder: Path, corpus: Path | None = None, repeats: int = 3) -> dict:
-    from ..synth.corpus import CorpusConfig, write_corpus
+    from ..synth.corpus import write_corpus
 
     if corpus is None:
         corpus = folder / "corpus"
         if not (corpus / "manifest.csv").is_file():
-            write_corpus(corpus, CorpusConfig(subjects=3, utterances=2, seconds=(3.0, 4.0), seed=11))
+            write_corpus(corpus, BENCH_CORPUS)
     videos = load_manifest(corpus / "manifest.csv")
     config = load_recipe("demo")
     work = folder / f"work-{corpus.name}"

@@ -74,9 +74,9 @@ def _peak_memory_mb(video: Path, workdir: Path) -> float:
     return int(out.stdout.strip().splitlines()[-1]) / 1024
 
 
-def bench_media(folder: Path, repeats: int = 3, long_seconds: int = 600) -> dict:
+def bench_media(folder: Path, repeats: int = 3, long_seconds: int = 600, short_seconds: int = 60) -> dict:
     folder.mkdir(parents=True, exist_ok=True)
-    short, long = bench_video(folder, 60), bench_video(folder, long_seconds)
+    short, long = bench_video(folder, short_seconds), bench_video(folder, long_seconds)
     e2e, e2e_one = [], []
     workers = cores()
     for r in range(repeats):
@@ -89,11 +89,12 @@ def bench_media(folder: Path, repeats: int = 3, long_seconds: int = 600) -> dict
     mem_short = _peak_memory_mb(short, folder / "mem-short")
     mem_long = _peak_memory_mb(long, folder / "mem-long")
     return {
-        "machine": machine(), "input": "60 s 1280x720 30 fps H.264 talking face (astronaut)", "repeats": repeats,
+        "machine": machine(), "input": f"{short_seconds} s 1280x720 30 fps H.264 talking face (astronaut)",
+        "repeats": repeats,
         "media_fps": round(statistics.median(e2e), 1), "workers": workers, "videos_in_parallel": workers,
         "media_fps_one_process": round(statistics.median(e2e_one), 1), "stages": "probe, track, crop, mesh",
         "parts_fps": parts,
-        "peak_memory_mb": {"60s": round(mem_short, 1), f"{long_seconds}s": round(mem_long, 1),
+        "peak_memory_mb": {f"{short_seconds}s": round(mem_short, 1), f"{long_seconds}s": round(mem_long, 1),
                            "ratio": round(mem_long / mem_short, 3)},
         "targets": {"media_fps": ">= 60 (100 by the throughput issue)", "peak_memory_ratio": "<= 1.2"},
     }

@@ -1,0 +1,67 @@
+"""Each `vtfset bench` kind runs end to end on small inputs and reports the figures
+docs/benchmarks.md quotes. (The figures themselves come from full-size runs, never from a test.)"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from vtfset.bench import KINDS
+from vtfset.cli import main
+from vtfset.synth.corpus import CorpusConfig
+
+pytestmark = pytest.mark.slow
+
+SMALL_CORPUS = CorpusConfig(subjects=3, utterances=1, seconds=(1.5, 1.5), seed=11)  # a subject per split
+
+
+def test_every_kind_has_a_smoke_test_here():
+    assert set(KINDS) == {"media", "encoder", "accuracy", "render", "pipeline", "fit"}
+
+
+def test_pipeline_bench_reports_throughput_stages_and_memory(tmp_path, capsys):
+    from vtfset.bench.pipeline import bench_pipeline, pipeline_text
+
+    result = bench_pipeline(tmp_path, videos=3, seconds=2.0, repeats=1)  # three subjects fill the three splits
+    assert result["source_frames"] == 180 and result["end_to_end_fps"] > 0 and result["clips"] == 3
+    assert {"probe", "track", "crop", "encode", "fit", "smooth", "shard"} <= set(result["stage_wall_s"])
+    assert 0 < result["encoder_busy_share"] <= 1 and result["peak_memory_mb"]["runner"] > 0
+    assert "end to end: 180 source frames" in pipeline_text(result)
+
+
+def test_media_bench_reports_rates_parts_and_the_memory_ratio(tmp_path):
+    from vtfset.bench.media import bench_media, media_text
+
+    result = bench_media(tmp_path, repeats=1, long_seconds=4, short_seconds=2)
+    assert result["media_fps"] > 0 and set(result["parts_fps"]) == {"decode", "detect", "warp", "encode"}
+    assert result["peak_memory_mb"]["ratio"] > 0
+    assert "frames/s" in media_text(result)
+
+
+def test_encoder_bench_reports_the_stage_against_the_bare_session(tmp_path):
+    from vtfset.bench.encoder import bench_encoder, encoder_text
+
+    result = bench_encoder(tmp_path, repeats=1, deca_sized=False)
+    standin = result["models"]["standin"]
+    assert standin["fp32"]["limit_fps"] > 0 and standin["int8"]["limit_fps"] > 0 and standin["int8_speedup"] > 0
+    assert "standin" in encoder_text(result)
+
+
+def test_accuracy_and_fit_benches_score_against_the_truth(tmp_path):
+    from vtfset.bench.accuracy import accuracy_text, bench_accuracy
+    from vtfset.bench.fit import bench_fit, fit_text
+
+    accuracy = bench_accuracy(tmp_path / "accuracy", SMALL_CORPUS)
+    assert accuracy["clips"] == 3 and "raw (encode)" in accuracy["results"]
+    assert accuracy["results"]["raw (encode)"]["global_deg"]["median"] >= 0
+    assert "constant mean" in accuracy_text(accuracy)
+    fit = bench_fit(tmp_path / "fit", tmp_path / "accuracy" / "corpus", repeats=1)
+    assert fit["clips"] == 3 and fit["fit_frames_per_s"] > 0 and set(fit["truth"]) == {"encoder", "fit"}
+    assert "fit" in fit_text(fit)
+
+
+def test_render_bench_through_the_command_line(capsys):
+    assert main(["bench", "render", "--json", "--repeats", "1"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    assert result["frames_per_s"] > 0 and result["sampled_frames"] > 0
