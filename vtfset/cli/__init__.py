@@ -37,7 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from ..dataset.split import SplitError
-    from ..qa.server import ClipsIndexError
+    from ..qa.errors import ClipsIndexError
     from ..trainer.errors import TrainerError
 
     args = build_parser().parse_args(argv)

@@ -17,13 +17,15 @@ import zipfile
 from collections.abc import Mapping
 from pathlib import Path
 
-import av
 import numpy as np
 
+from ..lazy import lazy_module
 from vtfset import __version__
 from vtfset.encoder.contract import OUTPUTS
 
 from .config import SampleConfig
+
+av = lazy_module("av")
 
 FORMAT_NAME = "vtfset-webdataset"
 # 2: samples may carry arrays their stages declare (listed in the json's "arrays"), "motion" says

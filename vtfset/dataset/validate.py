@@ -18,15 +18,17 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import BinaryIO
 
-import av
 import numpy as np
 
+from ..lazy import lazy_module
+from ..manifest import is_clip_id
 from .format import (AUDIO_EXTENSIONS, COEFFICIENT_KINDS, COEFFICIENTS, DECLARED_ARRAYS, DTYPES, EXTENSIONS,
                      FORMAT_VERSION,
                      IDENTITY_WIDTHS, PER_FRAME_EXTRA, QA_VERDICTS, RAW_PREFIX, REQUIRED_META, SAMPLE_RATE,
                      SampleError, check_key, decode_audio, decode_npz, expected_audio_samples)
-from ..manifest import is_clip_id
 from .shards import INDEX, TarMemberError, iter_tar_samples, read_index
+
+av = lazy_module("av")
 
 READABLE_VERSIONS = (1, 2, FORMAT_VERSION)  # 2 only adds optional, declared members; 3 fixes the key
 AUDIO_TOLERANCE = 1  # samples: frames vs audio may differ by this rounding (docs/data-format.md)

@@ -14,7 +14,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
+
+from vtfset.lazy import lazy_module
+
+ort = lazy_module("onnxruntime")
 
 INPUT_NAME = "image"
 INPUT_SIZE = 224

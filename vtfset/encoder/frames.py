@@ -8,11 +8,13 @@ import threading
 from pathlib import Path
 from typing import Iterator
 
-import av
 import numpy as np
 
+from ..lazy import lazy_module
 from ..media.decode import codec_threads
 from .contract import INPUT_SIZE
+
+av = lazy_module("av")
 
 
 def frames_224(video: Path, threads: int = 0) -> Iterator[np.ndarray]:

@@ -29,8 +29,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-import cv2
 import numpy as np
+
+from vtfset.lazy import lazy_module
+
+cv2 = lazy_module("cv2")
 
 WHEEL = "mediapipe==0.10.14"
 MEMBER = "mediapipe/modules/face_landmark/face_landmark.tflite"

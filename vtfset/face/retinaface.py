@@ -17,9 +17,12 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-import cv2
 import numpy as np
-import onnxruntime as ort
+
+from vtfset.lazy import lazy_module
+
+cv2 = lazy_module("cv2")
+ort = lazy_module("onnxruntime")
 
 MIN_SIZES = ((16, 32), (64, 128), (256, 512))
 STEPS = (8, 16, 32)

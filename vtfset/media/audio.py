@@ -11,9 +11,12 @@ from __future__ import annotations
 import wave
 from pathlib import Path
 
-import av
 import numpy as np
 import soxr
+
+from vtfset.lazy import lazy_module
+
+av = lazy_module("av")
 
 # Decoded before the span and after it, so the resampler's filter has real signal at both edges.
 _MARGIN_S = 0.25

@@ -13,8 +13,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-import av
 import numpy as np
+
+from vtfset.lazy import lazy_module
+
+av = lazy_module("av")
 
 # Timestamps are rounded to the stream's time base; an output instant within this of a frame's
 # timestamp counts as on that frame, so 30 fps sources are not shifted by one frame by rounding.

@@ -11,10 +11,12 @@ from __future__ import annotations
 from fractions import Fraction
 from pathlib import Path
 
-import av
 import numpy as np
 
+from ..lazy import lazy_module
 from .audio import mux_audio
+
+av = lazy_module("av")
 
 
 class VideoWriter:
@@ -84,4 +86,3 @@ class VideoWriter:
             self.close()
         else:  # the file is abandoned: its caller writes to a partial name or removes it
             self.container.close()
-

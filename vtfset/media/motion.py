@@ -17,8 +17,11 @@ the crop. Two parts fix that:
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
+
+from vtfset.lazy import lazy_module
+
+cv2 = lazy_module("cv2")
 
 WIDTH = 160  # pixels of the grey copy phase correlation runs on
 MIN_RESPONSE = 0.05  # a weaker phase-correlation peak (a cut, a blank frame) counts as no motion

@@ -15,8 +15,11 @@ All three are judged relative to the face, so a 100 px face and a 400 px face re
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
+
+from vtfset.lazy import lazy_module
+
+cv2 = lazy_module("cv2")
 
 FROZEN_PATCH_PX = 64  # side of the grey face patch consecutive frames are compared on
 

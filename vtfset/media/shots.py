@@ -8,8 +8,11 @@ for the face detector, and it is a few lines of OpenCV.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
+
+from vtfset.lazy import lazy_module
+
+cv2 = lazy_module("cv2")
 
 
 class ShotDetector:

@@ -9,11 +9,14 @@ stage), and it keeps the source's own YUV values instead of passing them through
 
 from __future__ import annotations
 
-import av
-import cv2
 import numpy as np
 
-INTERPOLATION = {"linear": cv2.INTER_LINEAR, "cubic": cv2.INTER_CUBIC, "lanczos": cv2.INTER_LANCZOS4}
+from vtfset.lazy import lazy_module
+
+av = lazy_module("av")
+cv2 = lazy_module("cv2")
+
+INTERPOLATION = {"linear": "INTER_LINEAR", "cubic": "INTER_CUBIC", "lanczos": "INTER_LANCZOS4"}  # OpenCV's flags
 
 # A 4:2:0 chroma sample i covers luma pixels 2i and 2i+1, so its centre lies at luma 2i + 0.5 (pixel
 # centres at integers, as OpenCV's warp counts them); chroma_from_luma is the inverse.
@@ -31,7 +34,7 @@ def warp(image: np.ndarray, m: np.ndarray, size: int, interpolation: str) -> np.
         # A source pixel centre x maps to (x - 0.5) / 2 in the halved frame.
         m[:, 2] += m[:, :2].sum(axis=1) * 0.5
         m[:, :2] *= 2
-    return cv2.warpAffine(image, m, (size, size), flags=INTERPOLATION[interpolation], borderMode=cv2.BORDER_REPLICATE)
+    return cv2.warpAffine(image, m, (size, size), flags=getattr(cv2, INTERPOLATION[interpolation]), borderMode=cv2.BORDER_REPLICATE)
 
 
 def yuv420_planes(frame: av.VideoFrame) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:

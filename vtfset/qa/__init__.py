@@ -20,7 +20,8 @@ _EXPORTS = {
                                        "append_decision", "decisions_path", "export", "load_decisions",
                                        "write_export")},
     "ClipFiles": ".inputs", "ClipInputError": ".inputs", "RenderModel": ".panels", "render_clip": ".render",
-    **{name: ".server" for name in ("ClipsIndexError", "NoRenderRecords", "clip_entry", "make_server", "serve")},
+    **{name: ".errors" for name in ("ClipsIndexError", "NoRenderRecords")},
+    **{name: ".server" for name in ("clip_entry", "make_server", "serve")},
 }
 __all__ = sorted(_EXPORTS)
 

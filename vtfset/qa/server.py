@@ -39,6 +39,7 @@ from urllib.parse import unquote, urlsplit
 
 from .decisions import (VERDICTS, Decision, DecisionError, DecisionLogError, append_decision, decisions_path,
                         load_decisions, now)
+from .errors import ClipsIndexError
 
 STATIC = Path(__file__).resolve().parent / "static"
 STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
@@ -57,14 +58,6 @@ SECURITY_HEADERS = {
     "Referrer-Policy": "no-referrer",
     "Cache-Control": "no-store",
 }
-
-
-class ClipsIndexError(ValueError):
-    """A clips index that cannot be served; the message names the row or file."""
-
-
-class NoRenderRecords(ClipsIndexError):
-    """The workspace has no render records yet: nothing to review."""
 
 
 def clip_entry(clip: str, record: dict, render_dir: str, subject: str | None = None) -> dict:

@@ -6,9 +6,6 @@ from __future__ import annotations
 import sys
 import time
 
-from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
-
 from .execute import Outcome
 
 
@@ -31,6 +28,10 @@ class RunProgress:
         self.stages = {name: _Stage(total, skipped) for name, (total, skipped) in stages.items()}
         self._bar: Progress | None = None
         if self.stream.isatty():
+            from rich.console import Console  # only on a terminal: 0.1 s of start-up otherwise spent for nothing
+            from rich.progress import (BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn,
+                                       TimeRemainingColumn)
+
             self._bar = Progress(TextColumn("[bold]{task.description:<8}"), BarColumn(), MofNCompleteColumn(),
                                  TextColumn("{task.fields[failed]} failed"), TimeElapsedColumn(),
                                  TextColumn("eta"), TimeRemainingColumn(), console=Console(file=self.stream))

@@ -21,10 +21,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import av
 import numpy as np
 
 from ..geometry import apply_transforms, crop_transforms, deca_squares
+from ..lazy import lazy_module
 from ..media.audio import AudioError, read_span, sample_range, write_wav
 from ..media.decode import DecodeError, frames_at_rate, to_rgb
 from ..media.encode import VideoWriter
@@ -33,6 +33,8 @@ from ..media.quality import FrozenSpan, blur
 from ..media.warp import warp, warp_yuv420, yuv420_planes
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
 from . import track
+
+av = lazy_module("av")
 
 VERSION = "6"  # 2: repeated frames and padded audio checked; 3: `detected` mask; 4: smoothing follows shake;
 # 5: 4:2:0 sources warped in YUV; 6: the face's blur and frozen spans, and their flags

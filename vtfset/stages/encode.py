@@ -15,17 +15,19 @@ from __future__ import annotations
 from functools import lru_cache
 from pathlib import Path
 
-import av
 import numpy as np
 
-from ..encoder.contract import OUTPUTS as CONTRACT_OUTPUTS
 from ..encoder.contract import ContractError, Encoder
+from ..encoder.contract import OUTPUTS as CONTRACT_OUTPUTS
 from ..encoder.frames import batches, prefetch
 from ..encoder.packs import PackError, load_pack
 from ..encoder.precision import effective
 from ..geometry import rescale_transform
+from ..lazy import lazy_module
 from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage, StageRefused
 from . import track
+
+av = lazy_module("av")
 
 VERSION = "3"  # 2: crop224_from_crop (was crop224_from_crop512); 3: the pack in the record
 OUTPUTS = {"coefficients": File("coefficients.npz", "npz")}

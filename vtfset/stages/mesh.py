@@ -28,16 +28,18 @@ import time
 from functools import lru_cache
 from pathlib import Path
 
-import av
 import numpy as np
 
 from ..face.mesh import (FaceMesh, MeshUnavailable, Roi, head_angles, mouth_detail, mouth_opening, roi_from_five,
                          roi_from_landmarks)
+from ..lazy import lazy_module
 from ..media.audio import read_wav
 from ..media.decode import codec_threads
 from ..media.sync import SyncModel, SyncModelError, envelope, measure, model_path, sha256
 from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage, StageRefused
 from . import track
+
+av = lazy_module("av")
 
 VERSION = "3"  # 2: sync by the learned lips-audio model; 3: the mouth's detail (an occluded mouth)
 OCCLUDED_FLAG = "mouth_occluded"

@@ -12,10 +12,12 @@ from __future__ import annotations
 from fractions import Fraction
 from pathlib import Path
 
-import av
 import numpy as np
 
+from ..lazy import lazy_module
 from ..runner import Budget, ConfigView, Item, ItemError, Result, Stage
+
+av = lazy_module("av")
 
 VERSION = "1"
 

@@ -10,7 +10,8 @@ from .identity import clip_flags, far_clips
 
 
 def clips_index(workdir: str) -> list[dict]:
-    from ..qa.server import NoRenderRecords, clip_entry
+    from ..qa.errors import NoRenderRecords
+    from ..qa.server import clip_entry
 
     renders = finished(workdir, "render")
     if not renders:
