@@ -33,6 +33,7 @@ def starts(ws: Workspace, run: str | None = None) -> Counter:
 
 
 # -- runner and executor --------------------------------------------------------------------------
+@pytest.mark.slow  # subprocesses
 def test_a_worker_that_dies_fails_only_its_item_and_is_not_retried_a_third_time(tmp_path):
     videos = toystages.make_videos(tmp_path / "in", 4)
     Path(videos[1].path).write_bytes(b"KILL")
@@ -46,6 +47,7 @@ def test_a_worker_that_dies_fails_only_its_item_and_is_not_retried_a_third_time(
     assert r["stages"]["third"]["done"] == 6  # the run went on with a fresh pool
 
 
+@pytest.mark.slow  # subprocesses
 def test_one_worker_finishes_the_running_item_on_ctrl_c(tmp_path):
     env = dict(os.environ, TOY_DELAY="0.6", PYTHONPATH=str(TESTS))
     proc = subprocess.Popen([sys.executable, str(TESTS / "toystages.py"), str(tmp_path / "w"), str(tmp_path / "in"),
@@ -95,6 +97,7 @@ sys.exit(main())
 """
 
 
+@pytest.mark.slow  # subprocesses
 def test_ctrl_c_while_the_command_starts_exits_130_with_one_line(tmp_path):
     marker = tmp_path / "loading"
     proc = subprocess.Popen([sys.executable, "-c", SLOW_START, str(marker), "status", str(tmp_path)],
@@ -185,6 +188,7 @@ def test_a_full_disk_at_start_up_is_one_line_and_leaves_no_temporary(tmp_path, c
     assert not [p for p in (tmp_path / "w").rglob("*") if p.name.endswith(".tmp")]
 
 
+@pytest.mark.slow  # subprocesses
 def test_failed_items_make_run_exit_1_unless_allowed(tmp_path, capsys):
     manifest = tmp_path / "m.csv"
     manifest.write_text("video_id,path,subject_id\nv,v.mp4,s\n")
@@ -206,6 +210,7 @@ def test_records_are_strict_json(tmp_path):
     assert json.loads(text)["result"] == {"clips": [], "score": None, "zero": 0.0}
 
 
+@pytest.mark.slow  # subprocesses
 def test_status_into_a_closed_pipe_exits_quietly(tmp_path):
     videos = toystages.make_videos(tmp_path / "in", 1)
     manifest = tmp_path / "m.csv"

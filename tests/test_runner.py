@@ -123,6 +123,7 @@ def _wait_for_done(ws: Workspace, stage: str, count: int) -> None:
     raise AssertionError(f"{stage} never reached {count} finished items")
 
 
+@pytest.mark.slow  # a runner subprocess
 def test_sigkill_mid_stage_resumes_without_redoing_finished_items(tmp_path):
     n = 10
     killed, clean = tmp_path / "killed", tmp_path / "clean"
@@ -154,6 +155,7 @@ def test_sigkill_mid_stage_resumes_without_redoing_finished_items(tmp_path):
                    for s in ("first", "second", "third"))
 
 
+@pytest.mark.slow  # a runner subprocess
 @pytest.mark.parametrize("workers", [1, 2])
 def test_ctrl_c_stops_cleanly_and_the_rerun_finishes(tmp_path, workers):
     n = 8

@@ -61,6 +61,7 @@ def test_renders_depend_only_on_seed_and_index():
     assert np.array_equal(images[:2], again_images) and np.array_equal(labels[:2], again_labels)
 
 
+@pytest.mark.slow  # a training run
 def test_tiny_training_run_is_bit_identical_from_its_seed():
     config = replace(StandinTrainConfig(), samples=64, epochs=1, batch=32)
     images, labels = render_set(config.samples, config.seed, config)
@@ -70,6 +71,7 @@ def test_tiny_training_run_is_bit_identical_from_its_seed():
         assert np.array_equal(runs[0][name].numpy(), runs[1][name].numpy()), name
 
 
+@pytest.mark.slow  # a training run
 def test_tiny_cascade_training_is_bit_identical_from_its_seed():
     """Stage 2 trains on faces aligned by stage 1, with seeded jitter: the same seed, the same weights."""
     config = replace(StandinTrainConfig(), samples=64, epochs=1, refine_epochs=1, batch=32)
@@ -133,6 +135,7 @@ def _skew(r):
                         torch.stack([-r[1], r[0], zero])])
 
 
+@pytest.mark.slow  # a training run
 def test_the_cascade_exports_to_onnx_and_matches_torch(tmp_path):
     """The v2 encoder's graph (stage 1, the resampling, stage 2) runs in onnxruntime as in torch."""
     import torch

@@ -25,6 +25,8 @@ from vtfset.trainer.training import train
 from vtfset.trainer.vqvae import MotionVQVAE, Quantizer
 from vtfset.trainer.window import FrameTransformer, WindowTransformer, window_mask
 
+pytestmark = pytest.mark.slow  # training runs, if tiny ones
+
 W = 12
 
 
