@@ -177,6 +177,13 @@ def test_status_reports_the_encode_stage(cropped, capsys):
     assert list(stages) == names[:names.index("smooth") + 1]  # the stages the run asked for
     assert stages["encode"]["outputs"]["coefficients"]["kind"] == "npz"
     assert stages["smooth"]["done"] == stages["encode"]["done"] == stages["crop"]["done"] > 0
+    # The runner kept each stage's figures of the run that did its items (no events.jsonl parsing).
+    crop = stages["crop"]["last_run"]
+    frames = sum(r.result["frames"] for r in finished(cropped / "work", "crop").values())
+    assert crop["items"] == stages["crop"]["done"] and crop["failed"] == 0 and crop["frames"] == frames
+    assert crop["wall_s"] > 0 and crop["frames_per_s"] == pytest.approx(frames / crop["wall_s"], rel=0.01)
+    assert 0 < crop["busy_share"] <= 1 and crop["item_s"]["max"] >= crop["item_s"]["median"] > 0
+    assert stages["encode"]["last_run"]["run"] == crop["run"]
 
 
 def test_status_and_dataset_queries_need_no_pack_once_run_and_verify_checks_it(cropped, tmp_path, capsys):

@@ -27,11 +27,12 @@ def started(ws: Workspace, run: str) -> Counter:
 
 
 def tree(root: Path) -> dict[str, bytes]:
-    """Every output file below the stage folders, except records (which carry times and run ids)."""
+    """Every output file below the stage folders, except records and stage figures (which carry times
+    and run ids)."""
     out = {}
     for stage in ("first", "second", "third", "subject", "dataset"):
         for p in sorted((root / stage).rglob("*")):
-            if p.is_file() and p.name != "record.json":
+            if p.is_file() and p.name not in ("record.json", "_stats.json"):
                 out[str(p.relative_to(root))] = p.read_bytes()
     return out
 

@@ -32,6 +32,7 @@ RECORD = "record.json"
 FAILED = "_failed"
 RETIRED = "_retired"
 PREPARED = "_prepared.json"
+STATS = "_stats.json"
 TMP = ".tmp"
 
 
@@ -91,18 +92,16 @@ class Workspace:
         os.rename(self.item_dir(stage, item), target)
         return target
 
-    def prepared_path(self, stage: str) -> Path:
-        return self.root / stage / PREPARED
-
-    def save_prepared(self, stage: str, prepared: dict) -> None:
-        """What the stage's `prepare` found at the last run's start (the models' checksums, ...)."""
+    # -- what the runner keeps per stage: its prepared facts (`_prepared.json`: what `prepare` found
+    # at the last run's start) and its figures (`_stats.json`: the last run that ran any of its items)
+    def save_stage_file(self, stage: str, name: str, obj: dict) -> None:
         self.stage_dir(stage).mkdir(parents=True, exist_ok=True)
-        atomic_write_json(self.prepared_path(stage), prepared)
+        atomic_write_json(self.stage_dir(stage) / name, obj)
 
-    def load_prepared(self, stage: str) -> dict | None:
-        """The stage's stored prepared facts, or None when there are none (or they are damaged)."""
-        prepared = read_json(self.prepared_path(stage))
-        return prepared if isinstance(prepared, dict) else None
+    def load_stage_file(self, stage: str, name: str) -> dict | None:
+        """The stage's file `name` (PREPARED or STATS), or None when it is absent or damaged."""
+        obj = read_json(self.stage_dir(stage) / name)
+        return obj if isinstance(obj, dict) else None
 
     def tmp_dir(self, stage: str) -> Path:
         return self.root / stage / TMP

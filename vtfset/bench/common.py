@@ -110,6 +110,27 @@ def run_workspace(config: PipelineConfig, videos: list[Video], workdir: Path, wo
         return time.perf_counter() - t0
 
 
+def encoder_pack(folder: Path, name: str, encoder: Path) -> Path:
+    """A pack named `name` around `encoder`, with the bundled stand-in pack's other files (its detail
+    decoder, head and Face Mesh embedding)."""
+    from ..encoder.packs import load_pack, write_pack
+
+    standin = load_pack("standin")
+    pack = folder / f"pack-{name}"
+    shutil.rmtree(pack, ignore_errors=True)
+    pack.mkdir(parents=True)
+    sources = {"encoder": (Path(encoder), "encoder.onnx")}
+    sources |= {role: (path, path.name) for role, (path, _) in standin.files.items() if not role.startswith("encoder")}
+    for src, name_in_pack in sources.values():
+        # A DECA-sized encoder is 200 MB: a hard link, not a copy (a pack holds no symlinks out of it).
+        try:
+            os.link(src.resolve(), pack / name_in_pack)
+        except OSError:  # another file system
+            shutil.copy(src, pack / name_in_pack)
+    write_pack(pack, "standin", name, "bench", {role: name_in_pack for role, (_, name_in_pack) in sources.items()})
+    return pack
+
+
 BENCH_CORPUS = CorpusConfig(subjects=3, utterances=2, seconds=(3.0, 4.0), seed=11)  # the accuracy and fit benches'
 MEDIA_UNTIL = "mesh"  # the media stages: probe, track, crop and the dense landmarks
 

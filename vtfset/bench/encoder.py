@@ -4,7 +4,6 @@ weights), in fp32 and int8."""
 
 from __future__ import annotations
 
-import os
 import shutil
 import sys
 from pathlib import Path
@@ -18,27 +17,7 @@ from ..manifest import Video
 from ..runner import Budget, ConfigView, Item, Result, cores
 from ..stages import encode, finished, finished_outputs
 from ..synth.astronaut import AstronautVideo, write_video
-from .common import bare_encoder_rates, machine, median_rate, run_media
-
-
-def _encoder_pack(folder: Path, name: str, encoder: Path) -> Path:
-    """A pack named `name` around an encoder, borrowing the stand-in's detail decoder and head."""
-    from ..encoder.packs import write_pack
-    from ..heads.standin import ASSET_DIR, STANDIN_ASSET
-
-    pack = folder / f"pack-{name}"
-    shutil.rmtree(pack, ignore_errors=True)
-    pack.mkdir(parents=True)
-    for src, dst in ((encoder, "encoder.onnx"), (ASSET_DIR / "standin_detail_v1.onnx", "detail.onnx"),
-                     (STANDIN_ASSET, "head.npz"), (ASSET_DIR / "mesh_embedding.npz", "mesh_embedding.npz")):
-        # A DECA-sized encoder is 200 MB: a hard link, not a copy (a pack holds no symlinks out of it).
-        try:
-            os.link(src.resolve(), pack / dst)
-        except OSError:  # another file system
-            shutil.copy(src, pack / dst)
-    write_pack(pack, "standin", name, "bench", {"encoder": "encoder.onnx", "detail_decoder": "detail.onnx",
-                                               "head": "head.npz", "mesh_embedding": "mesh_embedding.npz"})
-    return pack
+from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_media
 
 
 def _encode_figures(name: str, model: Path, crop: Result, folder: Path, repeats: int,
@@ -48,7 +27,7 @@ def _encode_figures(name: str, model: Path, crop: Result, folder: Path, repeats:
     limit = bare_encoder_rates(encoder, batches, repeats)
     best = max(limit, key=limit.get)
 
-    pack = _encoder_pack(folder, name, model)
+    pack = encoder_pack(folder, name, model)
     config = ConfigView(PipelineConfig(encode=EncodeConfig(pack=str(pack), batch_size=best, threads=threads)),
                         encode.STAGE.config)
     inputs = {"crop": crop}
@@ -105,7 +84,7 @@ def bench_encoder(folder: Path, repeats: int = 3, deca_sized: bool = True) -> di
     result = {"machine": machine(), "clip_frames": crop.result["frames"], "repeats": repeats, "models": {}}
     for name, model in models.items():
         fp32 = _encode_figures(f"{name}-fp32", model, crop, folder, repeats)
-        int8_path = quantize_pack(_encoder_pack(folder, f"{name}-quantise", model),
+        int8_path = quantize_pack(encoder_pack(folder, f"{name}-quantise", model),
                                   finished_outputs(work, "crop", "video"), frames=64)
         int8 = _encode_figures(f"{name}-int8", int8_path, crop, folder, repeats,
                                batches=(fp32["best_batch"],))

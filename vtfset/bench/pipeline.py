@@ -23,12 +23,11 @@ from ..face.retinaface import RetinaFace
 from ..manifest import Video
 from ..media.decode import frames_at_rate, to_rgb, video_origin
 from ..recipes import load_recipe
-from ..runner import cores
-from ..stages import finished, finished_outputs
+from ..runner import cores, last_run_stats
+from ..stages import finished, finished_outputs, recipe_stages
 from ..synth.astronaut import AstronautVideo, write_video
 from ..workspace import Workspace
-from .common import bare_encoder_rates, machine, median_rate, run_workspace
-from .encoder import _encoder_pack
+from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_workspace
 
 PAPER_HOURS = 20.8  # 3D-VTFSET: 2.25 M frames at 30 fps
 ENCODERS = ("standin", "deca-sized")
@@ -88,44 +87,13 @@ def bare_media_fps(video: Path, config: PipelineConfig, repeats: int) -> dict:
             "detect_fps_per_source_frame": round(median_rate(repeats, detect), 1)}
 
 
-def stage_seconds(workdir: Path, run: str) -> dict[str, float]:
-    """Each stage's wall seconds in a run: from its first item's start to its last item's end
-    (streamed stages overlap, so these add up to more than the run's wall time)."""
-    spans: dict[str, list[float]] = {}
-    for event in Workspace(workdir).events():
-        if event.get("run") == run and event["event"] in ("start", "done", "failed"):
-            spans.setdefault(event["stage"], []).append(event["t"])
-    return {stage: round(max(t) - min(t), 2) for stage, t in spans.items()}
-
-
-def busy_share(workdir: Path, run: str, stage: str, wall: float) -> float:
-    """The share of the run's wall time during which at least one item of `stage` was running:
-    for the encoder, how well the rest of the pipeline keeps it fed (1.0 = never idle)."""
-    starts: dict[tuple, float] = {}
-    spans = []
-    for event in Workspace(workdir).events():
-        if event.get("run") != run or event["stage"] != stage:
-            continue
-        key = (event["item"], event.get("attempt"))
-        if event["event"] == "start":
-            starts[key] = event["t"]
-        elif key in starts:
-            spans.append((starts.pop(key), event["t"]))
-    busy, reach = 0.0, float("-inf")
-    for a, b in sorted(spans):  # the union of the intervals
-        if b > reach:
-            busy += b - max(a, reach)
-            reach = b
-    return round(busy / wall, 3) if wall > 0 else 0.0
-
-
 def bench_pipeline(folder: Path, encoder: str = "standin", precision: str = "fp32", videos: int = 4,
                    seconds: float = 45.0, repeats: int = 3) -> dict:
     if encoder not in ENCODERS or precision not in PRECISIONS:
         raise ValueError(f"encoder {encoder!r}, precision {precision!r}: expected one of {ENCODERS} and {PRECISIONS}")
     rows = corpus(folder / "corpus", videos, seconds)
     model = _encoder_model(folder, encoder)
-    pack = _encoder_pack(folder, f"pipeline-{encoder}", model)
+    pack = encoder_pack(folder, f"pipeline-{encoder}", model)
     base = load_recipe("demo")
     session_precision = "fp16" if precision == "fp16" else "fp32"  # int8 is quantised below, from fp32 crops
     config = dataclasses.replace(base, encode=EncodeConfig(pack=str(pack), precision=session_precision))
@@ -143,7 +111,8 @@ def bench_pipeline(folder: Path, encoder: str = "standin", precision: str = "fp3
     after = resource.getrusage(resource.RUSAGE_CHILDREN), resource.getrusage(resource.RUSAGE_SELF)
     cpu = sum(a.ru_utime + a.ru_stime - b.ru_utime - b.ru_stime for a, b in zip(after, before))
     frames = sum(r.result["frames"] for r in finished(work, "track").values())
-    run = Workspace(work).events()[-1]["run"]
+    stats = {s.name: last_run_stats(Workspace(work), s.name) for s in recipe_stages(config)}
+    stats = {name: figures for name, figures in stats.items() if figures}
 
     limit_fps, best_batch = bare_encoder_fps(pack_model(pack, precision), repeats, half=precision == "fp16")
     e2e_fps = frames / wall
@@ -152,8 +121,8 @@ def bench_pipeline(folder: Path, encoder: str = "standin", precision: str = "fp3
         "input": f"{videos} x {seconds:g} s 1280x720 30 fps H.264 talking videos (astronaut), one subject each",
         "source_frames": frames, "wall_s": round(wall, 1), "end_to_end_fps": round(e2e_fps, 1),
         "real_time_factor": round(e2e_fps / 30.0, 2),
-        "stage_wall_s": stage_seconds(work, run),
-        "encoder_busy_share": busy_share(work, run, "encode", wall),
+        "stage_wall_s": {stage: figures["wall_s"] for stage, figures in stats.items()},
+        "encoder_busy_share": stats["encode"]["busy_share"],
         "cpu_utilisation": round(cpu / (wall * cores()), 3), "cores": cores(),
         "peak_memory_mb": {"worker_max": round(after[0].ru_maxrss / 1024, 1), "runner": round(after[1].ru_maxrss / 1024, 1)},
         "bare": {"encoder_fps": round(limit_fps, 1), "encoder_best_batch": best_batch,

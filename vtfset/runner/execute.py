@@ -35,6 +35,8 @@ class Outcome:
     seconds: float
     reason: str = ""
     message: str = ""
+    started: float = 0.0  # wall-clock time the (last) attempt started
+    frames: int | None = None  # the result's "frames", for the stage's frames/s
 
 
 def run_task(task: Task, budget: Budget) -> Outcome:
@@ -73,7 +75,9 @@ def run_task(task: Task, budget: Budget) -> Outcome:
         atomic_write_json(tmp / RECORD, record)
         ws.publish(stage.name, item.id, tmp)
         ws.log_event(run=task.run_id, stage=stage.name, item=item.id, event="done", attempt=attempt)
-        return Outcome(stage.name, item.id, True, seconds)
+        frames = record["result"].get("frames")
+        return Outcome(stage.name, item.id, True, seconds, started=t0,
+                       frames=frames if isinstance(frames, int) and not isinstance(frames, bool) else None)
     raise AssertionError("unreachable")
 
 
@@ -113,4 +117,4 @@ def _write_failure(ws: Workspace, task: Task, seconds: float, attempt: int, reas
         "traceback": tb, "time": time.time(),
     })
     ws.log_event(run=task.run_id, stage=task.stage.name, item=task.item.id, event="failed", reason=reason)
-    return Outcome(task.stage.name, task.item.id, False, seconds, reason, message)
+    return Outcome(task.stage.name, task.item.id, False, seconds, reason, message, started=time.time() - seconds)

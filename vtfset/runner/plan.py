@@ -15,9 +15,8 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..manifest import Video
-from ..manifest import SAFE_ID, SAFE_ID_TEXT
-from ..workspace import Workspace, WorkspaceError
+from ..manifest import SAFE_ID, SAFE_ID_TEXT, Video
+from ..workspace import PREPARED, Workspace, WorkspaceError
 from .fingerprint import item_fingerprint
 from .stage import DATASET, DIR, FACT, FACTS, ConfigView, Item, Listed, PerClip, PerGroup, PerVideo, Result, Stage
 
@@ -260,7 +259,8 @@ def prepare(stage: Stage, config: Any, ws: Workspace) -> dict:
 def store_prepared(stage: Stage, prepared: dict, ws: Workspace) -> None:
     """Keep what a run's `prepare` found in the workspace, for the queries that plan later."""
     if stage.prepare is not None:
-        ws.save_prepared(stage.name, {k: v for k, v in prepared.items() if k != FACTS} | {PER_ITEM: FACTS in prepared})
+        ws.save_stage_file(stage.name, PREPARED,
+                           {k: v for k, v in prepared.items() if k != FACTS} | {PER_ITEM: FACTS in prepared})
 
 
 def known_prepared(stage: Stage, config: Any, ws: Workspace, verify: bool = False) -> dict:
@@ -271,7 +271,7 @@ def known_prepared(stage: Stage, config: Any, ws: Workspace, verify: bool = Fals
     that changed on disk since the run)."""
     if stage.prepare is None:
         return {}
-    stored = None if verify else ws.load_prepared(stage.name)
+    stored = None if verify else ws.load_stage_file(stage.name, PREPARED)
     if stored is None or stored.get(PER_ITEM) is not False:
         return prepare(stage, config, ws)
     return {k: v for k, v in stored.items() if k != PER_ITEM}

@@ -66,7 +66,8 @@ def run_once(task: Task, budget: Budget) -> Outcome:
     record = ws.record(task.stage.name, task.item.id)
     if record is not None and record.get("run") == task.run_id and record.get("fingerprint") == task.fingerprint:
         ws.log_event(run=task.run_id, stage=task.stage.name, item=task.item.id, event="already_done")
-        return Outcome(task.stage.name, task.item.id, True, float(record.get("seconds", 0.0)))
+        return Outcome(task.stage.name, task.item.id, True, float(record.get("seconds", 0.0)),
+                       started=float(record.get("started", 0.0)))
     return run_task(task, budget)
 
 

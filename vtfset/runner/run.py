@@ -23,6 +23,7 @@ from .executor import Executor
 from .plan import (BLOCKED, DONE, FAILED, PENDING, PlannedItem, Planner, StagePlan, known_prepared, prepare,
                    store_prepared)
 from .progress import RunProgress
+from .stats import last_run_stats, save_run_stats
 from .stage import EMPTY, ConfigView, Item, PerClip, PerVideo, Stage, StageRefused
 
 
@@ -69,13 +70,18 @@ def run_stages(stages: list[Stage], config: Any, videos: list[Video], ws: Worksp
     run_id = time.strftime("%Y%m%dT%H%M%S") + "-" + uuid.uuid4().hex[:6]
     planner = Planner(stages, config, videos, ws)
     summary = {}
-    for segment in _segments(selected, executor.streams):
-        ran = _run_segment(segment, planner, prepared, config, ws, executor, run_id, stream)
-        for stage in segment:
-            plan = planner.plan(stage, prepared[stage.name])
-            planner.settle(plan)
-            retired = planner.retire(plan, run_id)
-            summary[stage.name] = counts(plan, ws) | {"ran": ran[stage.name], "retired": len(retired)}
+    outcomes: dict[str, list[Outcome]] = {s.name: [] for s in selected}
+    started = time.time()
+    try:
+        for segment in _segments(selected, executor.streams):
+            _run_segment(segment, planner, prepared, config, ws, executor, run_id, stream, outcomes)
+            for stage in segment:
+                plan = planner.plan(stage, prepared[stage.name])
+                planner.settle(plan)
+                retired = planner.retire(plan, run_id)
+                summary[stage.name] = counts(plan, ws) | {"ran": len(outcomes[stage.name]), "retired": len(retired)}
+    finally:  # an interrupted run keeps the figures of what it did
+        save_run_stats(ws, run_id, outcomes, started, time.time())
     return {"run": run_id, "stages": summary}
 
 
@@ -96,10 +102,10 @@ def _segments(stages: list[Stage], streaming: bool) -> list[list[Stage]]:
 
 
 def _run_segment(segment: list[Stage], planner: Planner, prepared: dict[str, dict], config: Any, ws: Workspace,
-                 executor: Executor, run_id: str, stream) -> dict[str, int]:
-    """Run the segment's pending and failed items; returns how many of each stage ran. Items of a
-    later stage join as the items they read are done (`Planner.reached`)."""
-    submitted, ran, counts_now = set(), {s.name: 0 for s in segment}, {}
+                 executor: Executor, run_id: str, stream, outcomes: dict[str, list[Outcome]]) -> None:
+    """Run the segment's pending and failed items, adding each item's outcome to `outcomes`. Items
+    of a later stage join as the items they read are done (`Planner.reached`)."""
+    submitted, counts_now = set(), {}
     initial: list[Task] = []
 
     def task_of(stage: Stage, p: PlannedItem) -> Task:
@@ -139,7 +145,7 @@ def _run_segment(segment: list[Stage], planner: Planner, prepared: dict[str, dic
     items = {(t.stage.name, t.item.id): t for t in initial}
 
     def on_outcome(o: Outcome) -> list[Task]:
-        ran[o.stage] += 1
+        outcomes[o.stage].append(o)
         progress.update(o)
         task = items[(o.stage, o.item)]
         if not o.ok or len(segment) == 1:
@@ -155,7 +161,6 @@ def _run_segment(segment: list[Stage], planner: Planner, prepared: dict[str, dic
             executor.run(initial, on_outcome)
     finally:
         progress.close()
-    return ran
 
 
 def counts(plan: StagePlan, ws: Workspace) -> dict:
@@ -196,7 +201,8 @@ def pipeline_status(stages: list[Stage], config: Any, videos: list[Video], ws: W
             continue
         plan = planner.plan(stage, prepared)
         planner.settle(plan)
-        out[stage.name] = counts(plan, ws) | {"outputs": describe_outputs(stage)}
+        out[stage.name] = counts(plan, ws) | {"outputs": describe_outputs(stage),
+                                               "last_run": last_run_stats(ws, stage.name)}
     return out
 
 
