@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .settings import ConfigError, setting
+from .smoothing import GROUPS as SMOOTHED_GROUPS
 
 if TYPE_CHECKING:  # assembled in the stage registry, which imports this module's callers
     from .stages import PipelineConfig
@@ -221,8 +222,7 @@ class SmoothConfig:
                        choices=("weighted", "savgol"))
     savgol_length: int = setting(7, "Savitzky-Golay window length in frames (odd)", min=3, max=301)
     savgol_order: int = setting(2, "Savitzky-Golay polynomial order", min=0, max=10)
-    groups: list = setting(["global", "jaw", "exp", "detail", "cam", "light"], "parameter groups to smooth",
-                        choices=("global", "jaw", "exp", "detail", "cam", "light"))
+    groups: list = setting(list(SMOOTHED_GROUPS), "parameter groups to smooth", choices=SMOOTHED_GROUPS)
 
     def weights_for(self, group: str) -> list:
         return getattr(self, f"weights_{group}") or self.weights
@@ -237,8 +237,7 @@ class SmoothConfig:
         if self.savgol_order >= self.savgol_length:
             raise ConfigError(f"{where}savgol_order: got {self.savgol_order}, expected below savgol_length "
                               f"({self.savgol_length})")
-        for key in ("weights", "weights_global", "weights_jaw", "weights_exp", "weights_detail", "weights_cam",
-                    "weights_light"):
+        for key in ("weights", *(f"weights_{group}" for group in SMOOTHED_GROUPS)):
             weights = getattr(self, key)
             if key != "weights" and not weights:
                 continue

@@ -19,8 +19,10 @@ from __future__ import annotations
 
 import numpy as np
 
+from .heads.layout import GLOBAL_ROTATION, JAW_ROTATION
+
 VECTOR_GROUPS = ("exp", "detail", "cam", "light")
-ROTATION_GROUPS = {"global": slice(0, 3), "jaw": slice(3, 6)}  # within `pose`
+ROTATION_GROUPS = {"global": GLOBAL_ROTATION, "jaw": JAW_ROTATION}  # within `pose`
 GROUPS = tuple(ROTATION_GROUPS) + VECTOR_GROUPS
 IDENTITY = ("shape", "tex")
 

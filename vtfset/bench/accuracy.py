@@ -26,6 +26,7 @@ from scipy.spatial.transform import Rotation
 
 from ..config import EncodeConfig, PipelineConfig, SmoothConfig
 from ..geometry import camera_to_source_px, crop_squares_of
+from ..heads.layout import GLOBAL_ROTATION, JAW_ROTATION
 from ..manifest import load_manifest
 from ..pose import geodesic_degrees
 from ..recipes import load_recipe
@@ -43,8 +44,8 @@ def clip_errors(arrays: dict[str, np.ndarray], truth: dict[str, np.ndarray], fra
     pose = arrays["pose"].astype(np.float64)
     cam = rebox_camera(arrays["cam"], crop_squares_of(source_to_crop, crop_size), t["box"])
     return {
-        "global_deg": geodesic_degrees(pose[:, :3], t["pose"][:, :3]),
-        "jaw_deg": geodesic_degrees(pose[:, 3:], t["pose"][:, 3:]),
+        "global_deg": geodesic_degrees(pose[:, GLOBAL_ROTATION], t["pose"][:, GLOBAL_ROTATION]),
+        "jaw_deg": geodesic_degrees(pose[:, JAW_ROTATION], t["pose"][:, JAW_ROTATION]),
         "exp_mae": np.abs(arrays["exp"] - t["exp"]).mean(axis=1),
         "cam_origin_px": np.linalg.norm(camera_to_source_px(cam, t["box"]) - camera_to_source_px(t["cam"], t["box"]),
                                         axis=1),
@@ -76,8 +77,8 @@ def constant_guess_errors(frames: list[dict[str, np.ndarray]]) -> dict[str, dict
     (per clip: pose, exp, cam N x ..., box N x 3); rotations are averaged as rotations."""
     every = {k: np.concatenate([f[k] for f in frames]) for k in frames[0]}
     guess = {"exp": every["exp"].mean(0), "cam": every["cam"].mean(0),
-             "pose": np.concatenate([Rotation.from_rotvec(every["pose"][:, :3]).mean().as_rotvec(),
-                                     Rotation.from_rotvec(every["pose"][:, 3:]).mean().as_rotvec()])}
+             "pose": np.concatenate([Rotation.from_rotvec(every["pose"][:, GLOBAL_ROTATION]).mean().as_rotvec(),
+                                     Rotation.from_rotvec(every["pose"][:, JAW_ROTATION]).mean().as_rotvec()])}
     errors: dict[str, list[np.ndarray]] = {}
     for f in frames:
         n = len(f["exp"])

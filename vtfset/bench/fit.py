@@ -22,6 +22,7 @@ import numpy as np
 
 from ..encoder.packs import load_pack
 from ..fit import fit_clip, pack_head
+from ..heads.layout import GLOBAL_ROTATION
 from ..manifest import load_manifest
 from ..pose import euler_degrees, jaw_degrees
 from ..recipes import load_recipe
@@ -71,8 +72,8 @@ def bench_fit(folder: Path, corpus: Path | None = None, repeats: int = 3) -> dic
             "clip": clip, "frames": len(points),
             "jaw_mouth_r": {"encoder": _r(jaw_degrees(raw["pose"])[measured], mouth[measured]),
                             "fit": _r(jaw_degrees(fitted["pose"])[measured], mouth[measured])},
-            "yaw_r": {"encoder": _r(euler_degrees(raw["pose"][:, :3])[measured, 1], angles[measured, 1]),
-                      "fit": _r(euler_degrees(fitted["pose"][:, :3])[measured, 1], angles[measured, 1])},
+            "yaw_r": {"encoder": _r(euler_degrees(raw["pose"][:, GLOBAL_ROTATION])[measured, 1], angles[measured, 1]),
+                      "fit": _r(euler_degrees(fitted["pose"][:, GLOBAL_ROTATION])[measured, 1], angles[measured, 1])},
             "residual_px": {"encoder": outcome.figures["residual_px"]["start_median"],
                             "fit": outcome.figures["residual_px"]["median"]},
             "diverged": outcome.figures["diverged"],

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import BinaryIO
 
 from vtfset import __version__
-from vtfset.workspace import atomic_write_bytes, fsync_dir
+from vtfset.atomic import atomic_write_bytes, fsync_dir
 
 from .config import ShardConfig
 from .format import EXTENSIONS, FORMAT_NAME, FORMAT_VERSION, QA_VERDICTS, SampleError, check_key

@@ -246,15 +246,18 @@ verdicts: {', '.join(f"{k} {v}" for k, v in stats['qa']['verdicts'].items()) or 
 """
 
 
+FILES = {"stats": "stats.json", "table": "stats.md", "card": "card.md"}  # what write_stats writes, by role
+
+
 def write_stats(root: str | Path, out: str | Path | None = None, config: StatsConfig = StatsConfig(),
                 name: str | None = None) -> dict:
-    """stats.json, stats.md, card.md and the PNG histograms into out (default: root); returns the stats."""
-    from vtfset.workspace import atomic_write_bytes
+    """FILES and the PNG histograms into out (default: root); returns the stats."""
+    from vtfset.atomic import atomic_write_bytes
 
     out = Path(out) if out is not None else Path(root)
     stats = dataset_stats(root, config, name)
     write_plots(stats, out)
-    atomic_write_bytes(out / "stats.json", (json.dumps(stats, indent=2, sort_keys=True) + "\n").encode())
-    atomic_write_bytes(out / "stats.md", to_markdown(stats).encode())
-    atomic_write_bytes(out / "card.md", dataset_card(stats).encode())
+    atomic_write_bytes(out / FILES["stats"], (json.dumps(stats, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(out / FILES["table"], to_markdown(stats).encode())
+    atomic_write_bytes(out / FILES["card"], dataset_card(stats).encode())
     return stats

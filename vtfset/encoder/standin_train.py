@@ -40,7 +40,7 @@ from scipy.spatial.transform import Rotation
 from vtfset.encoder.contract import INPUT_SIZE, OUTPUTS, Encoder, check_model
 from vtfset.config import CropConfig
 from vtfset.encoder.packs import BUNDLED, load_pack, write_pack
-from vtfset.heads.layout import N_EXPRESSION, N_SHAPE
+from vtfset.heads.layout import GLOBAL_ROTATION, JAW_ROTATION, N_EXPRESSION, N_SHAPE
 from vtfset.heads.standin import N_ALBEDO, STANDIN_ASSET, Part, load_standin
 from vtfset.heads.standin_detail import N_DETAIL, DetailDecoder, sample_uv_map, vertex_uv
 from vtfset.synth.scene import LightRange, background_texture, frame_background, sample_light
@@ -194,7 +194,7 @@ def render_chunk(seed: int, start: int, count: int, config: StandinTrainConfig) 
     # Skinning, detail maps and albedo run batched over the chunk: per sample they cost several times more.
     vertices = head.vertices(batch["shape"], batch["exp"], batch["pose"])
     landmarks = head.landmarks68.locate(vertices)
-    displacement = sample_uv_map(decoder.decode(batch["pose"][:, 3:], batch["exp"], batch["detail"]), uv) * skin
+    displacement = sample_uv_map(decoder.decode(batch["pose"][:, JAW_ROTATION], batch["exp"], batch["detail"]), uv) * skin
     albedo = standin.albedo.colours(batch["tex"])
     images = np.zeros((count, INPUT_SIZE, INPUT_SIZE, 3), np.uint8)
     labels = np.zeros((count, sum(OUTPUTS.values())), np.float32)
@@ -564,8 +564,8 @@ def rotation_error_deg(predicted: np.ndarray, true: np.ndarray) -> np.ndarray:
 
 def accuracy(predicted: dict[str, np.ndarray], truth: dict[str, np.ndarray]) -> dict:
     """Errors of predicted against true parameters (dicts of N x width arrays, the contract's groups)."""
-    rotation = rotation_error_deg(predicted["pose"][:, :3], truth["pose"][:, :3])
-    jaw = rotation_error_deg(predicted["pose"][:, 3:], truth["pose"][:, 3:])
+    rotation = rotation_error_deg(predicted["pose"][:, GLOBAL_ROTATION], truth["pose"][:, GLOBAL_ROTATION])
+    jaw = rotation_error_deg(predicted["pose"][:, JAW_ROTATION], truth["pose"][:, JAW_ROTATION])
     scale = np.abs(predicted["cam"][:, 0] / truth["cam"][:, 0] - 1)
     # Translation error in pixels of the 224 crop: a model-space shift d moves the image by s d x 112.
     shift = np.linalg.norm(predicted["cam"][:, 1:] - truth["cam"][:, 1:], axis=1)

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from vtfset.heads.layout import GLOBAL_ROTATION, JAW_ROTATION
 from vtfset.heads.model import HeadModel, LandmarkEmbedding
 from vtfset.pose import geodesic_degrees
 
@@ -162,7 +163,7 @@ def _fit(head: HeadModel, embedding: LandmarkEmbedding, raw: dict[str, np.ndarra
         rot, jaw, exp, log_s, shift = current()
 
     fitted_exp = exp.numpy()
-    turned = geodesic_degrees(raw["pose"][:, :3], rot.numpy()) if n else np.zeros(0)
+    turned = geodesic_degrees(raw["pose"][:, GLOBAL_ROTATION], rot.numpy()) if n else np.zeros(0)
     diverged = (not np.isfinite(float(end)) or float(end) > float(start)
                 or not np.all(np.isfinite(fitted_exp)) or float(np.abs(fitted_exp).max(initial=0)) > MAX_EXPRESSION
                 or float((log_s - log_s0).abs().max()) > MAX_SCALE_CHANGE
@@ -211,6 +212,6 @@ def _rounded(parts: dict) -> dict:
 
 def _moved(raw: dict, fitted: dict) -> dict:
     """How far the fit moved from the encoder, median over frames."""
-    return {"global_deg": round(float(np.median(geodesic_degrees(raw["pose"][:, :3], fitted["pose"][:, :3]))), 3),
-            "jaw_deg": round(float(np.median(geodesic_degrees(raw["pose"][:, 3:], fitted["pose"][:, 3:]))), 3),
+    return {"global_deg": round(float(np.median(geodesic_degrees(raw["pose"][:, GLOBAL_ROTATION], fitted["pose"][:, GLOBAL_ROTATION]))), 3),
+            "jaw_deg": round(float(np.median(geodesic_degrees(raw["pose"][:, JAW_ROTATION], fitted["pose"][:, JAW_ROTATION]))), 3),
             "exp_mae": round(float(np.median(np.abs(raw["exp"] - fitted["exp"]).mean(1))), 4)}

@@ -23,6 +23,7 @@ import numpy as np
 import scipy.sparse
 
 from vtfset.heads import HeadModel
+from vtfset.heads.layout import JAW_ROTATION
 from vtfset.heads.render import HeadRenderer, View, sh_shading
 from vtfset.heads.standin_detail import DetailDecoder, sample_uv_map
 
@@ -172,7 +173,7 @@ class PanelRenderer:
         if self.model.detail_decoder is None:
             return None
         pose = coefficients["pose"][t:t + 1]
-        return self.model.detail_decoder.decode(pose[:, 3:6], coefficients["exp"][t:t + 1],
+        return self.model.detail_decoder.decode(pose[:, JAW_ROTATION], coefficients["exp"][t:t + 1],
                                                 coefficients["detail"][t:t + 1])[0, 0]
 
     def detail(self, vertices: np.ndarray, displacement: np.ndarray | None, light: np.ndarray, view: View,

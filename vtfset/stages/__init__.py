@@ -8,6 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..config import ConfigError, assemble
+from ..dataset.shards import INDEX
 from ..runner import Result, Stage, done_items
 from ..runner.session import load_workspace
 from ..workspace import Workspace, WorkspaceError
@@ -112,6 +113,6 @@ def dataset_root(path: str | Path, require_index: bool = True) -> Path:
         if not folders:
             raise WorkspaceError(f"{root}: the workspace has no finished dataset yet; run the pipeline through stats")
         return folders[0].parent
-    if require_index and not (root / "index.json").is_file():
-        raise WorkspaceError(f"{root}: no index.json (expected a dataset folder, e.g. W/stats/dataset, or a workspace)")
+    if require_index and not (root / INDEX).is_file():
+        raise WorkspaceError(f"{root}: no {INDEX} (expected a dataset folder, e.g. W/stats/dataset, or a workspace)")
     return root

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..heads.layout import GLOBAL_ROTATION
 from ..pose import euler_degrees, jaw_degrees
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
 from . import track
@@ -48,7 +49,7 @@ def correlations(pose: np.ndarray, mouth: np.ndarray, angles: np.ndarray, keep: 
     spread = float(mouth[keep].std()) if keep.any() else 0.0
     figures["mouth_spread"] = round(spread, 4)
     figures["jaw"] = _correlation(jaw_degrees(pose)[keep], mouth[keep]) if spread >= cfg.min_mouth_spread else None
-    model_angles = euler_degrees(pose[:, :3])
+    model_angles = euler_degrees(pose[:, GLOBAL_ROTATION])
     for name, k in ANGLES.items():
         spread = float(angles[keep, k].std()) if keep.any() else 0.0
         figures[f"{name}_spread_deg"] = round(spread, 3)

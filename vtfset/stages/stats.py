@@ -14,17 +14,17 @@ import os
 import shutil
 from pathlib import Path
 
-from ..dataset.shards import ShardInfo, write_index
-from ..dataset.stats import PLOTS, write_stats
+from ..dataset.shards import INDEX, ShardInfo, write_index
+from ..dataset.stats import FILES, PLOTS, write_stats
 from ..runner import DIR, Budget, ConfigView, File, Item, PerGroup, Result, Stage
 
 VERSION = "2"  # 2: whole clip counts on the histograms' axis
 SPLITS = ("train", "val", "test")
 OUTPUTS = {
-    "index": File("index.json", "json"),
-    "stats": File("stats.json", "json"),
-    "table": File("stats.md", "text/markdown"),
-    "card": File("card.md", "text/markdown"),
+    "index": File(INDEX, "json"),
+    "stats": File(FILES["stats"], "json"),
+    "table": File(FILES["table"], "text/markdown"),
+    "card": File(FILES["card"], "text/markdown"),
     **{f"plot_{field}": File(name, "image/png", required=False) for field, (name, _) in PLOTS.items()},
     **{split: File(split, DIR, required=False) for split in SPLITS},
 }

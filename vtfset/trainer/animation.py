@@ -18,6 +18,7 @@ from pathlib import Path
 import av
 import numpy as np
 
+from vtfset.heads.layout import JAW_ROTATION
 from vtfset.media.encode import VideoWriter
 from vtfset.trainer import checkpoint
 from vtfset.trainer.data import motion_to_arrays
@@ -102,7 +103,7 @@ def render_video(arrays: dict[str, np.ndarray], audio: np.ndarray, fps: float, r
         for i in range(len(arrays["pose"])):
             pose, exp = arrays["pose"][i:i + 1], arrays["exp"][i:i + 1]
             vertices = head.vertices(shape, exp, pose)[0]
-            displacement = sample_uv_map(decoder.decode(pose[:, 3:], exp, arrays["detail"][i:i + 1]), uv)[0]
+            displacement = sample_uv_map(decoder.decode(pose[:, JAW_ROTATION], exp, arrays["detail"][i:i + 1]), uv)[0]
             detailed = vertices + vertex_normals(vertices, head.faces) * (displacement * skin)[:, None]
             rendering = renderer.render(detailed, albedo, AMBIENT_LIGHT * 0.9, view)
             frame = rendering.rgb + background * (1 - rendering.mask[..., None])

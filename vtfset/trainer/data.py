@@ -20,6 +20,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vtfset.dataset.shards import INDEX
 from vtfset.trainer.config import FeatureConfig
 from vtfset.trainer.errors import TrainerError
 from vtfset.trainer.features import log_mel_frames
@@ -113,7 +114,7 @@ def iter_shard_samples(root: str | Path, split: str) -> Iterator[dict]:
     root = Path(root)
     if not root.is_dir():
         raise TrainerError(f"{root}: no such shard directory")
-    if (root / "index.json").is_file():
+    if (root / INDEX).is_file():
         paths = indexed_shards(root, split)
     else:
         paths = sorted(glob.glob(str(root / split / "*.tar")))
@@ -145,7 +146,7 @@ def indexed_shards(root: Path, split: str) -> list[str]:
         index = read_index(root)
     except (OSError, ValueError) as e:
         raise TrainerError(str(e)) from None
-    where = root / "index.json"
+    where = root / INDEX
     if index.get("format_version") not in READABLE_VERSIONS:
         raise TrainerError(f"{where}: format_version {index.get('format_version')!r}, expected one of "
                            f"{READABLE_VERSIONS}")
