@@ -120,6 +120,31 @@ def test_a_rejected_clip_leaves_the_shards_and_only_its_split_reruns(built, tmp_
     assert qa["rejected"] == 1
 
 
+def test_a_clip_the_identity_stage_flags_carries_identity_far_into_its_sample_the_stats_and_qa(built, tmp_path):
+    """The identity stage's verdict travels: its record's flagged clip is flagged in the shard's json,
+    counted by the stats and shown by the review page's index."""
+    from vtfset.atomic import atomic_write_json
+    from vtfset.stages.qa_index import clips_index
+
+    root, args = built
+    work = tmp_path / "w"
+    shutil.copytree(root / "w", work)
+    ws = Workspace(work)
+    subject, identity = sorted(finished(work, "identity").items())[0]
+    clip = sorted(identity.result["clips"])[0]
+    record = ws.record("identity", subject)
+    record["result"]["clips"][clip] = {**record["result"]["clips"][clip], "flagged": True}
+    atomic_write_json(ws.record_path("identity", subject), record)
+    for stage in ("shard", "stats"):  # the identity record changed under the same fingerprint: rebuild from it
+        shutil.rmtree(work / stage)
+    assert main(args[:-1] + [str(work)]) == 0
+    samples = {s["__key__"]: s for s in iter_samples(dataset_of(work))}
+    assert "identity_far" in samples[clip]["json"]["qa"]["flags"]
+    assert all("identity_far" not in s["json"]["qa"]["flags"] for key, s in samples.items() if key != clip)
+    assert json.loads((dataset_of(work) / "stats.json").read_text())["qa"]["flags"].get("identity_far") == 1
+    assert [e["clip"] for e in clips_index(str(work)) if "identity_far" in e["flags"]] == [clip]
+
+
 def test_a_changed_smoothing_weight_reruns_smooth_and_what_follows_only(built, tmp_path):
     root, args = built
     work = tmp_path / "w"

@@ -8,7 +8,7 @@ from collections import Counter
 import pytest
 import toystages
 from vtfset.config import EncodeConfig, PipelineConfig
-from vtfset.runner import Budget, File, PerClip, PerGroup, Resources, Stage
+from vtfset.runner import Budget, File, Listed, PerClip, PerGroup, Resources, Stage
 from vtfset.workspace import Workspace
 
 
@@ -141,3 +141,54 @@ def test_the_architecture_doc_lists_every_stage_of_the_registry_in_its_order():
     assert listed == [s.name for s in RECIPE], listed
     for stage in RECIPE:  # each row names the stage's own module
         assert f"`stages/{stage.run.__module__.rsplit('.', 1)[1]}.py`" in table, stage.name
+
+
+def assign(item, inputs, config, out, budget) -> dict:
+    """A lister: groups of clips, by video, except that seed 1 merges v01's and v02's (and drops g2)."""
+    by_video: dict[str, list[str]] = {}
+    for clip in sorted(inputs["third"]):
+        by_video.setdefault(clip.split("-")[0], []).append(clip)
+    videos = sorted(by_video)
+    groups = {f"g{i}": by_video[v] for i, v in enumerate(videos)}
+    if config.split.seed == 1:
+        groups["g1"] = groups["g1"] + groups.pop("g2")
+    (out / "groups.json").write_text(json.dumps(groups))
+    return {"groups": [{"id": g, "members": members} for g, members in sorted(groups.items())]}
+
+
+def pack(item, inputs, config, out, budget) -> dict:
+    """A listed stage: one item per group the lister lists, reading its members' results."""
+    texts = {clip: result.path("text").read_text() for clip, result in inputs["third"].items()}
+    (out / "pack.txt").write_text("".join(texts[c] for c in sorted(texts)))
+    return {"members": sorted(texts)}
+
+
+LISTING = toystages.STAGES[:3] + [
+    Stage("assign", "1", assign, config=("split",), after=("third",), items=PerGroup("third", by="dataset"),
+          outputs={"groups": File("groups.json", "json")}),
+    Stage("pack", "1", pack, after=("assign", "third"), items=Listed("assign", "groups"),
+          outputs={"text": File("pack.txt", "text/plain")}),
+]
+
+
+def test_a_listed_stage_runs_a_group_per_entry_and_reruns_or_retires_only_the_groups_that_changed(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 3)
+    ws = Workspace(tmp_path / "w")
+    toystages.run(ws.root, videos, workers=1, stages=LISTING)
+    assert ws.record("pack", "g1")["result"]["members"] == ["v01-c0", "v01-c1"]
+    assert ws.record("pack", "g1")["members"] == ["v01-c0", "v01-c1"]
+    assert "v02-c1 n=1" in (ws.item_dir("pack", "g2") / "pack.txt").read_text()
+
+    again = toystages.run(ws.root, videos, workers=1, stages=LISTING)
+    assert started(ws, again["run"]) == Counter()
+
+    merged = dataclasses.replace(PipelineConfig(), split=dataclasses.replace(PipelineConfig().split, seed=1))
+    r = toystages.run(ws.root, videos, merged, workers=1, stages=LISTING)
+    # The lister reran, so the groups it still lists rerun (their entry is part of their input: a
+    # rejected clip reruns only its split's shard because the split stage does not rerun for it,
+    # tests/test_dataset_stages.py); g2 is listed no more and moves aside.
+    assert started(ws, r["run"]) == Counter({"assign": 1, "pack": 2})
+    assert ws.record("pack", "g1")["result"]["members"] == ["v01-c0", "v01-c1", "v02-c0", "v02-c1"]
+    assert not ws.item_dir("pack", "g2").exists() and r["stages"]["pack"]["retired"] == 1
+    assert [p.name.split("-")[0] for p in (ws.root / "pack" / "_retired").iterdir()] == ["g2"]
+    assert r["stages"]["pack"]["done"] == 2

@@ -14,12 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..dataset.identity import identity_json, subject_identity
+from ..dataset.identity import FLAG, identity_json, subject_identity
 from ..runner import Budget, ConfigView, File, Item, PerGroup, Result, Stage
 
 VERSION = "1"
 OUTPUTS = {"identity": File("identity.npz", "npz")}
-FLAG = "identity_far"
 
 
 def far_clips(results: Iterable[dict]) -> set[str]:
