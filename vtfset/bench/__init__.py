@@ -28,7 +28,7 @@ def main(kind: str, as_json: bool, folder: Path, repeats: int, encoder: str = "s
 
         result, text = bench_accuracy(folder), accuracy_text
     elif kind == "render":
-        from ..qa.bench import bench_render, render_text
+        from .render import bench_render, render_text
 
         result, text = bench_render(), render_text
     elif kind == "encoder":

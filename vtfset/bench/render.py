@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import RenderConfig
-from .fixture import FixtureClip, write_fixture_clip
-from .inputs import load_clip
-from .metrics import crop_view
-from .panels import PanelRenderer, RenderModel
-from .render import render_clip
+from ..qa.config import RenderConfig
+from ..qa.fixture import FixtureClip, write_fixture_clip
+from ..qa.inputs import load_clip
+from ..qa.metrics import crop_view
+from ..qa.panels import PanelRenderer, RenderModel
+from ..qa.render import render_clip
 
 
 def bench_render(model: RenderModel | None = None, size: int = 512, repeats: int = 16, clip_seconds: float = 4.0,
