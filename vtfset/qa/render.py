@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
 
@@ -123,79 +124,96 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
     even, worst = choose_frames(per_frame["badness"], config.sample_frames, config.worst_frames,
                                 max(1, round(config.worst_min_gap_s * fps)))
     shown = sorted(set(even) | set(worst))
-    ext = image_extension(config.image_format)
-    written: list[str] = []
-    tiles: list[Tile] = []
-    frames_out = []
-    renders = 0
     if renderer is not None and (renderer.model is not model or renderer.subdivisions != config.detail_subdivisions):
         raise ValueError("render_clip: the renderer was made for another model or subdivision level")
     owned = renderer is None
     with PanelRenderer(model, config.detail_subdivisions) if owned else contextlib.nullcontext(renderer) as renderer:
-        sm = arrays.smoothed
-        for k, crop in crop_frames(files.crop_video, set(shown), threads):
-            vertices = renderer.posed(sm, k)
-            view = crop_view(sm["cam"][k], arrays.crop224_from_crop, crop_size)
-            overlay = renderer.overlay(crop, vertices, sm["tex"][k], sm["light"][k], view, config.overlay_alpha)
-            if config.draw_landmarks and mesh_points is not None and model.head.landmarks_mesh is not None:
-                overlay = draw_landmarks(overlay, mesh_points[k], model.head.landmarks_mesh, vertices, view)
-            displacement = renderer.displacement(sm, k)
-            detail = renderer.detail(vertices, displacement, sm["light"][k], view, config.detail_albedo, config.detail_gain)
-            renders += 2
-            panels = np.concatenate([crop, overlay, detail], axis=1)
-            name = f"f{int(arrays.frame_index[k]):06d}"
-            entry = {"position": k, "frame_index": int(arrays.frame_index[k]), "time": float(arrays.time[k]),
-                     "worst": k in worst, "landmark_error": _finite(per_frame["landmark_error_smoothed"][k]),
-                     "jitter": _finite(per_frame["jitter_smoothed"][k]), "badness": float(per_frame["badness"][k])}
-            if config.frame_images:
-                (out / FRAMES_DIR).mkdir(exist_ok=True)
-                write_image(out / FRAMES_DIR / f"{name}.{ext}", panels, config.image_format, config.jpeg_quality)
-                entry["image"] = f"{FRAMES_DIR}/{name}.{ext}"
-                written.append(entry["image"])
-            if config.keep_displacement and displacement is not None:
-                (out / FRAMES_DIR).mkdir(exist_ok=True)
-                write_exr(out / FRAMES_DIR / f"{name}_displacement.exr", displacement)
-                entry["displacement"] = f"{FRAMES_DIR}/{name}_displacement.exr"
-                written.append(entry["displacement"])
-            tiles.append(Tile(panels, _caption(arrays, per_frame, k, k in worst, residual_px), k in worst))
-            frames_out.append(entry)
-        if len(tiles) != len(shown):
-            raise ClipInputError("crop_ended_early", f"{files.crop_video}: {len(tiles)} of the {len(shown)} "
-                                                     f"sampled frames decoded (the clip has {len(arrays)} frames)")
+        sampled = _render_sampled(files, arrays, per_frame, shown, set(worst), renderer, crop_size, config, out,
+                                  threads, residual_px, mesh_points)
         if config.full_video:
-            renders += _overlay_video(out / VIDEO, files, arrays, renderer, crop_size, fps, config, threads)
-            written.append(VIDEO)
+            sampled.renders += _overlay_video(out / VIDEO, files, arrays, renderer, crop_size, fps, config, threads)
+            sampled.written.append(VIDEO)
 
     subject = f"  subject {files.subject}" if files.subject else ""
     subtitle = (f"{len(arrays)} frames, {len(arrays) / fps:.1f} s{subject}   suspicion {suspicion:.2f}   "
                 f"flags: {', '.join(list(raised) + [f for f in other_flags if f not in raised]) or 'none'}\n"
                 + _summary(metrics))
-    sheet = contact_sheet(f"{files.clip_id}   crop | overlay | detail", subtitle, tiles,
+    ext = image_extension(config.image_format)
+    sheet = contact_sheet(f"{files.clip_id}   crop | overlay | detail", subtitle, sampled.tiles,
                           config.sheet_panel_px, config.sheet_columns)
     write_image(out / f"{SHEET}.{ext}", sheet, config.image_format, config.jpeg_quality)
-    written.append(f"{SHEET}.{ext}")
-
-    envelope = None
-    if files.audio is not None and Path(files.audio).is_file():
-        samples, rate = read_wav(files.audio)
-        envelope = audio_envelope(samples, rate, arrays.time)
-    trajectory_plot(out / PLOT, f"{files.clip_id}: head rotation and jaw, raw vs smoothed", arrays.time,
-                    arrays.raw["pose"], arrays.smoothed["pose"], envelope, shown, config.plot_dpi)
-    written.append(PLOT)
+    _plot(files, arrays, shown, config, out / PLOT)
 
     result = _round({
         "clip": files.clip_id, "subject": files.subject, "frames": len(arrays), "fps": fps,
         "metrics": metrics, "flags": raised, "ratios": ratios, "suspicion": suspicion,
-        "sampled": frames_out, "even_frames": even, "worst_frames": worst,
+        "sampled": sampled.entries, "even_frames": even, "worst_frames": worst,
         "detail": _detail_note(model, renderer),
         "sheet": f"{SHEET}.{ext}", "plot": PLOT, "video": VIDEO if config.full_video else None,
-        "files": sorted(written + [METRICS]), "renders": renders,
+        "files": sorted(sampled.written + [f"{SHEET}.{ext}", PLOT, METRICS]), "renders": sampled.renders,
         "thresholds": {name: getattr(config.thresholds, name) for name in THRESHOLD_NAMES},
     })
     tmp = out / f".{METRICS}.partial"
     tmp.write_text(json.dumps(result, indent=1, sort_keys=True) + "\n", encoding="utf-8")
     tmp.replace(out / METRICS)
     return result
+
+
+@dataclass
+class _Sampled:
+    """The sampled frames' panels as the sheet shows them, their record entries, the files written."""
+    tiles: list[Tile] = field(default_factory=list)
+    entries: list[dict] = field(default_factory=list)
+    written: list[str] = field(default_factory=list)
+    renders: int = 0
+
+
+def _render_sampled(files: ClipFiles, arrays: ClipArrays, per_frame: dict, shown: list[int], worst: set[int],
+                    renderer: PanelRenderer, crop_size: int, config: RenderConfig, out: Path, threads: int,
+                    residual_px: np.ndarray | None, mesh_points: np.ndarray | None) -> _Sampled:
+    """crop | overlay | detail for each sampled frame, and its image (and displacement) files."""
+    model, sm, ext = renderer.model, arrays.smoothed, image_extension(config.image_format)
+    sampled = _Sampled()
+    for k, crop in crop_frames(files.crop_video, set(shown), threads):
+        vertices = renderer.posed(sm, k)
+        view = crop_view(sm["cam"][k], arrays.crop224_from_crop, crop_size)
+        overlay = renderer.overlay(crop, vertices, sm["tex"][k], sm["light"][k], view, config.overlay_alpha)
+        if config.draw_landmarks and mesh_points is not None and model.head.landmarks_mesh is not None:
+            overlay = draw_landmarks(overlay, mesh_points[k], model.head.landmarks_mesh, vertices, view)
+        displacement = renderer.displacement(sm, k)
+        detail = renderer.detail(vertices, displacement, sm["light"][k], view, config.detail_albedo, config.detail_gain)
+        sampled.renders += 2
+        panels = np.concatenate([crop, overlay, detail], axis=1)
+        name = f"f{int(arrays.frame_index[k]):06d}"
+        entry = {"position": k, "frame_index": int(arrays.frame_index[k]), "time": float(arrays.time[k]),
+                 "worst": k in worst, "landmark_error": _finite(per_frame["landmark_error_smoothed"][k]),
+                 "jitter": _finite(per_frame["jitter_smoothed"][k]), "badness": float(per_frame["badness"][k])}
+        if config.frame_images:
+            (out / FRAMES_DIR).mkdir(exist_ok=True)
+            write_image(out / FRAMES_DIR / f"{name}.{ext}", panels, config.image_format, config.jpeg_quality)
+            entry["image"] = f"{FRAMES_DIR}/{name}.{ext}"
+            sampled.written.append(entry["image"])
+        if config.keep_displacement and displacement is not None:
+            (out / FRAMES_DIR).mkdir(exist_ok=True)
+            write_exr(out / FRAMES_DIR / f"{name}_displacement.exr", displacement)
+            entry["displacement"] = f"{FRAMES_DIR}/{name}_displacement.exr"
+            sampled.written.append(entry["displacement"])
+        sampled.tiles.append(Tile(panels, _caption(arrays, per_frame, k, k in worst, residual_px), k in worst))
+        sampled.entries.append(entry)
+    if len(sampled.tiles) != len(shown):
+        raise ClipInputError("crop_ended_early", f"{files.crop_video}: {len(sampled.tiles)} of the {len(shown)} "
+                                                 f"sampled frames decoded (the clip has {len(arrays)} frames)")
+    return sampled
+
+
+def _plot(files: ClipFiles, arrays: ClipArrays, shown: list[int], config: RenderConfig, path: Path) -> None:
+    """Head rotation and jaw, raw against smoothed, over the audio's envelope when there is audio."""
+    envelope = None
+    if files.audio is not None and Path(files.audio).is_file():
+        samples, rate = read_wav(files.audio)
+        envelope = audio_envelope(samples, rate, arrays.time)
+    trajectory_plot(path, f"{files.clip_id}: head rotation and jaw, raw vs smoothed", arrays.time,
+                    arrays.raw["pose"], arrays.smoothed["pose"], envelope, shown, config.plot_dpi)
 
 
 def _fps(arrays: ClipArrays) -> float:
