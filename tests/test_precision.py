@@ -5,7 +5,7 @@ import numpy as np
 
 from vtfset.encoder.contract import OUTPUTS, Encoder, half_precision
 from vtfset.encoder.packs import load_pack
-from vtfset.encoder.standin_train import StandinTrainConfig, render_set
+from vtfset.encoder.standin_data import StandinTrainConfig, render_set
 
 
 def test_the_half_precision_encoder_keeps_the_contract_and_its_outputs():

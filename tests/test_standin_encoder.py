@@ -10,8 +10,10 @@ import pytest
 
 from vtfset.encoder.contract import OUTPUTS, Encoder
 from vtfset.encoder.packs import load_pack
-from vtfset.encoder.standin_train import (StandinTrainConfig, constant_mean_figures, correlations, evaluate_encoder,
-                                          render_set, rotation_error_deg, train_net, train_refiner)
+from vtfset.encoder.standin_data import StandinTrainConfig, render_set
+from vtfset.encoder.standin_eval import constant_mean_figures, correlations, evaluate_encoder
+from vtfset.encoder.standin_train import train_net, train_refiner
+from vtfset.pose import geodesic_degrees
 
 MAX_ENCODER_BYTES = 10_000_000  # issue 17: the fp32 ONNX small enough to ship
 MAX_PACK_BYTES = 20_000_000  # with the int8 variant, the head and the detail decoder beside it
@@ -51,7 +53,7 @@ def test_accuracy_on_fresh_renders_meets_the_targets():
 def test_rotation_error_is_the_geodesic_angle():
     a = np.array([[0.0, 0.2, 0.0]])
     b = np.array([[0.0, 0.2 + np.radians(5), 0.0]])
-    assert rotation_error_deg(a, b)[0] == pytest.approx(5.0)
+    assert geodesic_degrees(a, b)[0] == pytest.approx(5.0)
 
 
 def test_renders_depend_only_on_seed_and_index():
@@ -141,7 +143,8 @@ def test_the_cascade_exports_to_onnx_and_matches_torch(tmp_path):
     import torch
 
     from vtfset.encoder.standin_net import CascadeEncoder, ExportedEncoder, RefineNet, StandinNet
-    from vtfset.encoder.standin_train import _group_slices, export_onnx, face_align
+    from vtfset.encoder.standin_data import group_slices
+    from vtfset.encoder.standin_train import export_onnx, face_align
 
     torch.manual_seed(0)
     n = sum(OUTPUTS.values())
@@ -151,7 +154,7 @@ def test_the_cascade_exports_to_onnx_and_matches_torch(tmp_path):
     cascade = CascadeEncoder(stage1, face_align(config), refine, ("shape", "exp", "pose"), torch.zeros(156),
                              torch.ones(156), torch.zeros(6), torch.ones(6)).eval()
     with torch.no_grad():  # a camera that frames the head, so the aligned square lies inside the crop
-        stage1.mean[0, _group_slices()["cam"]] = torch.tensor([9.0, 0.0, 0.02])
+        stage1.mean[0, group_slices()["cam"]] = torch.tensor([9.0, 0.0, 0.02])
     path = export_onnx(cascade, tmp_path / "cascade.onnx")
     images = np.random.default_rng(1).random((3, 3, 224, 224), dtype=np.float32)
     out = Encoder.load(path)(images)
