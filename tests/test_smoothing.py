@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from pipeline_fixtures import RECIPE
 from vtfset.cli import main
-from vtfset.config import SmoothConfig
+from vtfset.smoothing import SmoothConfig
 from vtfset.stages import finished, output_path
 from vtfset.workspace import Workspace
 from vtfset.smoothing import clip_identity, jitter, lag_frames, smooth, smooth_rotations, smooth_vectors, window

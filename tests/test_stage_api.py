@@ -7,7 +7,8 @@ from collections import Counter
 
 import pytest
 import toystages
-from vtfset.config import EncodeConfig, PipelineConfig
+from vtfset.config import PipelineConfig
+from vtfset.encoder.config import EncodeConfig
 from vtfset.runner import Budget, File, Listed, PerClip, PerGroup, Resources, Stage
 from vtfset.workspace import Workspace
 

@@ -19,7 +19,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from .settings import ConfigError, setting
-from .smoothing import GROUPS as SMOOTHED_GROUPS
 
 if TYPE_CHECKING:  # assembled in the stage registry, which imports this module's callers
     from .stages import PipelineConfig
@@ -31,13 +30,6 @@ class RunnerConfig:
                         speed=True)
     retries: int = setting(0, "extra attempts for an item that fails with an unexpected error", min=0, max=10)
 
-
-@dataclass(frozen=True)
-class ProbeConfig:
-    scan_packets: bool = setting(
-        True, "demux every video packet to count frames and measure the real frame rate "
-              "(finds variable frame rate sources; costs one pass over the file without decoding)")
-    decode_check: bool = setting(True, "decode the first video frame, so an undecodable stream fails here")
 
 
 @dataclass(frozen=True)
@@ -56,47 +48,6 @@ class MediaConfig:
     max_padded_audio_share: float = setting(0.5, "drop a clip whose audio is mostly silence padded in where the "
                                               "source has none (reason mostly_padded_audio)", min=0.0, max=1.0)
 
-
-@dataclass(frozen=True)
-class TrackConfig:
-    """Shot cuts, face detection and tracking, and clip segmentation (the track stage)."""
-
-    require_audio: bool = setting(True, "drop a video without an audio stream (reason no_audio)")
-    detect_max_side: int = setting(640, "frames are scaled to at most this many pixels on their long side "
-                                     "for detection", min=64, max=4096)
-    detect_stride: int = setting(5, "run the detector on every n-th frame; frames between are interpolated",
-                              min=1, max=60)
-    detect_score: float = setting(0.5, "RetinaFace score below which a detection is discarded", min=0.0, max=1.0)
-    nms_iou: float = setting(0.4, "non-maximum suppression overlap of the detector", min=0.0, max=1.0)
-    link_iou: float = setting(0.3, "box overlap that links a detection to a track", min=0.0, max=1.0)
-    link_landmarks: float = setting(0.5, "mean landmark distance (in face sizes) that still links a detection "
-                                      "when the boxes do not overlap enough", min=0.0, max=5.0)
-    max_gap_s: float = setting(0.5, "longest run of missed detections a track survives (interpolated)",
-                            min=0.0, max=10.0)
-    shot_threshold: float = setting(30.0, "mean HSV change (0-255) between consecutive frames that marks a cut",
-                                 min=1.0, max=255.0)
-    min_shot_s: float = setting(0.5, "shortest shot; a cut sooner after the last one is ignored (flashes)",
-                             min=0.0, max=60.0)
-    keep: str = setting("dominant", "which tracks become clips: the dominant speaker of each shot "
-                                 "(longest x largest) or all", choices=("dominant", "all"))
-    min_face_px: float = setting(128.0, "smallest face (mean box side, source pixels) a clip frame may have",
-                              min=0.0, max=8192.0)
-    min_score: float = setting(0.8, "lowest detection score a clip frame may have", min=0.0, max=1.0)
-    follow_camera: bool = setting(True, "add the camera's shake (phase correlation between frames) to the boxes "
-                                     "interpolated between detections (vtfset/media/motion.py)")
-    min_clip_s: float = setting(2.0, "shortest clip (the paper's sentences)", min=0.1, max=600.0)
-    max_clip_s: float = setting(20.0, "longest clip; longer runs are split evenly", min=0.1, max=600.0)
-    second_face_ratio: float = setting(0.4, "another face at least this x the clip's face side, on the same detector "
-                                            "frame, counts as a second face", min=0.0, max=10.0)
-    max_second_face_share: float = setting(0.2, "share of the clip's detector frames with a second face above which "
-                                                "the clip is flagged second_face", min=0.0, max=1.0)
-    max_camera_shake: float = setting(0.03, "camera path's mean second difference over the clip's source frames, in "
-                                            "face sizes, above which the clip is flagged camera_shake", min=0.0,
-                                      max=10.0)
-
-    def _check(self, where: str) -> None:
-        if self.max_clip_s < self.min_clip_s:
-            raise ConfigError(f"{where}max_clip_s: got {self.max_clip_s}, expected >= min_clip_s ({self.min_clip_s})")
 
 
 @dataclass(frozen=True)
@@ -126,23 +77,6 @@ class CropConfig:
                                         "flagged frozen_picture", min=0.0, max=600.0)
 
 
-@dataclass(frozen=True)
-class MeshConfig:
-    """Dense face landmarks (MediaPipe Face Mesh) on every crop frame and the mouth opening (the mesh stage)."""
-
-    crop_margin: float = setting(1.2, "the first frame's mesh input is a square of the crop's side x this about its "
-                                   "centre (Face Mesh wants ~1.5 face boxes; the crop is 1.25)", min=0.5, max=3.0)
-    min_presence: float = setting(0.5, "Face Mesh's face presence below which a frame's tracked region restarts from "
-                                    "the crop; still below: the frame counts as unmeasured", min=0.0, max=1.0)
-    max_unmeasured_share: float = setting(0.5, "drop a clip (reason no_face_mesh) when more of its frames than this "
-                                            "have no face by Face Mesh", min=0.0, max=1.0)
-    threads: int = setting(1, "LiteRT threads per worker (one 192x192 face is ~2 ms on one core)", min=1, max=64,
-                        speed=True)
-    mouth_detail_every: int = setting(5, "measure the mouth's detail on every n-th crop frame", min=1, max=1000)
-    min_mouth_detail: float = setting(0.8, "the mouth's mean edge strength over the face's, below which the clip is "
-                                           "flagged mouth_occluded (an open mouth's lips and teeth have more edges "
-                                           "than the face on average: 1.2-2.2 on 21 real clips)", min=0.0, max=100.0)
-
 
 # Sync thresholds, from the leave-one-out check on the real calibration clips (docs/qa-guide.md,
 # `vtfset qa sync-model`): in-sync clips' peaks and confidences against those with another clip's audio.
@@ -171,204 +105,22 @@ class SyncConfig:
                                   "reason)", choices=("keep", "drop"))
 
 
-@dataclass(frozen=True)
-class AgreeConfig:
-    """The encoder against Face Mesh: jaw vs mouth opening, yaw/pitch vs the mesh's head pose (the agree stage)."""
-
-    min_jaw_correlation: float = setting(0.3, "the shipped jaw's correlation with the mesh's mouth opening below which "
-                                              "the clip is flagged encoder_jaw_disagrees (21 real clips: p10 0.33, "
-                                              "median 0.79; a frozen jaw reads 0)", min=-1.0, max=1.0)
-    min_yaw_correlation: float = setting(0.5, "yaw's correlation with the mesh's head pose below which the clip is "
-                                           "flagged encoder_pose_disagrees", min=-1.0, max=1.0)
-    min_pitch_correlation: float = setting(0.2, "the same for pitch, lower because the mesh's pitch rests on its depth "
-                                             "estimate (r 0.33-0.91 on genuine synthetic clips)", min=-1.0, max=1.0)
-    min_mouth_spread: float = setting(0.01, "the mesh's mouth opening must vary this much (std, in eye distances) for "
-                                         "the jaw to be judged", min=0.0, max=1.0)
-    min_angle_spread_deg: float = setting(3.0, "the mesh's yaw / pitch must vary this much (std, degrees) to be judged "
-                                            "(its pitch wanders ~2.5 degrees on a still synthetic head)",
-                                       min=0.0, max=90.0)
 
 
-@dataclass(frozen=True)
-class EncodeConfig:
-    pack: str = setting("standin", "model pack: 'standin' (bundled) or a pack folder, relative to the recipe file",
-                     path_unless=("standin",))
-    batch_size: int = setting(32, "frames per encoder batch", min=1, max=4096, speed=True)
-    precision: str = setting("auto", "auto: int8 where the pack has a quantised encoder (`vtfset models quantize`) "
-                                  "and the CPU has VNNI or AMX, else fp32; fp32; int8; fp16 for a GPU (the fp32 "
-                                  "encoder converted at load; slower than fp32 on a CPU)",
-                          choices=("auto", "fp32", "int8", "fp16"))
-    threads: int = setting(0, "onnxruntime threads per worker; 0 = the cores divided among the workers",
-                        min=0, max=256, speed=True)
 
 
-@dataclass(frozen=True)
-class SmoothConfig:
-    """The paper smooths each frame t with a weighted average of frames t-3..t."""
-
-    offsets: list = setting([-3, -2, -1, 0], "frame offsets of the window relative to t (integers)")
-    weights: list = setting([0.1, 0.2, 0.3, 0.4], "weight of each offset (normalised over the frames a clip has)")
-    # Per-group weights over the same offsets; empty = `weights`.
-    weights_global: list = setting([], "weights for the global rotation (empty: smooth.weights)")
-    # The jaw moves at the syllable rate, and a causal window's lag costs it more than its noise
-    # reduction gains (docs/benchmarks.md): by default it is left as the encoder gives it.
-    weights_jaw: list = setting([0.0, 0.0, 0.0, 1.0], "weights for the jaw rotation (empty: smooth.weights)")
-    weights_exp: list = setting([], "weights for the expression (empty: smooth.weights)")
-    weights_detail: list = setting([], "weights for the detail code (empty: smooth.weights)")
-    weights_cam: list = setting([], "weights for the camera (empty: smooth.weights)")
-    weights_light: list = setting([], "weights for the light (empty: smooth.weights)")
-    centred: bool = setting(False, "mirror the window into a zero-lag one (t-3..t+3 for the default)")
-    method: str = setting("weighted", "the paper's weighted window, or Savitzky-Golay for comparison",
-                       choices=("weighted", "savgol"))
-    savgol_length: int = setting(7, "Savitzky-Golay window length in frames (odd)", min=3, max=301)
-    savgol_order: int = setting(2, "Savitzky-Golay polynomial order", min=0, max=10)
-    groups: list = setting(list(SMOOTHED_GROUPS), "parameter groups to smooth", choices=SMOOTHED_GROUPS)
-
-    def weights_for(self, group: str) -> list:
-        return getattr(self, f"weights_{group}") or self.weights
-
-    def _check(self, where: str) -> None:
-        if any(not isinstance(o, int) for o in self.offsets):
-            raise ConfigError(f"{where}offsets: got {self.offsets}, expected integer frame offsets")
-        if len(set(self.offsets)) != len(self.offsets):
-            raise ConfigError(f"{where}offsets: got {self.offsets}, expected each offset once")
-        if self.savgol_length % 2 == 0:
-            raise ConfigError(f"{where}savgol_length: got {self.savgol_length}, expected an odd length")
-        if self.savgol_order >= self.savgol_length:
-            raise ConfigError(f"{where}savgol_order: got {self.savgol_order}, expected below savgol_length "
-                              f"({self.savgol_length})")
-        for key in ("weights", *(f"weights_{group}" for group in SMOOTHED_GROUPS)):
-            weights = getattr(self, key)
-            if key != "weights" and not weights:
-                continue
-            if len(self.offsets) != len(weights) or not self.offsets:
-                raise ConfigError(f"{where}{key}: got {len(weights)} weights for {len(self.offsets)} offsets, "
-                                  "expected one weight per offset")
-            if any(w < 0 for w in weights) or not 0 < sum(weights) < math.inf:
-                raise ConfigError(f"{where}{key}: got {weights}, expected non-negative weights with a positive sum")
 
 
-@dataclass(frozen=True)
-class FlagThresholds:
-    """A QA metric past its threshold raises the flag of the same name (set on the demo corpus, where the
-    fit is known to be good, and on the failures review is meant to catch)."""
-
-    landmark_error: float = setting(0.06, "mean over frames of the model's 5 points vs the detected ones, in face "
-                                       "sizes", min=0.0, max=10.0)
-    landmark_error_frame: float = setting(0.12, "one frame's landmark error that counts as a bad frame", min=0.0,
-                                       max=10.0)
-    bad_frame_share: float = setting(0.10, "share of bad frames that flags the clip", min=0.0, max=1.0)
-    jitter: float = setting(0.004, "smoothed on-screen jitter of the model's 5 points, face sizes per frame^2",
-                         min=0.0, max=10.0)
-    face_size_px: float = setting(96.0, "median face box side in source pixels (below: flagged)", min=0.0, max=8192.0)
-    detection_score: float = setting(0.85, "mean detector score over the clip (below: flagged)", min=0.0, max=1.0)
-    interpolated_share: float = setting(0.35, "share of frames in detection gaps longer than the detector's stride",
-                                     min=0.0, max=1.0)
-    identity_spread: float = setting(0.25, "median absolute deviation of shape coefficients over the clip's frames",
-                                  min=0.0, max=100.0)
 
 
-@dataclass(frozen=True)
-class RenderConfig:
-    """QA renders: the fitted head over the crops on sampled frames, a contact sheet, a trajectory plot."""
 
-    sample_frames: int = setting(8, "evenly spaced frames per clip on the contact sheet", min=0, max=1000)
-    worst_frames: int = setting(4, "plus the worst frames by the per-frame QA score", min=0, max=1000)
-    worst_min_gap_s: float = setting(0.25, "worst frames at least this far apart, so one bad moment is one frame",
-                                  min=0.0, max=60.0)
-    full_video: bool = setting(False, "also render every frame into an H.264 overlay video with the clip's audio "
-                                   "(about 3x the stage's time)")
-    image_format: str = setting("png", "frame panels and contact sheet", choices=("png", "jpeg"))
-    jpeg_quality: int = setting(90, "JPEG quality", min=1, max=100)
-    frame_images: bool = setting(True, "keep each sampled frame's three panels at full crop size")
-    keep_displacement: bool = setting(False, "keep each sampled frame's UV displacement map as float EXR")
-    sheet_panel_px: int = setting(224, "side of one panel on the contact sheet", min=16, max=2048)
-    sheet_columns: int = setting(2, "sampled frames per row of the sheet (each three panels wide)", min=1, max=64)
-    draw_landmarks: bool = setting(False, "draw Face Mesh's points (green) and the head's embedded ones where the "
-                                          "fitted head puts them (red) on each sampled frame's overlay panel")
-    overlay_alpha: float = setting(0.6, "opacity of the rendered head over the crop", min=0.0, max=1.0)
-    detail_albedo: float = setting(0.5, "grey of the detail render (DECA shows detail on a grey head)", min=0.0,
-                                max=1.0)
-    detail_gain: float = setting(1.0, "displacement scale in the detail render (1 = the decoder's own metres)",
-                              min=0.0, max=100.0)
-    detail_subdivisions: int = setting(2, "each level splits every triangle in four, so vertices sample the "
-                                       "displacement map finely", min=0, max=4)
-    video_crf: int = setting(20, "H.264 quality of the overlay video", min=0, max=51)
-    plot_dpi: int = setting(100, "resolution of the trajectory plot", min=20, max=600)
-    thresholds: FlagThresholds = field(default_factory=FlagThresholds)
-
-    def _check(self, where: str) -> None:
-        if self.sample_frames + self.worst_frames == 0:
-            raise ConfigError(f"{where}sample_frames, worst_frames: both 0, expected at least one frame to show")
-
-
-@dataclass(frozen=True)
-class IdentityConfig:
-    """A subject's identity (shape, tex) from all its clips, and clips far from it flagged."""
-
-    flag_distance: float = setting(4.0, "flag a clip whose identity lies this many within-subject spreads from its "
-                                     "subject's (a wrong person or a mislabelled row)", min=0.0, max=1000.0)
-    spread_floor: float = setting(0.05, "the within-subject spread never counts as smaller than this (coefficient "
-                                     "units), so near-identical clips do not flag rounding noise", min=0.0, max=10.0)
-    min_clips: int = setting(3, "fewest clips a subject needs before any is flagged (the median must outvote one)",
-                          min=2, max=1000)
-
-
-@dataclass(frozen=True)
-class SplitConfig:
-    """Subject-disjoint train / val / test, deterministic from the subject ids and the seed; the
-    manifest's `split` column pins a subject."""
-
-    train: float = setting(0.8, "share of the dataset in the train split", min=0.0, max=1.0)
-    val: float = setting(0.1, "share in the val split", min=0.0, max=1.0)
-    test: float = setting(0.1, "share in the test split", min=0.0, max=1.0)
-    seed: int = setting(0, "seed of the subjects' order", min=0, max=2**31 - 1)
-    balance: str = setting("hours", "what the shares measure", choices=("hours", "clips", "subjects"))
-
-    def ratios(self) -> dict[str, float]:
-        return {"train": self.train, "val": self.val, "test": self.test}
-
-    def _check(self, where: str) -> None:
-        if self.train + self.val + self.test <= 0:
-            raise ConfigError(f"{where}train, val, test: got {self.ratios()}, expected a positive sum")
-
-
-@dataclass(frozen=True)
-class ShardConfig:
-    """WebDataset shards per split (format: docs/data-format.md)."""
-
-    # WebDataset's authors suggest 100 MB to 1 GB: large enough for sequential reads, small enough
-    # to shuffle and to split across nodes and workers.
-    target_bytes: int = setting(256 * 2**20, "a shard is closed before a sample would take it past this size",
-                             min=2**16, max=2**40)
-    max_samples: int = setting(0, "most samples in one shard; 0 = no limit", min=0, max=10**9)
-    order_seed: int = setting(0, "seed of the order clips are laid into shards (a shard mixes subjects; a rebuild "
-                              "gives the same bytes)", min=0, max=2**31 - 1)
-    include_unreviewed: bool = setting(True, "clips no reviewer decided on enter the shards (rejected ones never do)")
-    include_video: bool = setting(False, "add each clip's 512 crops as <key>.mp4")
-    audio_format: str = setting("flac", "audio member of each sample", choices=("flac", "wav"))
-
-
-@dataclass(frozen=True)
-class StatsConfig:
-    """The dataset's statistics: the paper's Table 1 row, per-split counts, histograms."""
-
-    dataset_name: str = setting("vtfset dataset", "the dataset's name in Table 1 and on its card")
-    moving_degrees: float = setting(1.0, "a clip moves its jaw / head when the rotation spans at least this (degrees)",
-                                 min=0.0, max=180.0)
-    moving_detail: float = setting(1e-3, "a clip has detail motion when its detail code's std over frames averages "
-                                      "at least this", min=0.0, max=10.0)
-    histogram_bins: int = setting(20, "bins of the histograms", min=2, max=1000)
-
-
-# The recipe's sections that config.py itself declares, in the order recipes and docs list them.
-# A stage declared the newer way owns its section instead (`Stage.settings`, e.g. the fit stage's
-# FitConfig in vtfset/fit/config.py); vtfset/stages/__init__.py adds those after these.
+# The sections no one stage owns: how the runner runs, the media targets every media stage shares,
+# the crop's framing (which the encoder's pack is trained for) and the sync model (the mesh stage's,
+# also trained by `vtfset qa sync-model`). Every other section is a stage's own (`Stage.settings`:
+# e.g. the smooth stage's SmoothConfig in vtfset/smoothing.py), added after these in registry order
+# by vtfset/stages/__init__.py.
 SECTIONS: tuple[tuple[str, type], ...] = (
-    ("runner", RunnerConfig), ("probe", ProbeConfig), ("media", MediaConfig), ("track", TrackConfig),
-    ("crop", CropConfig), ("mesh", MeshConfig), ("sync", SyncConfig), ("encode", EncodeConfig),
-    ("smooth", SmoothConfig), ("agree", AgreeConfig), ("render", RenderConfig), ("identity", IdentityConfig),
-    ("split", SplitConfig), ("shard", ShardConfig), ("stats", StatsConfig),
+    ("runner", RunnerConfig), ("media", MediaConfig), ("crop", CropConfig), ("sync", SyncConfig),
 )
 
 

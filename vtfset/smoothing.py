@@ -17,14 +17,64 @@ introduces (minus its weighted mean offset, in frames; the record's `lag_frames`
 
 from __future__ import annotations
 
+import math
+from dataclasses import dataclass
+
 import numpy as np
 
 from .heads.layout import GLOBAL_ROTATION, JAW_ROTATION
+from .settings import ConfigError, setting
 
 VECTOR_GROUPS = ("exp", "detail", "cam", "light")
 ROTATION_GROUPS = {"global": GLOBAL_ROTATION, "jaw": JAW_ROTATION}  # within `pose`
 GROUPS = tuple(ROTATION_GROUPS) + VECTOR_GROUPS
 IDENTITY = ("shape", "tex")
+
+
+@dataclass(frozen=True)
+class SmoothConfig:
+    """The paper smooths each frame t with a weighted average of frames t-3..t."""
+
+    offsets: list = setting([-3, -2, -1, 0], "frame offsets of the window relative to t (integers)")
+    weights: list = setting([0.1, 0.2, 0.3, 0.4], "weight of each offset (normalised over the frames a clip has)")
+    # Per-group weights over the same offsets; empty = `weights`.
+    weights_global: list = setting([], "weights for the global rotation (empty: smooth.weights)")
+    # The jaw moves at the syllable rate, and a causal window's lag costs it more than its noise
+    # reduction gains (docs/benchmarks.md): by default it is left as the encoder gives it.
+    weights_jaw: list = setting([0.0, 0.0, 0.0, 1.0], "weights for the jaw rotation (empty: smooth.weights)")
+    weights_exp: list = setting([], "weights for the expression (empty: smooth.weights)")
+    weights_detail: list = setting([], "weights for the detail code (empty: smooth.weights)")
+    weights_cam: list = setting([], "weights for the camera (empty: smooth.weights)")
+    weights_light: list = setting([], "weights for the light (empty: smooth.weights)")
+    centred: bool = setting(False, "mirror the window into a zero-lag one (t-3..t+3 for the default)")
+    method: str = setting("weighted", "the paper's weighted window, or Savitzky-Golay for comparison",
+                       choices=("weighted", "savgol"))
+    savgol_length: int = setting(7, "Savitzky-Golay window length in frames (odd)", min=3, max=301)
+    savgol_order: int = setting(2, "Savitzky-Golay polynomial order", min=0, max=10)
+    groups: list = setting(list(GROUPS), "parameter groups to smooth", choices=GROUPS)
+
+    def weights_for(self, group: str) -> list:
+        return getattr(self, f"weights_{group}") or self.weights
+
+    def _check(self, where: str) -> None:
+        if any(not isinstance(o, int) for o in self.offsets):
+            raise ConfigError(f"{where}offsets: got {self.offsets}, expected integer frame offsets")
+        if len(set(self.offsets)) != len(self.offsets):
+            raise ConfigError(f"{where}offsets: got {self.offsets}, expected each offset once")
+        if self.savgol_length % 2 == 0:
+            raise ConfigError(f"{where}savgol_length: got {self.savgol_length}, expected an odd length")
+        if self.savgol_order >= self.savgol_length:
+            raise ConfigError(f"{where}savgol_order: got {self.savgol_order}, expected below savgol_length "
+                              f"({self.savgol_length})")
+        for key in ("weights", *(f"weights_{group}" for group in GROUPS)):
+            weights = getattr(self, key)
+            if key != "weights" and not weights:
+                continue
+            if len(self.offsets) != len(weights) or not self.offsets:
+                raise ConfigError(f"{where}{key}: got {len(weights)} weights for {len(self.offsets)} offsets, "
+                                  "expected one weight per offset")
+            if any(w < 0 for w in weights) or not 0 < sum(weights) < math.inf:
+                raise ConfigError(f"{where}{key}: got {weights}, expected non-negative weights with a positive sum")
 
 
 def window(offsets: list[int], weights: list[float], centred: bool) -> tuple[np.ndarray, np.ndarray]:

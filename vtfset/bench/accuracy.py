@@ -24,13 +24,15 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..config import EncodeConfig, PipelineConfig, SmoothConfig
+from ..config import PipelineConfig
+from ..encoder.config import EncodeConfig
 from ..geometry import camera_to_source_px, crop_squares_of
 from ..heads.layout import GLOBAL_ROTATION, JAW_ROTATION
 from ..manifest import load_manifest
 from ..pose import geodesic_degrees
 from ..recipes import load_recipe
 from ..runner import cores
+from ..smoothing import SmoothConfig
 from ..stages import finished, finished_outputs
 from ..synth.corpus import CorpusConfig, write_corpus
 from ..synth.truth import load_truth, rebox_camera

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import EncodeConfig, PipelineConfig
+from ..config import PipelineConfig
+from ..encoder.config import EncodeConfig
 from ..encoder.contract import Encoder
 from ..encoder.frames import frames_224
 from ..manifest import Video

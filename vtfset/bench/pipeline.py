@@ -17,7 +17,8 @@ import resource
 import time
 from pathlib import Path
 
-from ..config import EncodeConfig, PipelineConfig
+from ..config import PipelineConfig
+from ..encoder.config import EncodeConfig
 from ..encoder.contract import Encoder
 from ..face.retinaface import RetinaFace
 from ..manifest import Video

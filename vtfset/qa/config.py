@@ -1,4 +1,4 @@
-"""The render stage's settings (vtfset/config.py holds them with every other default).
+"""The render stage's settings, the recipe's [render] section (its table in docs/configuration.md).
 
 Thresholds are the values past which a clip is flagged for a reviewer's attention. They were set on
 the demo corpus (stand-in heads, where the fit is known to be good: every demo clip stays below them)
@@ -9,10 +9,65 @@ clip whose identity drifts.
 
 from __future__ import annotations
 
-# The render stage's settings are the recipe's [render] section, with every other default.
-from vtfset.config import FlagThresholds, RenderConfig  # noqa: E402,F401 - re-exported
+from dataclasses import dataclass, field
+
+from vtfset.settings import ConfigError, setting
 
 IMAGE_FORMATS = ("png", "jpeg")
+
+
+@dataclass(frozen=True)
+class FlagThresholds:
+    """A QA metric past its threshold raises the flag of the same name (set on the demo corpus, where the
+    fit is known to be good, and on the failures review is meant to catch)."""
+
+    landmark_error: float = setting(0.06, "mean over frames of the model's 5 points vs the detected ones, in face "
+                                       "sizes", min=0.0, max=10.0)
+    landmark_error_frame: float = setting(0.12, "one frame's landmark error that counts as a bad frame", min=0.0,
+                                       max=10.0)
+    bad_frame_share: float = setting(0.10, "share of bad frames that flags the clip", min=0.0, max=1.0)
+    jitter: float = setting(0.004, "smoothed on-screen jitter of the model's 5 points, face sizes per frame^2",
+                         min=0.0, max=10.0)
+    face_size_px: float = setting(96.0, "median face box side in source pixels (below: flagged)", min=0.0, max=8192.0)
+    detection_score: float = setting(0.85, "mean detector score over the clip (below: flagged)", min=0.0, max=1.0)
+    interpolated_share: float = setting(0.35, "share of frames in detection gaps longer than the detector's stride",
+                                     min=0.0, max=1.0)
+    identity_spread: float = setting(0.25, "median absolute deviation of shape coefficients over the clip's frames",
+                                  min=0.0, max=100.0)
+
+
+@dataclass(frozen=True)
+class RenderConfig:
+    """QA renders: the fitted head over the crops on sampled frames, a contact sheet, a trajectory plot."""
+
+    sample_frames: int = setting(8, "evenly spaced frames per clip on the contact sheet", min=0, max=1000)
+    worst_frames: int = setting(4, "plus the worst frames by the per-frame QA score", min=0, max=1000)
+    worst_min_gap_s: float = setting(0.25, "worst frames at least this far apart, so one bad moment is one frame",
+                                  min=0.0, max=60.0)
+    full_video: bool = setting(False, "also render every frame into an H.264 overlay video with the clip's audio "
+                                   "(about 3x the stage's time)")
+    image_format: str = setting("png", "frame panels and contact sheet", choices=("png", "jpeg"))
+    jpeg_quality: int = setting(90, "JPEG quality", min=1, max=100)
+    frame_images: bool = setting(True, "keep each sampled frame's three panels at full crop size")
+    keep_displacement: bool = setting(False, "keep each sampled frame's UV displacement map as float EXR")
+    sheet_panel_px: int = setting(224, "side of one panel on the contact sheet", min=16, max=2048)
+    sheet_columns: int = setting(2, "sampled frames per row of the sheet (each three panels wide)", min=1, max=64)
+    draw_landmarks: bool = setting(False, "draw Face Mesh's points (green) and the head's embedded ones where the "
+                                          "fitted head puts them (red) on each sampled frame's overlay panel")
+    overlay_alpha: float = setting(0.6, "opacity of the rendered head over the crop", min=0.0, max=1.0)
+    detail_albedo: float = setting(0.5, "grey of the detail render (DECA shows detail on a grey head)", min=0.0,
+                                max=1.0)
+    detail_gain: float = setting(1.0, "displacement scale in the detail render (1 = the decoder's own metres)",
+                              min=0.0, max=100.0)
+    detail_subdivisions: int = setting(2, "each level splits every triangle in four, so vertices sample the "
+                                       "displacement map finely", min=0, max=4)
+    video_crf: int = setting(20, "H.264 quality of the overlay video", min=0, max=51)
+    plot_dpi: int = setting(100, "resolution of the trajectory plot", min=20, max=600)
+    thresholds: FlagThresholds = field(default_factory=FlagThresholds)
+
+    def _check(self, where: str) -> None:
+        if self.sample_frames + self.worst_frames == 0:
+            raise ConfigError(f"{where}sample_frames, worst_frames: both 0, expected at least one frame to show")
 
 
 def image_extension(image_format: str) -> str:

@@ -15,6 +15,7 @@ carries them too).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 import json
 from pathlib import Path
 
@@ -23,7 +24,27 @@ import numpy as np
 from ..heads.layout import GLOBAL_ROTATION
 from ..pose import euler_degrees, jaw_degrees
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
+from ..settings import setting
 from . import track
+
+
+@dataclass(frozen=True)
+class AgreeConfig:
+    """The encoder against Face Mesh: jaw vs mouth opening, yaw/pitch vs the mesh's head pose (the agree stage)."""
+
+    min_jaw_correlation: float = setting(0.3, "the shipped jaw's correlation with the mesh's mouth opening below which "
+                                              "the clip is flagged encoder_jaw_disagrees (21 real clips: p10 0.33, "
+                                              "median 0.79; a frozen jaw reads 0)", min=-1.0, max=1.0)
+    min_yaw_correlation: float = setting(0.5, "yaw's correlation with the mesh's head pose below which the clip is "
+                                           "flagged encoder_pose_disagrees", min=-1.0, max=1.0)
+    min_pitch_correlation: float = setting(0.2, "the same for pitch, lower because the mesh's pitch rests on its depth "
+                                             "estimate (r 0.33-0.91 on genuine synthetic clips)", min=-1.0, max=1.0)
+    min_mouth_spread: float = setting(0.01, "the mesh's mouth opening must vary this much (std, in eye distances) for "
+                                         "the jaw to be judged", min=0.0, max=1.0)
+    min_angle_spread_deg: float = setting(3.0, "the mesh's yaw / pitch must vary this much (std, degrees) to be judged "
+                                            "(its pitch wanders ~2.5 degrees on a still synthetic head)",
+                                       min=0.0, max=90.0)
+
 
 VERSION = "2"  # 2: the encoder's raw figures beside the shipped motion's
 OUTPUTS = {"agreement": File("agreement.json", "json")}
@@ -83,5 +104,5 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     return figures
 
 
-STAGE = Stage(name="agree", version=VERSION, run=run, config=("agree",), after=("mesh", "encode", "smooth"),
+STAGE = Stage(name="agree", version=VERSION, run=run, settings=AgreeConfig, after=("mesh", "encode", "smooth"),
               items=track.CLIPS, outputs=OUTPUTS)

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..encoder.config import EncodeConfig
 from ..encoder.contract import ContractError, Encoder
 from ..encoder.contract import OUTPUTS as CONTRACT_OUTPUTS
 from ..encoder.frames import batches, prefetch
@@ -112,6 +113,6 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             "precision": precision, "pack": pack.provenance()}
 
 
-STAGE = Stage(name="encode", version=VERSION, run=run, config=("encode", "crop"), after=("crop",),
+STAGE = Stage(name="encode", version=VERSION, run=run, config=("crop",), settings=EncodeConfig, after=("crop",),
               items=track.CLIPS, outputs=OUTPUTS, prepare=prepare,
               resources=Resources(threads=2, memory_mb=2048, gpu=True))

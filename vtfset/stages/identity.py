@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..dataset.config import IdentityConfig
 from ..dataset.identity import FLAG, identity_json, subject_identity
 from ..runner import Budget, ConfigView, File, Item, PerGroup, Result, Stage
 
@@ -46,5 +47,5 @@ def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, ou
     return {"subject": item.id, **record}
 
 
-STAGE = Stage(name="identity", version=VERSION, run=run, config=("identity",), after=("smooth",),
+STAGE = Stage(name="identity", version=VERSION, run=run, settings=IdentityConfig, after=("smooth",),
               items=PerGroup("smooth", by="subject"), outputs=OUTPUTS)

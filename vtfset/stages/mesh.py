@@ -24,6 +24,7 @@ degrees), envelope N (the audio's log RMS per frame), sync_lags and sync_curve (
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 import time
 from functools import lru_cache
 from pathlib import Path
@@ -37,9 +38,29 @@ from ..media.audio import read_wav
 from ..media.decode import codec_threads
 from ..media.sync import SyncModel, SyncModelError, envelope, measure, model_path, sha256
 from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage, StageRefused
+from ..settings import setting
 from . import track
 
 av = lazy_module("av")
+
+
+@dataclass(frozen=True)
+class MeshConfig:
+    """Dense face landmarks (MediaPipe Face Mesh) on every crop frame and the mouth opening (the mesh stage)."""
+
+    crop_margin: float = setting(1.2, "the first frame's mesh input is a square of the crop's side x this about its "
+                                   "centre (Face Mesh wants ~1.5 face boxes; the crop is 1.25)", min=0.5, max=3.0)
+    min_presence: float = setting(0.5, "Face Mesh's face presence below which a frame's tracked region restarts from "
+                                    "the crop; still below: the frame counts as unmeasured", min=0.0, max=1.0)
+    max_unmeasured_share: float = setting(0.5, "drop a clip (reason no_face_mesh) when more of its frames than this "
+                                            "have no face by Face Mesh", min=0.0, max=1.0)
+    threads: int = setting(1, "LiteRT threads per worker (one 192x192 face is ~2 ms on one core)", min=1, max=64,
+                        speed=True)
+    mouth_detail_every: int = setting(5, "measure the mouth's detail on every n-th crop frame", min=1, max=1000)
+    min_mouth_detail: float = setting(0.8, "the mouth's mean edge strength over the face's, below which the clip is "
+                                           "flagged mouth_occluded (an open mouth's lips and teeth have more edges "
+                                           "than the face on average: 1.2-2.2 on 21 real clips)", min=0.0, max=100.0)
+
 
 VERSION = "3"  # 2: sync by the learned lips-audio model; 3: the mouth's detail (an occluded mouth)
 OCCLUDED_FLAG = "mouth_occluded"
@@ -162,5 +183,5 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     }
 
 
-STAGE = Stage(name="mesh", version=VERSION, run=run, config=("media", "mesh", "sync"), after=("crop",),
+STAGE = Stage(name="mesh", version=VERSION, run=run, config=("media", "sync"), settings=MeshConfig, after=("crop",),
               items=track.CLIPS, outputs=OUTPUTS, resources=Resources(threads=1, memory_mb=512), prepare=prepare)

@@ -9,6 +9,7 @@ codecs. A file that cannot be read as a video fails with a reason instead of cra
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 
@@ -16,8 +17,18 @@ import numpy as np
 
 from ..lazy import lazy_module
 from ..runner import Budget, ConfigView, Item, ItemError, Result, Stage
+from ..settings import setting
 
 av = lazy_module("av")
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    scan_packets: bool = setting(
+        True, "demux every video packet to count frames and measure the real frame rate "
+              "(finds variable frame rate sources; costs one pass over the file without decoding)")
+    decode_check: bool = setting(True, "decode the first video frame, so an undecodable stream fails here")
+
 
 VERSION = "1"
 
@@ -99,4 +110,4 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     return probe_file(item.video.path, config.probe.scan_packets, config.probe.decode_check)
 
 
-STAGE = Stage(name="probe", version=VERSION, run=run, config=("probe",))
+STAGE = Stage(name="probe", version=VERSION, run=run, settings=ProbeConfig)

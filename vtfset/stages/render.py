@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..qa.config import RenderConfig
 from ..qa.files import FRAMES_DIR, METRICS, PLOT, SHEET, VIDEO
 from ..qa.inputs import ClipFiles, ClipInputError
 from ..qa.upstream import upstream_flags, upstream_metrics
@@ -82,6 +83,6 @@ def with_face_checks(result: dict, clip: dict, crop: dict, mesh: dict, fit: dict
     return result
 
 
-STAGE = Stage(name="render", version=VERSION, run=run, config=("render", "encode"),
+STAGE = Stage(name="render", version=VERSION, run=run, config=("encode",), settings=RenderConfig,
               after=("track", "crop", "encode", "fit", "smooth", "mesh", "agree"), items=track.CLIPS, outputs=OUTPUTS,
               resources=Resources(threads=1, memory_mb=1536))

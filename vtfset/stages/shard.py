@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..dataset.config import SampleConfig
+from ..dataset.config import SampleConfig, ShardConfig
 from ..dataset.format import SampleError, build_sample
 from ..dataset.shards import ShardWriter, admit_clips, shard_order
 from ..runner import DIR, Budget, ConfigView, File, Item, Listed, Result, Stage
@@ -96,5 +96,5 @@ def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, ou
             "dropped": dropped}
 
 
-STAGE = Stage(name="shard", version=VERSION, run=run, config=("shard",), after=UPSTREAM,
+STAGE = Stage(name="shard", version=VERSION, run=run, settings=ShardConfig, after=UPSTREAM,
               items=Listed("split", "splits"), outputs=OUTPUTS)

@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
-from ..smoothing import clip_identity, smooth
+from ..smoothing import SmoothConfig, clip_identity, smooth
 from . import track
 
 VERSION = "1"
@@ -39,5 +39,5 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             "jitter": figures, "identity_spread": spread}
 
 
-STAGE = Stage(name="smooth", version=VERSION, run=run, config=("smooth",), after=("fit",),
+STAGE = Stage(name="smooth", version=VERSION, run=run, settings=SmoothConfig, after=("fit",),
               items=track.CLIPS, outputs=OUTPUTS)

@@ -11,6 +11,7 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
+from ..dataset.config import SplitConfig
 from ..dataset.split import SplitError, SubjectInfo, assign_splits, split_sizes
 from ..runner import Budget, ConfigView, Item, ItemError, PerGroup, Result, Stage, StageRefused
 
@@ -65,5 +66,5 @@ def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, ou
 
 # Over the rendered clips, not the reviewed ones: a reviewer's decision must not move subjects
 # between splits (nor rerun every split's shards); the shard stage applies the decisions.
-STAGE = Stage(name="split", version=VERSION, run=run, config=("split",), after=("render", "crop"),
+STAGE = Stage(name="split", version=VERSION, run=run, settings=SplitConfig, after=("render", "crop"),
               items=PerGroup("render", by="dataset"), check=check)

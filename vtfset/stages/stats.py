@@ -14,6 +14,7 @@ import os
 import shutil
 from pathlib import Path
 
+from ..dataset.config import StatsConfig
 from ..dataset.shards import INDEX, ShardInfo, write_index
 from ..dataset.stats import FILES, PLOTS, write_stats
 from ..runner import DIR, Budget, ConfigView, File, Item, PerGroup, Result, Stage
@@ -54,5 +55,5 @@ def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, ou
             "table1": stats["table1"], "qa": qa}
 
 
-STAGE = Stage(name="stats", version=VERSION, run=run, config=("stats",), after=("shard",),
+STAGE = Stage(name="stats", version=VERSION, run=run, settings=StatsConfig, after=("shard",),
               items=PerGroup("shard", by="dataset"), outputs=OUTPUTS)

@@ -27,13 +27,57 @@ import numpy as np
 from ..face.retinaface import RetinaFace
 from ..face.tracker import Track, Tracker
 from ..geometry import face_side
+from ..manifest import clip_id
 from ..media.clips import NO_FACE, NOT_DOMINANT, TIMESTAMP_GAP, SegmentRules, count_drops, split_run, usable_runs
 from ..media.decode import DecodeError, frames_at_rate, to_rgb, upright_size, video_origin
 from ..media.motion import CameraMotion, off_line
 from ..media.quality import camera_shake
-from ..manifest import clip_id
 from ..media.shots import ShotDetector
 from ..runner import EMPTY, Budget, ConfigView, File, Item, ItemError, PerClip, Resources, Result, Stage
+from ..settings import ConfigError, setting
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Shot cuts, face detection and tracking, and clip segmentation (the track stage)."""
+
+    require_audio: bool = setting(True, "drop a video without an audio stream (reason no_audio)")
+    detect_max_side: int = setting(640, "frames are scaled to at most this many pixels on their long side "
+                                     "for detection", min=64, max=4096)
+    detect_stride: int = setting(5, "run the detector on every n-th frame; frames between are interpolated",
+                              min=1, max=60)
+    detect_score: float = setting(0.5, "RetinaFace score below which a detection is discarded", min=0.0, max=1.0)
+    nms_iou: float = setting(0.4, "non-maximum suppression overlap of the detector", min=0.0, max=1.0)
+    link_iou: float = setting(0.3, "box overlap that links a detection to a track", min=0.0, max=1.0)
+    link_landmarks: float = setting(0.5, "mean landmark distance (in face sizes) that still links a detection "
+                                      "when the boxes do not overlap enough", min=0.0, max=5.0)
+    max_gap_s: float = setting(0.5, "longest run of missed detections a track survives (interpolated)",
+                            min=0.0, max=10.0)
+    shot_threshold: float = setting(30.0, "mean HSV change (0-255) between consecutive frames that marks a cut",
+                                 min=1.0, max=255.0)
+    min_shot_s: float = setting(0.5, "shortest shot; a cut sooner after the last one is ignored (flashes)",
+                             min=0.0, max=60.0)
+    keep: str = setting("dominant", "which tracks become clips: the dominant speaker of each shot "
+                                 "(longest x largest) or all", choices=("dominant", "all"))
+    min_face_px: float = setting(128.0, "smallest face (mean box side, source pixels) a clip frame may have",
+                              min=0.0, max=8192.0)
+    min_score: float = setting(0.8, "lowest detection score a clip frame may have", min=0.0, max=1.0)
+    follow_camera: bool = setting(True, "add the camera's shake (phase correlation between frames) to the boxes "
+                                     "interpolated between detections (vtfset/media/motion.py)")
+    min_clip_s: float = setting(2.0, "shortest clip (the paper's sentences)", min=0.1, max=600.0)
+    max_clip_s: float = setting(20.0, "longest clip; longer runs are split evenly", min=0.1, max=600.0)
+    second_face_ratio: float = setting(0.4, "another face at least this x the clip's face side, on the same detector "
+                                            "frame, counts as a second face", min=0.0, max=10.0)
+    max_second_face_share: float = setting(0.2, "share of the clip's detector frames with a second face above which "
+                                                "the clip is flagged second_face", min=0.0, max=1.0)
+    max_camera_shake: float = setting(0.03, "camera path's mean second difference over the clip's source frames, in "
+                                            "face sizes, above which the clip is flagged camera_shake", min=0.0,
+                                      max=10.0)
+
+    def _check(self, where: str) -> None:
+        if self.max_clip_s < self.min_clip_s:
+            raise ConfigError(f"{where}max_clip_s: got {self.max_clip_s}, expected >= min_clip_s ({self.min_clip_s})")
+
 
 VERSION = "5"  # 2: timestamp gaps end tracks; 3: a video with no clip says why (status counts it); 4: camera shake;
 # 5: each clip's second-face share and camera shake, and their flags
@@ -247,5 +291,5 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     }
 
 
-STAGE = Stage(name="track", version=VERSION, run=run, config=("media", "track"), after=("probe",),
+STAGE = Stage(name="track", version=VERSION, run=run, config=("media",), settings=TrackConfig, after=("probe",),
               outputs=OUTPUTS, resources=Resources(threads=2, memory_mb=1024))
