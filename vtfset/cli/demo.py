@@ -6,6 +6,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+import numpy as np
+
+from ..pose import jaw_degrees
 from ..recipes import recipe_path
 from ..stages import finished, finished_outputs
 from ..workspace import Workspace
@@ -67,5 +70,7 @@ def _demo_trainer(workdir: Path, dataset: Path) -> None:
     (split,) = finished(workdir, "split").values()
     test_clip = next(s["members"][0] for s in split.result["splits"] if s["id"] == "test" and s["members"])
     audio = finished(workdir, "crop")[test_clip].path("audio")
-    video, _ = animate(run, audio, workdir / "train" / f"animate-{test_clip}.mp4")
-    say(f"animated the test utterance {test_clip}: {video}")
+    video, motion = animate(run, audio, workdir / "train" / f"animate-{test_clip}.mp4")
+    with np.load(motion) as z:
+        jaw = jaw_degrees(z["pose"])
+    say(f"animated the test utterance {test_clip}: {video} (jaw opening {jaw.min():.1f}-{jaw.max():.1f} degrees)")
