@@ -36,12 +36,16 @@ def _head_arrays(n: int = 2):
 
 def stage_api(tmp: Path) -> tuple[dict, dict, callable]:
     from vtfset.runner import Budget, ConfigView, File, Item, PerClip, Resources, Stage
+    from vtfset.smoothing import SmoothConfig
+    from vtfset.stages.smooth import SmoothResult
 
     def check(ns: dict) -> None:
         assert ns["STAGE"].name == "smooth" and ns["STAGE"].outputs["coefficients"].name == "smoothed.npz"
+        assert ns["STAGE"].sections == ("media", "smooth")  # its own section joins the shared ones it reads
 
     return {"Path": Path, "Item": Item, "ConfigView": ConfigView, "Budget": Budget, "File": File,
-            "PerClip": PerClip, "Resources": Resources, "Stage": Stage}, {}, check
+            "PerClip": PerClip, "Resources": Resources, "Stage": Stage, "SmoothConfig": SmoothConfig,
+            "SmoothResult": SmoothResult}, {}, check
 
 
 def new_stage_module(tmp: Path) -> tuple[dict, dict, callable]:

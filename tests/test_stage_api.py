@@ -4,6 +4,8 @@ and the executor's thread budget."""
 import dataclasses
 import json
 from collections import Counter
+from pathlib import Path
+from typing import TypedDict
 
 import pytest
 import toystages
@@ -193,3 +195,27 @@ def test_a_listed_stage_runs_a_group_per_entry_and_reruns_or_retires_only_the_gr
     assert not ws.item_dir("pack", "g2").exists() and r["stages"]["pack"]["retired"] == 1
     assert [p.name.split("-")[0] for p in (ws.root / "pack" / "_retired").iterdir()] == ["g2"]
     assert r["stages"]["pack"]["done"] == 2
+
+
+class CountResult(TypedDict):
+    count: int
+    share: float | None
+
+
+def counting(item, inputs, config, out, budget) -> dict:
+    (out / "count.txt").write_text("x")
+    content = Path(item.video.path).read_bytes()
+    return {"count": 2, "share": None} if content == b"ok" else {"count": "two", "share": 0.5}
+
+
+def test_a_result_that_breaks_its_declared_contract_fails_its_item_naming_the_key(tmp_path):
+    videos = toystages.make_videos(tmp_path / "in", 2)
+    Path(videos[1].path).write_bytes(b"odd")
+    stages = [Stage("counting", "1", counting, outputs={"text": File("count.txt", "text/plain")}, result=CountResult)]
+    ws = Workspace(tmp_path / "w")
+    r = toystages.run(ws.root, videos, workers=1, stages=stages)
+    assert (r["stages"]["counting"]["done"], r["stages"]["counting"]["failed"]) == (1, 1)
+    failure = ws.failure("counting", "v01")
+    assert failure["reason"] == "output_contract"
+    assert "'count' is str 'two'" in failure["message"] and "CountResult declares <class 'int'>" in failure["message"]
+    assert not ws.item_dir("counting", "v01").exists()  # nothing published under a broken contract

@@ -198,6 +198,11 @@ class Stage:
     # Such a stage reads it as config.<name>; it is part of its fingerprint like any declared section.
     settings: type | None = None
     ships: tuple[Ship, ...] = ()  # arrays of its outputs that every shard sample carries
+    # The keys of its result that later stages and the queries read, as a TypedDict (e.g. the crop
+    # stage's CropResult: frames, fps, start_s, ...): the declared contract between stages. The runner
+    # checks each finished item's result against it (key present, value of the declared type); a
+    # result that breaks it fails the item as `output_contract`, so a reader never finds a key missing.
+    result: type | None = None
 
     @property
     def sections(self) -> tuple[str, ...]:

@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 import json
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -26,6 +27,14 @@ from ..pose import euler_degrees, jaw_degrees
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
 from ..settings import setting
 from . import track
+
+
+class AgreeResult(TypedDict):
+    """What the shards and QA read of a clip's record: the shipped motion against the mesh."""
+    jaw: float | None  # None: the mesh saw too little motion to judge
+    yaw: float | None
+    pitch: float | None
+    flags: list
 
 
 @dataclass(frozen=True)
@@ -104,5 +113,6 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     return figures
 
 
-STAGE = Stage(name="agree", version=VERSION, run=run, settings=AgreeConfig, after=("mesh", "encode", "smooth"),
+STAGE = Stage(name="agree", version=VERSION, run=run,
+              result=AgreeResult, settings=AgreeConfig, after=("mesh", "encode", "smooth"),
               items=track.CLIPS, outputs=OUTPUTS)

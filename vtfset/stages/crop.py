@@ -20,6 +20,7 @@ and found the face, rather than the landmarks being interpolated), `audio.wav` (
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -44,6 +45,17 @@ OUTPUTS = {
     "arrays": File("crop.npz", "npz"),
     "audio": File("audio.wav", "audio/wav"),
 }
+
+
+class CropResult(TypedDict):
+    """What the stages after crop (and the shards, QA and the benches) read of a clip's record."""
+    frames: int
+    fps: float
+    start_s: float  # source time of the clip's first frame
+    seconds: float
+    size: int  # the crop's side, pixels
+    sample_rate: int
+    flags: list
 
 
 def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
@@ -138,5 +150,5 @@ def _crop_frame(frame: av.VideoFrame, m: np.ndarray, size: int, interpolation: s
     return out
 
 
-STAGE = Stage(name="crop", version=VERSION, run=run, config=("media", "crop"), after=("track",),
+STAGE = Stage(name="crop", version=VERSION, run=run, result=CropResult, config=("media", "crop"), after=("track",),
               items=track.CLIPS, outputs=OUTPUTS)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -32,6 +33,13 @@ av = lazy_module("av")
 
 VERSION = "3"  # 2: crop224_from_crop (was crop224_from_crop512); 3: the pack in the record
 OUTPUTS = {"coefficients": File("coefficients.npz", "npz")}
+
+
+class EncodeResult(TypedDict):
+    """What the stages after encode (and the shards) read of a clip's record."""
+    frames: int
+    fps: float
+    pack: dict  # the pack's provenance: name, version, sha256 of the files used
 
 
 def _role(precision: str) -> str:
@@ -113,6 +121,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             "precision": precision, "pack": pack.provenance()}
 
 
-STAGE = Stage(name="encode", version=VERSION, run=run, config=("crop",), settings=EncodeConfig, after=("crop",),
+STAGE = Stage(name="encode", version=VERSION, run=run,
+              result=EncodeResult, config=("crop",), settings=EncodeConfig, after=("crop",),
               items=track.CLIPS, outputs=OUTPUTS, prepare=prepare,
               resources=Resources(threads=2, memory_mb=2048, gpu=True))

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from functools import lru_cache
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -35,6 +36,14 @@ RESIDUAL_FLAG, DIVERGED_FLAG = "fit_residual_high", "fit_diverged"
 SHIPS = (Ship("fit_residual_px", "coefficients", "residual_px", (), "float32",
               "the fit's per-frame reprojection residual, 512-crop pixels; -1: Face Mesh did not measure the frame"),)
 UNMEASURED = -1.0
+
+
+class FitResult(TypedDict):
+    """What the stages after fit (and the shards) read of a clip's record."""
+    frames: int
+    fps: float
+    enabled: bool  # False: the encoder's motion went on unfitted
+    flags: list
 
 
 def prepare(config: ConfigView, workspace: Path) -> dict:
@@ -98,6 +107,6 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             MESH_EMBEDDING: pack.files[MESH_EMBEDDING][1]}
 
 
-STAGE = Stage(name="fit", version=VERSION, run=run, config=("encode",), settings=FitConfig,
+STAGE = Stage(name="fit", version=VERSION, run=run, result=FitResult, config=("encode",), settings=FitConfig,
               after=("mesh", "encode"), items=track.CLIPS, outputs=OUTPUTS, prepare=prepare, ships=SHIPS,
               resources=Resources(threads=1, memory_mb=1024))

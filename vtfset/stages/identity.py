@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -20,6 +21,11 @@ from ..runner import Budget, ConfigView, File, Item, PerGroup, Result, Stage
 
 VERSION = "1"
 OUTPUTS = {"identity": File("identity.npz", "npz")}
+
+
+class IdentityResult(TypedDict):
+    """What the shards and the review page read of a subject's record."""
+    clips: dict  # {clip id: {"distance", "flagged", ...}}
 
 
 def far_clips(results: Iterable[dict]) -> set[str]:
@@ -47,5 +53,6 @@ def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, ou
     return {"subject": item.id, **record}
 
 
-STAGE = Stage(name="identity", version=VERSION, run=run, settings=IdentityConfig, after=("smooth",),
+STAGE = Stage(name="identity", version=VERSION, run=run,
+              result=IdentityResult, settings=IdentityConfig, after=("smooth",),
               items=PerGroup("smooth", by="subject"), outputs=OUTPUTS)

@@ -28,6 +28,7 @@ from dataclasses import dataclass
 import time
 from functools import lru_cache
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -42,6 +43,14 @@ from ..settings import setting
 from . import track
 
 av = lazy_module("av")
+
+
+class MeshResult(TypedDict):
+    """What the stages after mesh (and the shards) read of a clip's record."""
+    frames: int
+    fps: float
+    sync: dict  # SyncResult.record(): lag_frames, lag_s, correlation, confidence, flag, message
+    flags: list
 
 
 @dataclass(frozen=True)
@@ -183,5 +192,6 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     }
 
 
-STAGE = Stage(name="mesh", version=VERSION, run=run, config=("media", "sync"), settings=MeshConfig, after=("crop",),
+STAGE = Stage(name="mesh", version=VERSION, run=run,
+              result=MeshResult, config=("media", "sync"), settings=MeshConfig, after=("crop",),
               items=track.CLIPS, outputs=OUTPUTS, resources=Resources(threads=1, memory_mb=512), prepare=prepare)

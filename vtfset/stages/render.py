@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 from functools import lru_cache
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -34,6 +35,13 @@ OUTPUTS = {
     "frames": File(FRAMES_DIR, DIR, required=False),  # each sampled frame's panels at crop size
     "video": File(VIDEO, "video/mp4", required=False),  # render.full_video
 }
+
+
+class RenderResult(TypedDict):
+    """What review, the review page and the QA commands read of a clip's record."""
+    flags: list  # the QA flags and every stage's before it
+    suspicion: float | None
+    subject: str | None
 
 
 @lru_cache(maxsize=2)
@@ -83,6 +91,6 @@ def with_face_checks(result: dict, clip: dict, crop: dict, mesh: dict, fit: dict
     return result
 
 
-STAGE = Stage(name="render", version=VERSION, run=run, config=("encode",), settings=RenderConfig,
+STAGE = Stage(name="render", version=VERSION, run=run, result=RenderResult, config=("encode",), settings=RenderConfig,
               after=("track", "crop", "encode", "fit", "smooth", "mesh", "agree"), items=track.CLIPS, outputs=OUTPUTS,
               resources=Resources(threads=1, memory_mb=1536))

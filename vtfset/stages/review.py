@@ -10,6 +10,7 @@ nothing else. The shard stage reads these records: rejected clips never enter a 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TypedDict
 
 from ..qa.decisions import DecisionLogError, decisions_path, load_decisions
 from ..runner import FACT, FACTS, Budget, ConfigView, Item, Result, Stage, StageRefused
@@ -18,6 +19,13 @@ from . import track
 VERSION = "1"
 VERDICTS = {"accept": "accepted", "reject": "rejected"}
 UNREVIEWED = "unreviewed"
+
+
+class ReviewResult(TypedDict):
+    """What split and the shards read of a clip's record."""
+    verdict: str  # accepted, rejected or unreviewed
+    flags: list
+    suspicion: float | None
 
 
 def prepare(config: ConfigView, workspace: Path) -> dict:
@@ -37,4 +45,5 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             "suspicion": render.get("suspicion")}
 
 
-STAGE = Stage(name="review", version=VERSION, run=run, after=("render",), items=track.CLIPS, prepare=prepare)
+STAGE = Stage(name="review", version=VERSION, run=run,
+              result=ReviewResult, after=("render",), items=track.CLIPS, prepare=prepare)

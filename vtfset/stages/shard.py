@@ -11,6 +11,7 @@ partial shard under a final name.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -24,6 +25,12 @@ VERSION = "4"  # 4: the fit (motion, declared arrays); 2: samples say whether th
 OUTPUTS = {"shards": File("shards", DIR)}
 SYNTHETIC_LICENCE = "synthetic"
 UPSTREAM = ("crop", "mesh", "encode", "fit", "smooth", "agree", "identity", "review", "split")
+
+
+class ShardResult(TypedDict):
+    """What the stats stage reads of a split's record."""
+    shards: list
+    qa: dict
 
 
 def _arrays(path: Path) -> dict[str, np.ndarray]:
@@ -96,5 +103,5 @@ def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, ou
             "dropped": dropped}
 
 
-STAGE = Stage(name="shard", version=VERSION, run=run, settings=ShardConfig, after=UPSTREAM,
+STAGE = Stage(name="shard", version=VERSION, run=run, result=ShardResult, settings=ShardConfig, after=UPSTREAM,
               items=Listed("split", "splits"), outputs=OUTPUTS)

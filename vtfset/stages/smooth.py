@@ -9,6 +9,7 @@ identity on every frame, plus `identity_shape` and `identity_tex`.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -18,6 +19,10 @@ from . import track
 
 VERSION = "1"
 OUTPUTS = {"coefficients": File("smoothed.npz", "npz")}
+
+
+class SmoothResult(TypedDict):
+    frames: int
 
 
 def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
@@ -39,5 +44,5 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
             "jitter": figures, "identity_spread": spread}
 
 
-STAGE = Stage(name="smooth", version=VERSION, run=run, settings=SmoothConfig, after=("fit",),
+STAGE = Stage(name="smooth", version=VERSION, run=run, result=SmoothResult, settings=SmoothConfig, after=("fit",),
               items=track.CLIPS, outputs=OUTPUTS)

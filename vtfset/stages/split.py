@@ -10,12 +10,17 @@ from __future__ import annotations
 
 from collections import defaultdict
 from pathlib import Path
+from typing import TypedDict
 
 from ..dataset.config import SplitConfig
 from ..dataset.split import SplitError, SubjectInfo, assign_splits, split_sizes
 from ..runner import Budget, ConfigView, Item, ItemError, PerGroup, Result, Stage, StageRefused
 
 VERSION = "1"
+
+
+class SplitResult(TypedDict):
+    splits: list  # {"id": train|val|test, "members": [clip ids], ...}: the shard stage's items
 
 
 def _pinned(clips: list[Item], subject: str) -> str | None:
@@ -66,5 +71,6 @@ def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, ou
 
 # Over the rendered clips, not the reviewed ones: a reviewer's decision must not move subjects
 # between splits (nor rerun every split's shards); the shard stage applies the decisions.
-STAGE = Stage(name="split", version=VERSION, run=run, settings=SplitConfig, after=("render", "crop"),
+STAGE = Stage(name="split", version=VERSION, run=run,
+              result=SplitResult, settings=SplitConfig, after=("render", "crop"),
               items=PerGroup("render", by="dataset"), check=check)

@@ -21,6 +21,7 @@ from collections import Counter
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
+from typing import TypedDict
 
 import numpy as np
 
@@ -35,6 +36,14 @@ from ..media.quality import camera_shake
 from ..media.shots import ShotDetector
 from ..runner import EMPTY, Budget, ConfigView, File, Item, ItemError, PerClip, Resources, Result, Stage
 from ..settings import ConfigError, setting
+
+
+class TrackResult(TypedDict):
+    """What the stages after track read of a video's record."""
+    fps: float
+    origin_s: float  # source time of the grid's frame 0: crop and mesh decode from it
+    frames: int
+    clips: list  # {"id", "track", "start_frame", "stop_frame", picture checks}: the per-clip items
 
 
 @dataclass(frozen=True)
@@ -291,5 +300,6 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     }
 
 
-STAGE = Stage(name="track", version=VERSION, run=run, config=("media",), settings=TrackConfig, after=("probe",),
+STAGE = Stage(name="track", version=VERSION, run=run,
+              result=TrackResult, config=("media",), settings=TrackConfig, after=("probe",),
               outputs=OUTPUTS, resources=Resources(threads=2, memory_mb=1024))
