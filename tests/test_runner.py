@@ -85,6 +85,7 @@ def test_failing_item_is_recorded_and_the_rest_finish(tmp_path):
     assert (s["first"]["done"], s["first"]["failed"]) == (3, 1)
     assert s["first"]["failure_reasons"] == [["bad_input", 1]]
     assert (s["second"]["done"], s["second"]["blocked"]) == (3, 1)
+    assert s["second"]["blocked_by"] == [["first", 1]]  # status says what the blocked item waits for
     assert s["third"]["done"] == 6
     failure = ws.failure("first", "v02")
     assert failure["stage"] == "first" and failure["item"] == "v02"

@@ -31,6 +31,8 @@ def print_summary(ws: Workspace, stages: dict) -> None:
         say(f"{name:<10}{c['done']:>7}{c['failed']:>8}{c['pending']:>9}{c['blocked']:>9}  {ws.stage_dir(name)}")
         for reason, n in c["failure_reasons"]:
             say(f"{'':<10}  {n} failed: {reason}  (details: {ws.stage_dir(name) / '_failed'})")
+        for upstream, n in c.get("blocked_by", []):
+            say(f"{'':<10}  {n} blocked: their {upstream} result is missing (failed or not run there)")
         for reason, n in c.get("empty_reasons", []):
             say(f"{'':<10}  {n} done with nothing to show: {reason}")
 

@@ -166,8 +166,11 @@ def _run_segment(segment: list[Stage], planner: Planner, prepared: dict[str, dic
 def counts(plan: StagePlan, ws: Workspace) -> dict:
     reasons: Counter[str] = Counter()
     empty: Counter[str] = Counter()  # done items that yielded nothing, by the reason they give
+    waiting: Counter[str] = Counter()  # blocked items, by the upstream stage whose result they lack
     for p in plan.items:
-        if p.state == FAILED:
+        if p.state == BLOCKED:
+            waiting[p.blocked_by] += 1
+        elif p.state == FAILED:
             reasons[(ws.failure(plan.stage.name, p.item.id) or {}).get("reason", "unknown")] += 1
         elif p.state == DONE:
             why = ((ws.record(plan.stage.name, p.item.id) or {}).get("result") or {}).get(EMPTY)
@@ -178,6 +181,7 @@ def counts(plan: StagePlan, ws: Workspace) -> dict:
         PENDING: plan.count(PENDING), BLOCKED: plan.count(BLOCKED),
         "failure_reasons": [[r, n] for r, n in reasons.most_common(5)],
         EMPTY: sum(empty.values()), "empty_reasons": [[r, n] for r, n in empty.most_common(5)],
+        "blocked_by": [[stage, n] for stage, n in waiting.most_common()],
     }
 
 
