@@ -14,7 +14,7 @@ demo: setup
 test: setup
 	$(BIN)/python -m pytest -q
 
-# The tests not marked slow (the whole-pipeline, browser, cluster and training runs): a minute or two.
+# The tests not marked slow (the whole-pipeline, browser, cluster, training and many-frame render runs): under two minutes.
 quick: setup
 	$(BIN)/python -m pytest -q -m "not slow"
 

@@ -547,6 +547,7 @@ def test_shard_order_depends_on_keys_and_seed_only():
 
 # --- truth shards ----------------------------------------------------------------------------------
 
+@pytest.mark.slow  # renders a corpus
 def test_truth_shards_of_a_tiny_synth_corpus(tmp_path):
     from vtfset.dataset.from_truth import write_truth_shards
     from vtfset.heads.camera import crop_to_pixels, project_orthographic

@@ -84,6 +84,7 @@ def test_rig_gives_the_whole_meshs_landmarks(head):
     assert np.allclose(rig.landmarks(torch.tensor(exp), torch.tensor(pose)).numpy(), whole, atol=1e-12)
 
 
+@pytest.mark.slow  # renders and fits many frames
 def test_fit_recovers_known_motion_from_rendered_landmarks(head):
     truth = _truth()
     start = _start(truth)
@@ -104,6 +105,7 @@ def test_fit_recovers_known_motion_from_rendered_landmarks(head):
         assert np.array_equal(fitted[key], start[key])
 
 
+@pytest.mark.slow  # renders and fits many frames
 def test_frames_the_mesh_did_not_measure_are_carried_by_their_neighbours(head):
     truth = _truth()
     points = _observe(head, truth)
@@ -117,6 +119,7 @@ def test_frames_the_mesh_did_not_measure_are_carried_by_their_neighbours(head):
     assert outcome.figures["measured_frames"] == N_FRAMES - 5
 
 
+@pytest.mark.slow  # renders and fits many frames
 def test_a_clip_the_face_model_cannot_explain_is_flagged_and_keeps_the_encoders_values(head):
     truth = _truth()
     start = _start(truth)
@@ -137,6 +140,7 @@ def test_fit_is_deterministic(head):
     assert a.residual_px.tobytes() == b.residual_px.tobytes()
 
 
+@pytest.mark.slow  # renders and fits many frames
 def test_a_flame_layout_head_fits_with_the_same_code(tmp_path):
     """The tests' generated FLAME-format model (random arrays, pose correctives included), given a
     published-format embedding file, through the loader the packs use."""
@@ -189,6 +193,7 @@ def test_embedding_files_round_trip_and_bad_ones_name_the_problem(tmp_path, head
         read_embedding(tmp_path / "faces.npz", faces)
 
 
+@pytest.mark.slow  # renders and fits many frames
 def test_derivation_is_reproducible_and_lands_every_point_on_the_head():
     standin = load_standin()
     albedo = standin.albedo.colours(np.zeros((1, 50)))[0]

@@ -39,6 +39,7 @@ def test_pack_loads_and_encoder_meets_the_contract():
         assert {name: value.shape for name, value in out.items()} == {name: (n, w) for name, w in OUTPUTS.items()}
 
 
+@pytest.mark.slow  # renders many frames
 def test_accuracy_on_fresh_renders_meets_the_targets():
     figures = evaluate_encoder("standin", n=30, seed=777)
     assert figures["rotation_median_deg"] <= ROTATION_MEDIAN_DEG, figures
@@ -56,6 +57,7 @@ def test_rotation_error_is_the_geodesic_angle():
     assert geodesic_degrees(a, b)[0] == pytest.approx(5.0)
 
 
+@pytest.mark.slow  # renders many frames
 def test_renders_depend_only_on_seed_and_index():
     config = replace(StandinTrainConfig(), chunk=3)
     images, labels = render_set(4, 5, config)

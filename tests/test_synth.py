@@ -117,6 +117,7 @@ def test_rebox_camera_keeps_every_projection():
     np.testing.assert_allclose(after, before, atol=1e-9)
 
 
+@pytest.mark.slow  # renders a corpus
 def test_cli_writes_a_manifest_that_the_pipeline_accepts(tmp_path, capsys):
     out = tmp_path / "corpus"
     assert main(["synth", "--out", str(out), "--subjects", "3", "--utterances", "2", "--size", "128x96",
@@ -131,6 +132,7 @@ def test_cli_writes_a_manifest_that_the_pipeline_accepts(tmp_path, capsys):
     assert main(["synth", "--out", str(out), "--size", "640by360"]) == 2
 
 
+@pytest.mark.slow  # renders a corpus
 def test_cli_also_writes_the_truth_as_shards(tmp_path, capsys):
     from vtfset.dataset.reader import iter_samples
     from vtfset.dataset.validate import validate
