@@ -41,7 +41,7 @@ from vtfset.heads.model import HeadModelError
 from vtfset.heads.safe_pickle import UnsafePickleError
 from vtfset.heads.standin_detail import INPUT_NAME as DETAIL_INPUT_NAME
 from vtfset.heads.standin_detail import OUTPUT_NAME as DETAIL_OUTPUT_NAME
-from vtfset.workspace import fsync_dir, fsync_tree
+from vtfset.atomic import fsync_dir, fsync_tree
 
 EXPORTER_VERSION = "1"
 OPSET = 17
