@@ -30,7 +30,7 @@ def _encode_figures(name: str, model: Path, crop: Result, folder: Path, repeats:
 
     pack = encoder_pack(folder, name, model)
     config = ConfigView(PipelineConfig(encode=EncodeConfig(pack=str(pack), batch_size=best, threads=threads)),
-                        encode.STAGE.config)
+                        encode.STAGE.sections)
     inputs = {"crop": crop}
 
     def stage() -> int:
