@@ -103,8 +103,8 @@ def test_killed_workers_are_retried_and_each_item_is_done_once(cluster, referenc
     assert starts[("first", "v01")] == 2 and starts[("second", "v02")] == 2  # the lost attempt and the retry
     assert max(done_counts(ws).values()) == 1 and len(done_counts(ws)) == 4 + 4 + 8 + 3 + 1
     assert outputs(ws.root) == expected
-    assert sorted(p.name for p in ws.stage_dir("first").iterdir() if not p.name.startswith(".")) == \
-        ["v00", "v01", "v02", "v03"]
+    assert sorted(p.name for p in ws.stage_dir("first").iterdir() if p.is_dir() and not p.name.startswith(".")) == \
+        ["v00", "v01", "v02", "v03"]  # and no _failed folder: the lost attempts left no failure behind
 
 
 DRIVER = """
