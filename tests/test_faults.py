@@ -228,6 +228,19 @@ def test_models_check_refuses_a_batch_below_one(tmp_path, capsys):
     assert "--batch 0" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("args, expected", [
+    (["bench", "media", "--repeats", "0"], "--repeats 0: expected at least 1"),
+    (["qa", "serve", "{tmp}", "--port", "99999"], "--port 99999: expected 0 to 65535"),
+    (["models", "train-standin", "--out", "{tmp}"], "exists and is not an empty folder"),
+])
+def test_out_of_range_command_options_are_one_line_before_any_work(tmp_path, capsys, args, expected):
+    (tmp_path / "taken.txt").write_text("not a pack")
+    assert main([a.format(tmp=tmp_path) for a in args]) == 2
+    err = capsys.readouterr().err
+    assert expected in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["taken.txt"]  # nothing written
+
+
 # -- config ---------------------------------------------------------------------------------------
 @pytest.mark.parametrize("body, expected", [
     ("[track]\ndetect_score = nan\n", "track.detect_score: got nan, expected finite numbers"),

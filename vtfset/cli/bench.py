@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 
 from ..bench import KINDS as BENCH_KINDS
+from .common import CliError
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -26,5 +27,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 def cmd_bench(args: argparse.Namespace) -> int:
     from ..bench import main as bench_main
 
+    if args.repeats < 1:
+        raise CliError(f"--repeats {args.repeats}: expected at least 1 (each figure is the median of the repeats)")
     return bench_main(args.kind, args.json, Path(args.workdir), args.repeats, args.encoder, args.precision,
                       corpus=Path(args.corpus) if args.corpus else None)

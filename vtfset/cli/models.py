@@ -87,6 +87,9 @@ def cmd_models_train_standin(args: argparse.Namespace) -> int:
                                ("--refine-epochs", args.refine_epochs, 0)):
         if value is not None and value < least:
             raise CliError(f"{name} {value}: expected at least {least}")
+    if args.out and Path(args.out).exists() and (not Path(args.out).is_dir() or any(Path(args.out).iterdir())):
+        raise CliError(f"--out {args.out}: exists and is not an empty folder; choose a new one (the pack is written "
+                       "there, and an hour's training must not end on a name that is taken)")
     config = config_from_args(args.seed, args.samples, args.epochs, args.refine_epochs)
     say(f"training the stand-in encoder: seed {config.seed}, {config.samples} renders, {config.epochs} + "
          f"{config.refine_epochs} epochs (the shipped recipe takes about an hour on 2 cores)")

@@ -63,6 +63,8 @@ def cmd_qa_serve(args: argparse.Namespace) -> int:
 
     from ..qa.server import serve
 
+    if not 0 <= args.port <= 65535:
+        raise CliError(f"--port {args.port}: expected 0 to 65535 (0: any free port)")
     index = clips_index(args.workdir)
     try:
         serve(Path(args.workdir), index, host=args.host, port=args.port, reviewer=args.reviewer or getpass.getuser())
