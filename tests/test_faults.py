@@ -84,7 +84,7 @@ marker = Path(sys.argv.pop(1))
 
 class SlowDisk:
     def find_spec(self, name, path=None, target=None):
-        if name == "vtfset.cli.common":  # deep in the command line's imports: numpy and av loaded
+        if name.startswith("vtfset.") and "numpy" in sys.modules:  # deep in the imports, numpy mapped
             marker.write_text("loading")
             time.sleep(60)
         return None
