@@ -34,7 +34,7 @@ def _head_arrays(n: int = 2):
     return rng.normal(0, 0.5, (n, N_SHAPE)), rng.normal(0, 0.5, (n, N_EXPRESSION)), pose
 
 
-def stage_api(tmp: Path) -> tuple[dict, dict, callable]:
+def stage_api(tmp: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[dict, dict, callable]:
     from vtfset.runner import Budget, ConfigView, File, Item, PerClip, Resources, Stage
     from vtfset.smoothing import SmoothConfig
     from vtfset.stages.smooth import SmoothResult
@@ -48,7 +48,7 @@ def stage_api(tmp: Path) -> tuple[dict, dict, callable]:
             "SmoothResult": SmoothResult}, {}, check
 
 
-def new_stage_module(tmp: Path) -> tuple[dict, dict, callable]:
+def new_stage_module(tmp: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[dict, dict, callable]:
     def check(ns: dict) -> None:
         out = tmp / "out"
         out.mkdir()
@@ -61,7 +61,7 @@ def new_stage_module(tmp: Path) -> tuple[dict, dict, callable]:
     return {"__name__": "vtfset.stages.subject_stats", "__package__": "vtfset.stages"}, {}, check
 
 
-def head_interface(tmp: Path) -> tuple[dict, dict, callable]:
+def head_interface(tmp: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[dict, dict, callable]:
     import torch
 
     from vtfset.heads.standin import load_standin
@@ -79,7 +79,7 @@ def head_interface(tmp: Path) -> tuple[dict, dict, callable]:
     return ns, {}, check
 
 
-def flame_loading(tmp: Path) -> tuple[dict, dict, callable]:
+def flame_loading(tmp: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[dict, dict, callable]:
     from test_flame_loader import flame_arrays, write_flame, write_landmark_embedding
 
     rng = np.random.default_rng(0)
@@ -93,7 +93,7 @@ def flame_loading(tmp: Path) -> tuple[dict, dict, callable]:
                 "/path/to/landmark_embedding.npy": str(tmp / "landmark_embedding.npy")}, check
 
 
-def rendering(tmp: Path) -> tuple[dict, dict, callable]:
+def rendering(tmp: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[dict, dict, callable]:
     from vtfset.heads.standin import load_standin
 
     standin = load_standin()
@@ -117,7 +117,7 @@ def rendering(tmp: Path) -> tuple[dict, dict, callable]:
     return ns, {}, check
 
 
-def truth_reading(tmp: Path) -> tuple[dict, dict, callable]:
+def truth_reading(tmp: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[dict, dict, callable]:
     from vtfset.synth.corpus import CorpusConfig, write_corpus
 
     write_corpus(tmp / "corpus", CorpusConfig(subjects=1, utterances=1, seconds=(1.0, 1.0)))
@@ -178,9 +178,7 @@ def test_every_python_snippet_in_the_docs_has_a_setup_here():
 @pytest.mark.slow
 @pytest.mark.parametrize("where", sorted(SETUPS), ids=lambda w: f"{w[0]}#{w[1]}")
 def test_the_snippet_runs_as_written(where, tmp_path, monkeypatch):
-    setup = SETUPS[where]
-    ns, paths, check = (setup(tmp_path, monkeypatch) if "monkeypatch" in setup.__code__.co_varnames
-                        else setup(tmp_path))
+    ns, paths, check = SETUPS[where](tmp_path, monkeypatch)
     code = snippets()[where]
     for placeholder, real in paths.items():
         assert placeholder in code, f"{where}: the snippet no longer names {placeholder}"
