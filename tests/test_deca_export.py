@@ -10,6 +10,7 @@ import contextlib
 import io
 import os
 import pickle
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -18,7 +19,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from test_flame_loader import flame_arrays, write_flame
+from test_flame_loader import flame_arrays, write_flame, write_landmark_embedding
 from vtfset.cli import EXIT_BAD_INPUT, main
 from vtfset.encoder import deca_export
 from vtfset.encoder.contract import OUTPUTS, PACKED_ORDER, Encoder, check_model
@@ -40,14 +41,16 @@ def flame_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory: pytest.TempPathFactory, flame_file: Path) -> tuple[Path, str]:
-    """A random DECA-layout checkpoint exported through the CLI: the pack folder and what it printed."""
+    """A random DECA-layout checkpoint exported through the CLI, with a DECA-layout landmark file:
+    the pack folder and what it printed."""
     folder = tmp_path_factory.mktemp("deca")
     checkpoint = random_deca_checkpoint(folder / "deca_model.tar", seed=0)
+    write_landmark_embedding(folder / "my_landmarks.npy", np.random.default_rng(2))
     out = folder / "packs" / "deca"
     printed = io.StringIO()  # capsys is function-scoped, this fixture is not
     with contextlib.redirect_stdout(printed):
         code = main(["models", "export-deca", "--checkpoint", str(checkpoint), "--flame", str(flame_file),
-                     "--out", str(out)])
+                     "--out", str(out), "--landmarks", str(folder / "my_landmarks.npy")])
     assert code == 0, printed.getvalue()
     return out, printed.getvalue()
 
@@ -105,9 +108,59 @@ def test_exported_encoder_meets_the_contract(exported: tuple[Path, str]) -> None
 def test_pack_loads_with_checksums_and_holds_the_flame_file(exported: tuple[Path, str], flame_file: Path) -> None:
     out, _ = exported
     pack = load_pack(out)
-    assert pack.kind == "deca" and set(pack.files) == {"encoder", "detail_decoder", "head"}
+    assert pack.kind == "deca" and set(pack.files) == {"encoder", "detail_decoder", "head", "landmarks"}
     assert pack.path("head").read_bytes() == flame_file.read_bytes()
     assert not [p for p in out.parent.iterdir() if p.name.startswith(".")]  # no staging folder left
+
+
+def test_qa_measures_landmark_figures_with_the_exported_pack(exported: tuple[Path, str], tmp_path: Path) -> None:
+    """QA with a deca pack: the landmark file gives FLAME its five points, so the landmark error is
+    measured and the WORST frames are chosen by it (a random head is far off: the error is large)."""
+    from vtfset.qa.fixture import FixtureClip, write_fixture_clip
+    from vtfset.qa.panels import RenderModel
+    from vtfset.qa.render import render_clip
+    from vtfset.qa.config import RenderConfig
+
+    out, _ = exported
+    model = RenderModel.from_pack(load_pack(out))
+    assert model.head.landmarks68 is not None and model.head.landmarks5 is not None
+    clip = write_fixture_clip(tmp_path / "clip", FixtureClip(frames=8, size=96))
+    record = render_clip(clip, model, RenderConfig(sample_frames=2, worst_frames=1, worst_min_gap_s=0.05,
+                                                   detail_subdivisions=0, sheet_panel_px=64), tmp_path / "qa")
+    assert record["metrics"]["landmark_error"] is not None and record["worst_by"] == "landmarks"
+    assert not {"landmark_error", "jitter"} & set(record["unmeasured"]) and len(record["worst_frames"]) == 1
+
+
+def test_a_flame_pack_without_a_landmark_file_takes_five_points_from_its_face_mesh_embedding(
+        exported: tuple[Path, str], tmp_path: Path) -> None:
+    from vtfset.encoder.packs import write_pack
+    from vtfset.fit import pack_head
+    from vtfset.fit.embedding import write_embedding
+    from vtfset.heads.layout import MESH_FIVE_POINT_GROUPS
+
+    out, _ = exported
+    pack = load_pack(out)
+    folder = tmp_path / "pack"
+    folder.mkdir()
+    shutil.copyfile(pack.path("head"), folder / "generic_model.pkl")  # the head is all pack_head reads
+    ids = np.array(sorted({p for group in MESH_FIVE_POINT_GROUPS for p in group} | {10, 152}))
+    rng = np.random.default_rng(4)
+    n_faces = len(pack_head(pack).faces)
+    write_embedding(folder / "mesh.npz", rng.integers(0, n_faces, len(ids)), rng.dirichlet(np.ones(3), len(ids)),
+                    ids, {})
+    files = {"head": "generic_model.pkl", "mesh_embedding": "mesh.npz"}
+    write_pack(folder, "deca", "deca-mesh", "1", files)
+    head = pack_head(load_pack(folder, need=("head",)))
+    assert head.landmarks68 is None and head.landmarks5 is not None
+    vertices = head.template[None]
+    mesh = head.landmarks_mesh.locate(vertices)[0]
+    row = {int(p): i for i, p in enumerate(ids)}
+    expected = [mesh[[row[p] for p in group]].mean(0) for group in MESH_FIVE_POINT_GROUPS]
+    np.testing.assert_allclose(head.landmarks5.locate(vertices)[0], expected)
+    # Without the points a group needs, the head has no five points (and QA says so) rather than wrong ones.
+    write_embedding(folder / "mesh.npz", rng.integers(0, n_faces, 2), rng.dirichlet(np.ones(3), 2), np.array([10, 152]), {})
+    write_pack(folder, "deca", "deca-mesh", "2", files)
+    assert pack_head(load_pack(folder, need=("head",))).landmarks5 is None
 
 
 def test_missing_key_is_refused_naming_it(write_checkpoint: Callable[..., Path], flame_file: Path,

@@ -285,6 +285,22 @@ def test_a_head_without_uv_landmarks_or_albedo_still_renders(clip, model, tmp_pa
     record = render_clip(clip, bare, FAST, tmp_path)
     assert record["metrics"]["landmark_error"] is None and "landmark_error" not in record["ratios"]
     assert "no UV map" in record["detail"] and (tmp_path / "sheet.png").is_file()
+    # Nothing measured a frame's badness: no frame is called worst, and the record says what is missing.
+    assert record["worst_frames"] == [] and record["worst_by"] is None
+    assert not any(entry["worst"] for entry in record["sampled"])
+    assert {"landmark_error", "bad_frame_share", "jitter"} <= set(record["unmeasured"])
+    assert "--landmarks" in record["unmeasured"]["landmark_error"]
+
+
+def test_without_landmarks_the_fit_residual_picks_the_worst_frames(clip, model, tmp_path):
+    bare = RenderModel(replace(model.head, landmarks5=None), None, model.detail_decoder, "deca")
+    n = len(load_clip(clip))
+    residual = np.full(n, 2.0, np.float32)
+    residual[n // 3] = 40.0  # one frame the fit could not follow
+    residual[0] = -1.0  # one Face Mesh did not measure
+    record = render_clip(clip, bare, FAST, tmp_path, residual_px=residual)
+    assert record["worst_by"] == "fit residual" and n // 3 in record["worst_frames"]
+    assert 0 not in record["worst_frames"]
 
 
 def test_track_arrays_give_detection_score_and_bridged_share(clip, model, tmp_path):

@@ -20,6 +20,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     me.add_argument("--checkpoint", required=True, help="DECA's deca_model.tar (yours; vtfset never ships it)")
     me.add_argument("--flame", required=True, help="FLAME's generic_model.pkl (yours; vtfset never ships it)")
     me.add_argument("--out", required=True, help="pack folder to create (must not exist or be empty)")
+    me.add_argument("--landmarks", default=None,
+                    help="DECA's landmark_embedding.npy (yours): QA's landmark figures measure with its 68 points "
+                         "(without it, with a Face Mesh embedding from `vtfset models embed-mesh`, or not at all)")
     me.set_defaults(fn=cmd_models_export_deca)
     mt = models.add_parser("train-standin", help="render the stand-in head and train the bundled stand-in encoder")
     mt.add_argument("--seed", type=int, default=None, help="renders and training seed (default: the shipped one)")
@@ -62,18 +65,22 @@ def cmd_models_export_deca(args: argparse.Namespace) -> int:
 
     say(f"exporting {args.checkpoint} and {args.flame} to a deca pack (two ResNet-50s: seconds to a minute)")
     try:
-        report = export_deca(Path(args.checkpoint), Path(args.flame), Path(args.out))
+        report = export_deca(Path(args.checkpoint), Path(args.flame), Path(args.out),
+                             Path(args.landmarks) if args.landmarks else None)
     except DecaExportError as e:
         raise CliError(str(e)) from None
     differences = report["max_abs_difference"]
     say(f"loaded E_flame, E_detail and D_detail strictly from {args.checkpoint}"
          + (f" (ignored entries: {', '.join(report['checkpoint']['ignored_entries'])})"
             if report["checkpoint"]["ignored_entries"] else ""))
-    say(f"validated the FLAME model {args.flame}")
+    say(f"validated the FLAME model {args.flame}" + (f" and its landmark file {args.landmarks}" if args.landmarks else ""))
     say(f"ONNX Runtime vs torch, max abs difference: encoder {differences['encoder']:.2g}, "
          f"detail decoder {differences['detail_decoder']:.2g} (allowed {report['tolerance']:g})")
     for role, path in report["files"].items():
         say(f"  {role}: {path}")
+    if not args.landmarks:
+        say("no --landmarks: QA's landmark error, bad-frame share and jitter stay unmeasured until the pack has "
+            f"DECA's landmark file or a Face Mesh embedding (vtfset models embed-mesh --pack {report['out']})")
     say(f"wrote the deca pack {report['out']} in {report['seconds']:.0f} s; use it with\n"
          f"  vtfset run --pipeline pipelines/vtfset.toml --manifest M --workdir W --pack {report['out']}\n"
          f"(or in a recipe: [encode] pack = \"{Path(report['out']).resolve()}\")")

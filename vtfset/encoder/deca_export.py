@@ -49,6 +49,7 @@ TOLERANCE = 1e-4  # max abs difference allowed between ONNX Runtime and torch
 CHECK_BATCH = 2  # differs from the export's batch of 1, so the check also proves the batch is dynamic
 ENCODER_FILE = "deca_encoder.onnx"
 DETAIL_DECODER_FILE = "deca_detail_decoder.onnx"
+LANDMARKS_FILE = "landmark_embedding.npy"  # DECA's own name for it, whatever the user's copy is called
 REPORT_FILE = "export_report.json"
 _TORCH_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C  # the first value of torch's legacy save format
 _WEIGHTS_ONLY_REFUSAL = "Weights only load failed"  # how torch.load starts the message
@@ -58,12 +59,14 @@ class DecaExportError(ValueError):
     """A checkpoint, FLAME file or output folder that the exporter refuses; the message says why."""
 
 
-def export_deca(checkpoint: Path, flame: Path, out: Path) -> dict:
-    """Export DECA's checkpoint and FLAME's model into a `deca` pack at out; returns a report."""
+def export_deca(checkpoint: Path, flame: Path, out: Path, landmarks: Path | None = None) -> dict:
+    """Export DECA's checkpoint and FLAME's model (and DECA's landmark_embedding.npy, when given)
+    into a `deca` pack at out; returns a report."""
     started = time.perf_counter()
     checkpoint, flame, out = Path(checkpoint), Path(flame), Path(out)
-    for path, what in ((checkpoint, "DECA checkpoint"), (flame, "FLAME model")):
-        if not path.is_file():
+    landmarks = None if landmarks is None else Path(landmarks)
+    for path, what in ((checkpoint, "DECA checkpoint"), (flame, "FLAME model"), (landmarks, "DECA landmark file")):
+        if path is not None and not path.is_file():
             raise DecaExportError(f"{path}: no such file (the {what})")
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise DecaExportError(f"{out}: already exists and is not an empty folder; choose a new --out or remove it")
@@ -73,7 +76,7 @@ def export_deca(checkpoint: Path, flame: Path, out: Path) -> dict:
     for key in CHECKPOINT_KEYS:
         load_strictly(networks[key], state_dicts[key], checkpoint, key)
     try:
-        load_flame(flame)
+        load_flame(flame, landmarks)
     except (HeadModelError, UnsafePickleError) as error:
         raise DecaExportError(str(error)) from None
 
@@ -90,11 +93,16 @@ def export_deca(checkpoint: Path, flame: Path, out: Path) -> dict:
                                       f"(allowed {TOLERANCE:g}); no pack was written")
         shutil.copyfile(flame, staging / flame.name)
         files = {"encoder": ENCODER_FILE, "detail_decoder": DETAIL_DECODER_FILE, "head": flame.name}
+        if landmarks is not None:
+            shutil.copyfile(landmarks, staging / LANDMARKS_FILE)
+            files["landmarks"] = LANDMARKS_FILE
         report = {
             "exporter_version": EXPORTER_VERSION,
             "checkpoint": {"path": str(checkpoint.resolve()), "sha256": sha256_of(checkpoint),
                            "ignored_entries": ignored_entries},
             "flame": {"path": str(flame.resolve()), "sha256": sha256_of(flame)},
+            "landmarks": None if landmarks is None else {"path": str(landmarks.resolve()),
+                                                         "sha256": sha256_of(landmarks)},
             "onnx_opset": OPSET,
             "torch_version": torch.__version__,
             "onnxruntime_version": ort.__version__,

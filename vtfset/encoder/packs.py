@@ -10,6 +10,7 @@
     [files.head]                # the head model: the stand-in asset (.npz) or FLAME's generic_model.pkl
     [files.encoder_int8]        # optional: the encoder quantised to int8 (`vtfset models quantize`)
     [files.mesh_embedding]      # optional: where Face Mesh's points sit on the head (`vtfset models embed-mesh`)
+    [files.landmarks]           # optional, deca: DECA's landmark_embedding.npy (`export-deca --landmarks`)
     [framing]                   # how faces were cropped for the encoder's training (DECA's when absent)
     box_scale = 1.25
     centre_shift = 0.12
@@ -28,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 KINDS = ("standin", "deca")
-ROLES = ("encoder", "encoder_int8", "detail_decoder", "head", "mesh_embedding")
+ROLES = ("encoder", "encoder_int8", "detail_decoder", "head", "landmarks", "mesh_embedding")
 REQUIRED_ROLES = ("encoder", "detail_decoder", "head")
 BUNDLED = {"standin": Path(__file__).resolve().parent.parent / "assets"}
 # DECA's bbox mode: its released encoder was trained on faces framed this way.

@@ -17,8 +17,9 @@ from .config import FitConfig
 from .embedding import EmbeddingError, derive_embedding, read_embedding, write_embedding
 
 MESH_EMBEDDING = "mesh_embedding"  # the model pack's role of the embedding file
+LANDMARKS = "landmarks"  # the role of DECA's landmark_embedding.npy (68 iBUG points on FLAME)
 
-__all__ = ["MESH_EMBEDDING", "EmbeddingError", "FitConfig", "derive_embedding", "fit_clip", "pack_head",
+__all__ = ["LANDMARKS", "MESH_EMBEDDING", "EmbeddingError", "FitConfig", "derive_embedding", "fit_clip", "pack_head",
            "read_embedding", "write_embedding"]
 
 
@@ -31,11 +32,20 @@ def fit_clip(*args, **kwargs):
 
 
 def pack_head(pack) -> HeadModel:
-    """The pack's head model (the stand-in asset, or FLAME's pickle), with the pack's Face Mesh
-    embedding as its `landmarks_mesh` when the pack has one."""
-    from vtfset.heads import load_flame, load_standin
+    """The pack's head model (the stand-in asset, or FLAME's pickle with DECA's 68-point landmark
+    file when the pack has one), with the pack's Face Mesh embedding as its `landmarks_mesh`.
 
-    head = load_standin(pack.path("head")).head if pack.kind == "standin" else load_flame(pack.path("head"))
+    A head without five points of its own (FLAME without DECA's landmark file) takes them from the
+    Face Mesh embedding, so QA's landmark figures are measured with any pack that has either."""
+    from vtfset.heads import load_flame, load_standin
+    from vtfset.heads.layout import MESH_FIVE_POINT_GROUPS
+
+    if pack.kind == "standin":
+        head = load_standin(pack.path("head")).head
+    else:
+        head = load_flame(pack.path("head"), pack.path(LANDMARKS) if LANDMARKS in pack.files else None)
     if MESH_EMBEDDING in pack.files:
-        head = dataclasses.replace(head, landmarks_mesh=read_embedding(pack.path(MESH_EMBEDDING), head.faces))
+        mesh = read_embedding(pack.path(MESH_EMBEDDING), head.faces)
+        five = head.landmarks5 if head.landmarks5 is not None else mesh.grouped_by_id(MESH_FIVE_POINT_GROUPS)
+        head = dataclasses.replace(head, landmarks_mesh=mesh, landmarks5=five)
     return head

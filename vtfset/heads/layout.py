@@ -51,3 +51,16 @@ IBUG68_FIVE_POINT_GROUPS = (
     (48,),
     (54,),
 )
+# The same five points in MediaPipe Face Mesh's numbering: eye centres are the mean of each eye's
+# 16-point contour (its FACEMESH_RIGHT_EYE / FACEMESH_LEFT_EYE sets) and the mouth corners are the
+# lip contour's ends. The nose is point 4, just above Face Mesh's tip (1): RetinaFace's nose point
+# sits there (on 21 real clips QA's landmark error is 0.031 with 4 against 0.042 with 1, and 0.029
+# against 0.041 on 12 held-out ones). For a head whose Face Mesh embedding is known but whose 68
+# points are not (FLAME without DECA's landmark file), QA measures with these.
+MESH_FIVE_POINT_GROUPS = (
+    (33, 7, 163, 144, 145, 153, 154, 155, 133, 173, 157, 158, 159, 160, 161, 246),
+    (263, 249, 390, 373, 374, 380, 381, 382, 362, 398, 384, 385, 386, 387, 388, 466),
+    (4,),
+    (61,),
+    (291,),
+)

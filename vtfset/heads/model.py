@@ -81,6 +81,14 @@ class LandmarkEmbedding:
             weights[row, : flat_index.size] = self.weights[members].ravel() / len(members)
         return LandmarkEmbedding(vertex_index=index, weights=weights)
 
+    def grouped_by_id(self, groups: Sequence[Sequence[int]]) -> LandmarkEmbedding | None:
+        """`averaged` with groups of the detector's point numbers (`point_ids`), each group using
+        the members this embedding holds; None when a group has none of them."""
+        ids = self.point_ids if self.point_ids is not None else np.arange(len(self))
+        row_of = {int(point): row for row, point in enumerate(np.asarray(ids).tolist())}
+        rows = [[row_of[p] for p in group if p in row_of] for group in groups]
+        return self.averaged(rows) if all(rows) else None
+
     def __len__(self) -> int:
         return len(self.vertex_index)
 

@@ -173,10 +173,27 @@ def clip_metrics(arrays: ClipArrays, head: HeadModel, crop_size: int, thresholds
     if have_landmarks:
         badness = np.maximum(error / thresholds.landmark_error_frame, per_frame["jitter_smoothed"] / thresholds.jitter)
     else:
-        badness = np.zeros(n)
+        badness = np.full(n, np.nan)
     per_frame["badness"] = badness
     per_frame["face_size"] = size
     return {"clip": clip, "frames": per_frame}
+
+
+LANDMARK_METRICS = ("landmark_error", "bad_frame_share", "jitter")
+
+
+def unmeasured(metrics: dict, head: HeadModel) -> dict[str, str]:
+    """Each flagging metric that has no value, and why: what a reviewer needs to know to read a
+    sheet whose figures are partly blank."""
+    why = {}
+    if head.landmarks5 is None:
+        reason = (f"the head ({head.name}) has no landmarks: give export-deca --landmarks (DECA's "
+                  "landmark_embedding.npy), or add a Face Mesh embedding with vtfset models embed-mesh")
+        why.update({name: reason for name in LANDMARK_METRICS if metrics.get(name) is None})
+    for name in ("detection_score", "interpolated_share"):
+        if metrics.get(name) is None:
+            why[name] = "no tracker arrays for the clip"
+    return why
 
 
 def flags(metrics: dict[str, float | None], thresholds: FlagThresholds) -> tuple[list[str], dict[str, float], float]:
@@ -208,13 +225,14 @@ def flags(metrics: dict[str, float | None], thresholds: FlagThresholds) -> tuple
 
 def choose_frames(badness: np.ndarray, sample: int, worst: int, min_gap: int) -> tuple[list[int], list[int]]:
     """Evenly spaced frames, and the worst frames by badness (none of them an evenly spaced one, and
-    at least min_gap apart from each other, so one bad moment shows once); both sorted."""
+    at least min_gap apart from each other, so one bad moment shows once); both sorted. A frame
+    whose badness is NaN (unmeasured) is never called worst."""
     n = len(badness)
     even = sorted({int(round(x)) for x in np.linspace(0, n - 1, min(sample, n))}) if sample > 0 else []
     chosen: list[int] = []
     for index in (int(i) for i in np.argsort(-badness, kind="stable")):
         if len(chosen) >= worst:
             break
-        if index not in even and all(abs(index - c) >= min_gap for c in chosen):
+        if np.isfinite(badness[index]) and index not in even and all(abs(index - c) >= min_gap for c in chosen):
             chosen.append(index)
     return even, sorted(chosen)

@@ -29,7 +29,7 @@ from vtfset.media.encode import VideoWriter
 
 from .config import RenderConfig, image_extension
 from .inputs import ClipArrays, ClipFiles, ClipInputError, load_clip
-from .metrics import THRESHOLD_NAMES, choose_frames, clip_metrics, crop_view, flags
+from .metrics import THRESHOLD_NAMES, choose_frames, clip_metrics, crop_view, flags, unmeasured
 from .panels import PanelRenderer, RenderModel
 from .plot import audio_envelope, trajectory_plot
 from .sheet import Tile, contact_sheet, write_exr, write_image
@@ -120,6 +120,8 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
     measured = clip_metrics(arrays, model.head, crop_size, config.thresholds)
     metrics, per_frame = measured["clip"], measured["frames"]
     raised, ratios, suspicion = flags(metrics, config.thresholds)
+    missing = unmeasured(metrics, model.head)
+    worst_by = _worst_by(per_frame, metrics, residual_px)
     fps = _fps(arrays)
     even, worst = choose_frames(per_frame["badness"], config.sample_frames, config.worst_frames,
                                 max(1, round(config.worst_min_gap_s * fps)))
@@ -137,7 +139,7 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
     subject = f"  subject {files.subject}" if files.subject else ""
     subtitle = (f"{len(arrays)} frames, {len(arrays) / fps:.1f} s{subject}   suspicion {suspicion:.2f}   "
                 f"flags: {', '.join(list(raised) + [f for f in other_flags if f not in raised]) or 'none'}\n"
-                + _summary(metrics))
+                + _summary(metrics) + _missing_note(missing, worst_by))
     ext = image_extension(config.image_format)
     sheet = contact_sheet(f"{files.clip_id}   crop | overlay | detail", subtitle, sampled.tiles,
                           config.sheet_panel_px, config.sheet_columns)
@@ -147,7 +149,8 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
     result = _round({
         "clip": files.clip_id, "subject": files.subject, "frames": len(arrays), "fps": fps,
         "metrics": metrics, "flags": raised, "ratios": ratios, "suspicion": suspicion,
-        "sampled": sampled.entries, "even_frames": even, "worst_frames": worst,
+        "sampled": sampled.entries, "even_frames": even, "worst_frames": worst, "worst_by": worst_by,
+        "unmeasured": missing,
         "detail": _detail_note(model, renderer),
         "sheet": f"{SHEET}.{ext}", "plot": PLOT, "video": VIDEO if config.full_video else None,
         "files": sorted(sampled.written + [f"{SHEET}.{ext}", PLOT, METRICS]), "renders": sampled.renders,
@@ -224,6 +227,31 @@ def _fps(arrays: ClipArrays) -> float:
 
 def _finite(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
+
+
+def _worst_by(per_frame: dict[str, np.ndarray], metrics: dict, residual_px: np.ndarray | None) -> str | None:
+    """What ranks the frames for the WORST picks, setting per_frame["badness"]: the landmark error
+    and shake against their thresholds; without landmarks, the fit's residual (pixels); else
+    nothing, and no frame is called worst."""
+    if metrics.get("landmark_error") is not None:
+        return "landmarks"
+    if residual_px is not None and np.any(residual_px >= 0):
+        per_frame["badness"] = np.where(residual_px >= 0, residual_px, np.nan).astype(np.float64)
+        return "fit residual"
+    return None
+
+
+def _missing_note(missing: dict[str, str], worst_by: str | None) -> str:
+    """The sheet's lines on what it cannot show: a blank figure must not read as a clean one."""
+    by_reason: dict[str, list[str]] = {}
+    for name, reason in missing.items():
+        by_reason.setdefault(reason, []).append(name.replace("_", " "))
+    lines = [f"not measured: {', '.join(names)} ({reason})" for reason, names in by_reason.items()]
+    if worst_by is None:
+        lines.append("no WORST frames: nothing measured how bad a frame is")
+    elif worst_by != "landmarks":
+        lines.append(f"WORST frames by the {worst_by}")
+    return "".join(f"\n{line}" for line in lines)
 
 
 def _summary(metrics: dict) -> str:

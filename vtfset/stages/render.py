@@ -26,7 +26,7 @@ from ..qa.upstream import upstream_flags, upstream_metrics
 from ..runner import DIR, Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage
 from . import track
 
-VERSION = "6"  # 6: the picture checks (blur, frozen, shake, second face); 5: the fit's residual and flags; 2: sync and encoder agreement in the record; 3: no wall time in qa.json; 4: their flags on the sheet
+VERSION = "7"  # 7: the figures left unmeasured and what ranked the WORST frames (none when nothing did); 6: the picture checks (blur, frozen, shake, second face); 5: the fit's residual and flags; 2: sync and encoder agreement in the record; 3: no wall time in qa.json; 4: their flags on the sheet
 OUTPUTS = {
     "sheet": File(f"{SHEET}.png", "image/png", required=False),
     "sheet_jpeg": File(f"{SHEET}.jpg", "image/jpeg", required=False),  # render.image_format = "jpeg"
