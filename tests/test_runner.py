@@ -253,3 +253,32 @@ def test_an_executor_that_implements_the_base_class_runs_a_recipe_to_the_same_by
     assert tree(tmp_path / "mine") == tree(tmp_path / "local")
     with pytest.raises(TypeError):  # an executor without run() is refused when it is made, not mid-run
         type("NoRun", (Executor,), {"workers": 1})()
+
+
+def test_the_overall_line_estimates_streamed_items_and_the_time_left():
+    """Two videos, their clips streaming into a per-clip stage: after one video gave 3 clips, the
+    per-clip stage expects 3 more; the ETA is the work left at each stage's pace over the workers."""
+    import io
+
+    from vtfset.runner.execute import Outcome
+    from vtfset.runner.progress import RunProgress
+
+    out = io.StringIO()
+    progress = RunProgress({"probe": (2, 0), "crop": (0, 0)}, out, upstream={"crop": ["probe"]}, workers=2)
+    progress.PLAIN_EVERY_S = 0.0
+    assert progress.overall()["eta_s"] is None  # nothing has finished: no pace to go by
+    progress.update(Outcome("probe", "v1", True, seconds=1.0))
+    for clip in ("a", "b", "c"):
+        progress.grow("crop")
+    assert progress.estimated_total("crop") == 6
+    progress.update(Outcome("crop", "v1-a", True, seconds=4.0, frames=100))
+    o = progress.overall()
+    assert (o["done"], o["planned"], o["frames"], o["frames_planned"]) == (2, 8, 100, 600)
+    assert o["eta_s"] == pytest.approx((1 * 1.0 + 5 * 4.0) / 2)
+    progress.update(Outcome("probe", "v2", False, seconds=1.0, reason="undecodable", message="v2.mp4: bad"))
+    assert progress.estimated_total("crop") == 3  # the failed video brings no clips
+    for clip in ("v1-b", "v1-c"):
+        progress.update(Outcome("crop", clip, True, seconds=4.0, frames=100))
+    assert progress.overall()["eta_s"] == 0
+    lines = [line for line in out.getvalue().splitlines() if line.startswith("[overall]")]
+    assert lines[-1].startswith("[overall] 5/5 items, 300/300 frames") and lines[-1].endswith("eta 0s")

@@ -228,6 +228,27 @@ def test_tiny_training_reduces_both_losses(run):
         *(f"transformer-epoch-{e:04d}.pt" for e in range(1, 9)), *(f"vqvae-epoch-{e:04d}.pt" for e in range(1, 9))]
 
 
+def test_checkpoints_every_few_epochs_and_resumes_from_the_last_one(samples, tmp_path):
+    config = tiny(epochs=3)
+    config = dataclasses.replace(config, vqvae_optim=dataclasses.replace(config.vqvae_optim, checkpoint_every=2),
+                                 transformer_optim=dataclasses.replace(config.transformer_optim, checkpoint_every=2))
+    whole = train(samples, config, tmp_path / "whole", log=lambda line: None)
+    assert sorted(p.name for p in (tmp_path / "whole" / "checkpoints").iterdir()) == [
+        "transformer-epoch-0002.pt", "transformer-epoch-0003.pt", "vqvae-epoch-0002.pt", "vqvae-epoch-0003.pt"]
+
+    def stop_in_the_third_transformer_epoch(stage, epoch, step):
+        if (stage, epoch) == ("transformer", 2):
+            raise Killed
+
+    with pytest.raises(Killed):
+        train(samples, config, tmp_path / "broken", log=lambda line: None, on_step=stop_in_the_third_transformer_epoch)
+    lines = []
+    resumed = train(samples, config, tmp_path / "broken", log=lines.append)
+    assert any("resuming after epoch 2" in line for line in lines)
+    a, b = checkpoint.load(whole)["model"], checkpoint.load(resumed)["model"]
+    assert all(torch.equal(a[key], b[key]) for key in a)
+
+
 class Killed(Exception):
     pass
 
@@ -375,6 +396,12 @@ def test_configs_presets_ablations_and_toml(tmp_path):
     path.write_text("[vqvae]\nlayerz = 3\n")
     with pytest.raises(TrainerError, match="unknown key 'layerz'"):
         load_config(path)
+    for setting, words in (("learning_rate = nan", "learning_rate = nan: expected a positive number"),
+                           ("checkpoint_every = 0", "checkpoint_every = 0: expected at least 1"),
+                           ("epochs = 0", "epochs = 0: expected at least 1")):
+        path.write_text(f"[transformer_optim]\n{setting}\n")
+        with pytest.raises(TrainerError, match=f"transformer_optim.{words}"):
+            load_config(path)
     repo = Path(__file__).resolve().parent.parent / "pipelines"
     # The shipped trainer recipes are the presets they name, key for key.
     for name, same_as in (("train-tiny", "tiny"), ("train-paper", "paper"), ("train-tiny-wo-dis", "tiny-wo-dis"),

@@ -48,7 +48,10 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
-DEMO_TRAIN_EPOCHS = 8  # a brief run: the demo shows the trainer working, docs/trainer.md measures it
+# Enough that the animation opens and closes the mouth (jaw 1.4-6.4 degrees against the clip's own
+# 0.1-8.5; 8 + 8 epochs kept it at 1.8-2.6) in about 16 s on 2 cores; docs/trainer.md measures more.
+DEMO_TRAIN_EPOCHS = 80
+DEMO_CHECKPOINT_EVERY = 20  # the tiny model's epoch is quicker than its checkpoint
 
 
 def _demo_trainer(workdir: Path, dataset: Path) -> None:
@@ -59,8 +62,10 @@ def _demo_trainer(workdir: Path, dataset: Path) -> None:
 
     tiny = load_config("tiny")
     config = dataclasses.replace(
-        tiny, vqvae_optim=dataclasses.replace(tiny.vqvae_optim, epochs=DEMO_TRAIN_EPOCHS),
-        transformer_optim=dataclasses.replace(tiny.transformer_optim, epochs=DEMO_TRAIN_EPOCHS))
+        tiny, vqvae_optim=dataclasses.replace(tiny.vqvae_optim, epochs=DEMO_TRAIN_EPOCHS,
+                                              checkpoint_every=DEMO_CHECKPOINT_EVERY),
+        transformer_optim=dataclasses.replace(tiny.transformer_optim, epochs=DEMO_TRAIN_EPOCHS,
+                                              checkpoint_every=DEMO_CHECKPOINT_EVERY))
     run = workdir / "train" / "tiny"
     say(f"training the tiny VividTalker model for {DEMO_TRAIN_EPOCHS} + {DEMO_TRAIN_EPOCHS} epochs on {dataset}")
     lines: list[str] = []
@@ -73,4 +78,7 @@ def _demo_trainer(workdir: Path, dataset: Path) -> None:
     video, motion = animate(run, audio, workdir / "train" / f"animate-{test_clip}.mp4")
     with np.load(motion) as z:
         jaw = jaw_degrees(z["pose"])
-    say(f"animated the test utterance {test_clip}: {video} (jaw opening {jaw.min():.1f}-{jaw.max():.1f} degrees)")
+    with np.load(finished(workdir, "smooth")[test_clip].path("coefficients")) as z:
+        own = jaw_degrees(z["pose"])
+    say(f"animated the test utterance {test_clip}: {video} (jaw opening {jaw.min():.1f}-{jaw.max():.1f} degrees; "
+        f"the clip's own motion: {own.min():.1f}-{own.max():.1f})")

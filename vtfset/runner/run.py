@@ -120,7 +120,9 @@ def _run_segment(segment: list[Stage], planner: Planner, prepared: dict[str, dic
         todo = [p for p in plan.items if p.state in (PENDING, FAILED)]
         counts_now[stage.name] = (len(todo), plan.count(DONE))
         initial.extend(task_of(stage, p) for p in todo)
-    progress = RunProgress(counts_now, stream)
+    names = {s.name for s in segment}
+    progress = RunProgress(counts_now, stream, upstream={s.name: [u for u in s.after if u in names] for s in segment},
+                           workers=executor.workers)
     by_name = {s.name: s for s in segment}
     downstream = {s.name: [d for d in segment if s.name in d.after] for s in segment}
 

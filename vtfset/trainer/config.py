@@ -7,6 +7,8 @@ dataclasses, and any key left out keeps the default of the preset named by `base
 
 from __future__ import annotations
 
+import math
+
 import tomllib
 from dataclasses import asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
@@ -69,6 +71,10 @@ class OptimConfig:
     lr_gamma: float = 0.5
     weight_decay: float = 0.0
     grad_clip: float = 1.0
+    # A checkpoint after every this many epochs (and after the last): an interrupted run resumes
+    # from the latest. A small model's epoch can take less time than saving it, so a run of many
+    # short epochs checkpoints less often.
+    checkpoint_every: int = 1
 
 
 @dataclass(frozen=True)
@@ -95,6 +101,19 @@ class TrainConfig:
             raise TrainerError(f"config {self.name!r}: model must be 'window' or 'frame', got {self.model!r}")
         if self.window < 1 or self.frame_context < 1:
             raise TrainerError(f"config {self.name!r}: window and frame_context must be positive")
+        for section in ("vqvae_optim", "transformer_optim"):
+            optim = getattr(self, section)
+            for key, value, ok, expected in (
+                    ("epochs", optim.epochs, optim.epochs >= 1, "at least 1"),
+                    ("batch_size", optim.batch_size, optim.batch_size >= 1, "at least 1"),
+                    ("learning_rate", optim.learning_rate, 0 < optim.learning_rate < math.inf, "a positive number"),
+                    ("lr_step_epochs", optim.lr_step_epochs, optim.lr_step_epochs >= 0, "0 (off) or more"),
+                    ("lr_gamma", optim.lr_gamma, 0 < optim.lr_gamma <= 1, "in (0, 1]"),
+                    ("weight_decay", optim.weight_decay, 0 <= optim.weight_decay < math.inf, "0 or more"),
+                    ("grad_clip", optim.grad_clip, 0 < optim.grad_clip < math.inf, "a positive number"),
+                    ("checkpoint_every", optim.checkpoint_every, optim.checkpoint_every >= 1, "at least 1")):
+                if not ok:  # also refuses NaN, which compares false with everything
+                    raise TrainerError(f"config {self.name!r}: {section}.{key} = {value!r}: expected {expected}")
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

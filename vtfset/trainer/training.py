@@ -1,6 +1,6 @@
 """Training: stage `vqvae` (the motion VQ-VAEs), then stage `transformer` (the predictors, with the
-VQ-VAEs frozen). Every epoch ends with a checkpoint; a run that was interrupted resumes from the
-last one and reaches the same final weights as an uninterrupted run, because every epoch starts by
+VQ-VAEs frozen). Every `checkpoint_every` epochs (each, by default) and the last end with a
+checkpoint; a run that was interrupted resumes from the last one and reaches the same final weights as an uninterrupted run, because every epoch starts by
 reseeding all random streams from (seed, stage, epoch): what happens inside an epoch does not
 depend on whether the process was restarted before it.
 
@@ -152,12 +152,13 @@ def _run_stage(stage: str, model: Talker, prepared: list[tuple[np.ndarray, np.nd
                     record[f"{name}_codes_reset"] = vq.quantizer.reset_dead_codes(last_z[name])
         elapsed = time.perf_counter() - stage_started
         eta = elapsed / steps_done * (total_steps - steps_done) if steps_done else 0.0
-        checkpoint.save(checkpoint.checkpoint_path(run, stage, epoch + 1), {
-            "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
-            "optimizer": optimiser.state_dict(), "stage": stage, "epoch": epoch + 1,
-            # Kept for inspection only: each epoch reseeds from (seed, stage, epoch), so resuming
-            # needs no saved random state.
-            "rng_torch": torch.get_rng_state()})
+        if (epoch + 1) % optim.checkpoint_every == 0 or epoch + 1 == optim.epochs:
+            checkpoint.save(checkpoint.checkpoint_path(run, stage, epoch + 1), {
+                "model": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+                "optimizer": optimiser.state_dict(), "stage": stage, "epoch": epoch + 1,
+                # Kept for inspection only: each epoch reseeds from (seed, stage, epoch), so resuming
+                # needs no saved random state.
+                "rng_torch": torch.get_rng_state()})
         with open(run / "train-log.jsonl", "a") as f:
             f.write(json.dumps(record, sort_keys=True) + "\n")
         log(_progress_line(record, eta))
