@@ -147,6 +147,28 @@ def test_cli_also_writes_the_truth_as_shards(tmp_path, capsys):
     assert len({s["json"]["split"] for s in samples}) == 3  # subject-disjoint: one subject per split
 
 
+def test_cli_pins_subjects_to_splits_and_reports_frames_while_it_renders(tmp_path, capsys, monkeypatch):
+    from vtfset.dataset.reader import iter_samples
+    from vtfset.synth import corpus
+
+    monkeypatch.setattr(corpus, "FRAMES_EVERY_S", 0.0)
+    out, shards = tmp_path / "corpus", tmp_path / "truth-shards"
+    # Two subjects could not fill three splits by ratio; pinned, with val left out, they fill two.
+    assert main(["synth", "--out", str(out), "--subjects", "2", "--utterances", "1", "--size", "128x96",
+                 "--seconds", "0.3", "0.3", "--split", "0.5", "0", "0.5", "--pin", "synth-s001=test",
+                 "--pin", "synth-s002=train", "--truth-shards", str(shards)]) == 0
+    printed = capsys.readouterr().out
+    assert "synth-s001-u01: 5/9 frames" in printed
+    assert {v.subject_id: v.split for v in load_manifest(out / "manifest.csv")} == {"synth-s001": "test",
+                                                                                   "synth-s002": "train"}
+    assert {s["json"]["subject"]: s["json"]["split"] for s in iter_samples(shards)} == {
+        "synth-s001": "test", "synth-s002": "train"}
+    for bad in (["--pin", "synth-s009=test"], ["--pin", "synth-s001=dev"],
+                ["--pin", "synth-s001=test", "--pin", "synth-s001=val"]):
+        assert main(["synth", "--out", str(tmp_path / "other"), "--subjects", "2", *bad]) == 2
+        assert "--pin" in capsys.readouterr().err and not (tmp_path / "other").exists()
+
+
 def test_mouth_shapes_follow_the_speech_sounds():
     """The viseme model: lip components follow the audio (open vowels part the lips, p/b/m press
     them together), and the expression the speech does not drive moves far less than the mouth."""

@@ -24,6 +24,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                         "a new or empty folder")
     y.add_argument("--split", type=float, nargs=3, default=(0.8, 0.1, 0.1), metavar=("TRAIN", "VAL", "TEST"),
                    help="the truth shards' split shares (subject-disjoint; a 0 leaves that split out)")
+    y.add_argument("--pin", action="append", default=[], metavar="SUBJECT=SPLIT",
+                   help="put a subject (synth-s001, ...) in a split: the manifest's split column, which the "
+                        "pipeline's split stage and the truth shards keep; repeatable")
     y.set_defaults(fn=cmd_synth)
 
 
@@ -36,14 +39,16 @@ def cmd_synth(args: argparse.Namespace) -> int:
         raise CliError(f"--size {args.size!r}: expected WIDTHxHEIGHT, e.g. 640x360") from None
     if args.subjects < 1 or args.utterances < 1 or not 0 < args.seconds[0] <= args.seconds[1]:
         raise CliError("--subjects and --utterances must be at least 1 and --seconds MIN MAX positive, MIN <= MAX")
+    pins = _pins(args.pin, args.subjects)
     config = CorpusConfig(subjects=args.subjects, utterances=args.utterances, fps=args.fps, size=(width, height),
-                          seed=args.seed, seconds=tuple(args.seconds))
+                          seed=args.seed, seconds=tuple(args.seconds), pins=pins)
     ratios = dict(zip(("train", "val", "test"), args.split))
     if args.truth_shards:
-        _check_truth_shards(Path(args.truth_shards), args.subjects, ratios, args.seed)
+        _check_truth_shards(Path(args.truth_shards), args.subjects, ratios, args.seed, pins)
     started = time.perf_counter()
     try:
-        manifest = write_corpus(args.out, config, progress=lambda vid, seconds: say(f"{vid}: {seconds:.1f} s"))
+        manifest = write_corpus(args.out, config, progress=lambda vid, seconds: say(f"{vid}: {seconds:.1f} s"),
+                                frames=lambda vid, done, total: say(f"{vid}: {done}/{total} frames"))
     except ValueError as e:
         raise CliError(str(e)) from None
     say(f"wrote {args.subjects * args.utterances} video(s) in {time.perf_counter() - started:.1f} s: "
@@ -57,15 +62,37 @@ def cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _check_truth_shards(folder: Path, subjects: int, ratios: dict[str, float], seed: int) -> None:
+def _pins(given: list[str], subjects: int) -> dict[str, str]:
+    """--pin SUBJECT=SPLIT arguments as {subject: split}, refused in one line before any rendering."""
+    from ..manifest import SPLITS
+    from ..synth.corpus import CorpusConfig, subject_ids
+
+    known = subject_ids(CorpusConfig(subjects=subjects))
+    pins: dict[str, str] = {}
+    for text in given:
+        subject, _, split = text.partition("=")
+        if subject not in known or split not in SPLITS:
+            raise CliError(f"--pin {text!r}: expected SUBJECT=SPLIT with SUBJECT one of {known[0]} .. {known[-1]} "
+                           f"and SPLIT one of {', '.join(SPLITS)}")
+        if pins.get(subject, split) != split:
+            raise CliError(f"--pin: subject {subject} pinned to both {pins[subject]} and {split}")
+        pins[subject] = split
+    return pins
+
+
+def _check_truth_shards(folder: Path, subjects: int, ratios: dict[str, float], seed: int,
+                        pins: dict[str, str]) -> None:
     """Before any video is rendered: the truth shards' folder is new or empty (stale shards of an
     older corpus would be read beside the new ones), and the subjects can fill every split."""
     from ..dataset.split import SplitError, SubjectInfo, assign_splits
+    from ..synth.corpus import CorpusConfig, subject_ids
 
     if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
         raise CliError(f"--truth-shards {folder}: exists and is not an empty folder; choose a new one (its old "
                        "shards would be read beside the new)")
     try:
-        assign_splits({f"s{i}": SubjectInfo(1, 1.0) for i in range(subjects)}, ratios, seed, "subjects")
+        assign_splits({s: SubjectInfo(1, 1.0, pins.get(s)) for s in subject_ids(CorpusConfig(subjects=subjects))},
+                      ratios, seed, "subjects")
     except SplitError as e:
-        raise CliError(f"--truth-shards with --subjects {subjects}: {e} (or give --split TRAIN VAL TEST)") from None
+        raise CliError(f"--truth-shards with --subjects {subjects}: {e} (or give --split TRAIN VAL TEST, "
+                       "or --pin SUBJECT=SPLIT)") from None
