@@ -24,7 +24,8 @@ pytestmark = pytest.mark.slow
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+                 "--disable-component-update", "--disable-sync", "--no-first-run",
+                 "--autoplay-policy=no-user-gesture-required"]  # play() from the test, as a click would
 CLIPS = ("vid-a-000", "vid-b-000", "vid-c-000")
 
 
@@ -40,6 +41,9 @@ def workspace(tmp_path_factory):
     for k, clip in enumerate(CLIPS[1:], 1):
         index.append({**index[0], "clip": clip, "subject": f"s{k + 1}", "suspicion": 2.0 - k,
                       "flags": ["landmark_error"] if k == 1 else []})
+    # A clip rendered without the overlay video: the page plays its crop with its sound instead.
+    index[1] = {k: v for k, v in index[1].items() if k != "video"}
+    index[1].update(crop_video="fixture/crop.mp4", audio="fixture/audio.wav")
     outside = tmp_path_factory.mktemp("outside") / "secret.png"
     outside.write_bytes(b"not for the reviewer")
     (root / "render" / "escape.png").symlink_to(outside)
@@ -226,6 +230,38 @@ def test_on_a_phone_every_control_fits_and_the_overlay_video_plays_with_sound(se
             shot = Path(os.environ.get("VTFSET_REVIEW_PHONE_SCREENSHOT", tmp_path / "review-phone.png"))
             page.screenshot(path=str(shot), full_page=True)
             assert shot.stat().st_size > 10_000
+        finally:
+            browser.close()
+
+
+def test_without_an_overlay_video_the_crop_plays_with_the_clips_sound_in_step(server):
+    from playwright import sync_api
+
+    srv, _ = server
+    url = f"http://127.0.0.1:{srv.server_address[1]}/#clip={CLIPS[1]}"
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.goto(url)
+            page.wait_for_selector(f'#clip-list li[data-clip="{CLIPS[1]}"].current')
+            sync_api.expect(page.locator("#player")).to_be_visible()
+            assert page.evaluate("document.getElementById('player').src").endswith("/files/fixture/crop.mp4")
+            assert page.evaluate("document.getElementById('sound').src").endswith("/files/fixture/audio.wav")
+            assert "with the clip's sound" in page.locator("#player-caption").inner_text()
+            page.wait_for_function("document.getElementById('player').readyState >= 1", timeout=20_000)
+            page.evaluate("document.getElementById('player').play()")
+            page.wait_for_function("!document.getElementById('sound').paused", timeout=20_000)
+            page.evaluate("document.getElementById('player').pause()")
+            page.wait_for_function("document.getElementById('sound').paused", timeout=5_000)
+            page.evaluate("""() => new Promise((done) => { const v = document.getElementById('player');
+                             v.addEventListener('seeked', done, { once: true }); v.currentTime = 0.1; })""")
+            drift = page.evaluate("Math.abs(document.getElementById('sound').currentTime - 0.1)")
+            assert drift < 0.06, drift  # a seek moves the sound too
+            # The overlay clip plays its own (sound-carrying) video, with no second track beside it.
+            page.locator(f'#clip-list li[data-clip="{CLIPS[0]}"]').click()
+            page.wait_for_selector(f'#clip-list li[data-clip="{CLIPS[0]}"].current')
+            assert page.evaluate("document.getElementById('sound').getAttribute('src')") is None
         finally:
             browser.close()
 

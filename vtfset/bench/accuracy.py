@@ -36,7 +36,7 @@ from ..smoothing import SmoothConfig
 from ..stages import finished, finished_outputs
 from ..synth.corpus import CorpusConfig, write_corpus
 from ..synth.truth import load_truth, rebox_camera
-from .common import BENCH_CORPUS, machine, run_workspace
+from .common import BENCH_CORPUS, machine, run_workspace, step
 
 
 def clip_errors(arrays: dict[str, np.ndarray], truth: dict[str, np.ndarray], frame_index: np.ndarray,
@@ -132,6 +132,7 @@ def bench_accuracy(folder: Path, corpus_config: CorpusConfig = BENCH_CORPUS) -> 
 
     corpus = folder / "corpus"
     if not (corpus / "manifest.csv").is_file():
+        step(f"writing the synthetic corpus {corpus}")
         write_corpus(corpus, corpus_config)
     videos = load_manifest(corpus / "manifest.csv")
     work = folder / "work"
@@ -140,6 +141,7 @@ def bench_accuracy(folder: Path, corpus_config: CorpusConfig = BENCH_CORPUS) -> 
 
     def run(config: PipelineConfig, smoothed: str, raw: str | None = None) -> None:
         """Run the pipeline (only stages whose config changed rerun) and score it; `raw` scores encode."""
+        step(f"variant: {smoothed}")
         run_workspace(config, videos, work, cores())
         if raw is not None:
             results[raw] = workspace_errors(work, corpus, "encode")

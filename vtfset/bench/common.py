@@ -7,6 +7,7 @@ import os
 import platform
 import shutil
 import statistics
+import sys
 import time
 from pathlib import Path
 
@@ -37,10 +38,23 @@ def machine() -> str:
     return f"{cpu} ({int8}), {cores()} cores, Python {platform.python_version()}"
 
 
-def median_rate(repeats: int, body) -> float:
-    """Median frames/s of `body(frames)` over repeats."""
+_STARTED: list[float] = []
+
+
+def step(text: str) -> None:
+    """A progress line on stderr (stdout keeps the figures, and --json stays parseable): a bench
+    runs for minutes, and a silent one looks hung."""
+    if not _STARTED:
+        _STARTED.append(time.perf_counter())
+    print(f"bench [{time.perf_counter() - _STARTED[0]:5.0f} s] {text}", file=sys.stderr, flush=True)
+
+
+def median_rate(repeats: int, body, label: str | None = None) -> float:
+    """Median frames/s of `body(frames)` over repeats (each announced when `label` names it)."""
     rates = []
-    for _ in range(repeats):
+    for r in range(repeats):
+        if label:
+            step(f"timing {label}, repeat {r + 1}/{repeats}")
         t0 = time.perf_counter()
         n = body()
         rates.append(n / (time.perf_counter() - t0))
@@ -75,6 +89,7 @@ def bench_video(folder: Path, seconds: int) -> Path:
     if seconds > 60:
         return long_copy(bench_video(folder, 60), path, seconds // 60)
     if not path.is_file():
+        step(f"writing the {seconds} s test video {path.name}")
         write_video(path, AstronautVideo(seconds=seconds, size=(1280, 720), seed=7))
     return path
 
@@ -97,13 +112,14 @@ def bare_encoder_rates(encoder, batches: tuple[int, ...], repeats: int, frames: 
                 encoder(x)
             return steps * b
 
-        rates[b] = median_rate(repeats, bare)
+        rates[b] = median_rate(repeats, bare, f"the bare encoder at batch {b}")
     return rates
 
 
 def run_workspace(config: PipelineConfig, videos: list[Video], workdir: Path, workers: int,
                   until: str | None = None) -> float:
     """Run the recipe's stages (up to `until`) into `workdir`, quietly; returns the wall seconds."""
+    step(f"running {len(videos)} video(s) through the recipe{f' up to {until}' if until else ''} into {workdir}")
     with open(os.devnull, "w") as quiet:
         t0 = time.perf_counter()
         run_recipe(recipe_stages(config), config, videos, workdir, workers, until=until, stream=quiet)

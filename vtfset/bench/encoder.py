@@ -18,7 +18,7 @@ from ..manifest import Video
 from ..runner import Budget, ConfigView, Item, Result, cores
 from ..stages import encode, finished, finished_outputs
 from ..synth.astronaut import AstronautVideo, write_video
-from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_media
+from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_media, step
 
 
 def _encode_figures(name: str, model: Path, crop: Result, folder: Path, repeats: int,
@@ -49,7 +49,8 @@ def _encode_figures(name: str, model: Path, crop: Result, folder: Path, repeats:
             n += 1
         return n
 
-    stage_fps, naive_fps = median_rate(repeats, stage), median_rate(repeats, naive)
+    stage_fps, naive_fps = median_rate(repeats, stage, f"the encode stage ({name})"), median_rate(
+        repeats, naive, f"one frame at a time ({name})")
     return {"limit_fps_by_batch": {str(k): round(v, 1) for k, v in limit.items()}, "best_batch": best,
             "limit_fps": round(limit[best], 1), "stage_fps": round(stage_fps, 1), "naive_fps": round(naive_fps, 1),
             "stage_over_limit": round(stage_fps / limit[best], 3), "threads": threads}
@@ -80,11 +81,13 @@ def bench_encoder(folder: Path, repeats: int = 3, deca_sized: bool = True) -> di
     if deca_sized:
         deca = folder / "deca_sized_random.onnx"
         if not deca.is_file():
+            step("exporting a DECA-sized encoder with random weights")
             export_random_deca_encoder(deca)
         models["deca_sized"] = deca
     result = {"machine": machine(), "clip_frames": crop.result["frames"], "repeats": repeats, "models": {}}
     for name, model in models.items():
         fp32 = _encode_figures(f"{name}-fp32", model, crop, folder, repeats)
+        step(f"quantising the {name} encoder to int8")
         int8_path = quantize_pack(encoder_pack(folder, f"{name}-quantise", model),
                                   finished_outputs(work, "crop", "video"), frames=64)
         int8 = _encode_figures(f"{name}-int8", int8_path, crop, folder, repeats,

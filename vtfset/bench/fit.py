@@ -28,7 +28,7 @@ from ..pose import euler_degrees, jaw_degrees
 from ..recipes import load_recipe
 from ..runner import cores
 from ..stages import finished
-from .common import BENCH_CORPUS, machine, run_workspace
+from .common import BENCH_CORPUS, machine, run_workspace, step
 
 CONTRACT = ("shape", "tex", "exp", "pose", "cam", "light", "detail")
 
@@ -45,6 +45,7 @@ def bench_fit(folder: Path, corpus: Path | None = None, repeats: int = 3) -> dic
     if corpus is None:
         corpus = folder / "corpus"
         if not (corpus / "manifest.csv").is_file():
+            step(f"writing the synthetic corpus {corpus}")
             write_corpus(corpus, BENCH_CORPUS)
     videos = load_manifest(corpus / "manifest.csv")
     config = load_recipe("demo")
@@ -54,7 +55,8 @@ def bench_fit(folder: Path, corpus: Path | None = None, repeats: int = 3) -> dic
     fit_config = config.fit
     encoded, meshes = finished(work, "encode"), finished(work, "mesh")
     clips, seconds, frames = [], [], 0
-    for clip, result in sorted(encoded.items()):
+    for n, (clip, result) in enumerate(sorted(encoded.items()), 1):
+        step(f"timing the fit on {clip} ({n}/{len(encoded)})")
         with np.load(result.path("coefficients")) as z:
             raw = {k: z[k] for k in CONTRACT}
             transform = z["crop224_from_crop"]

@@ -17,7 +17,7 @@ from ..media.decode import frames_at_rate, to_rgb, video_origin
 from ..media.encode import VideoWriter
 from ..media.warp import warp as warp_frame
 from ..runner import cores
-from .common import bench_video, machine, median_rate, run_media
+from .common import bench_video, machine, median_rate, run_media, step
 
 
 def _parts(video: Path, repeats: int) -> dict:
@@ -85,7 +85,9 @@ def bench_media(folder: Path, repeats: int = 3, long_seconds: int = 600, short_s
         e2e.append(res["frames"] / res["seconds"])
         res = run_media(short, folder / f"work1-{r}", 1)
         e2e_one.append(res["frames"] / res["seconds"])
+    step("timing the media parts alone")
     parts = _parts(short, repeats)
+    step("measuring peak memory on the short and the long video")
     mem_short = _peak_memory_mb(short, folder / "mem-short")
     mem_long = _peak_memory_mb(long, folder / "mem-long")
     return {

@@ -28,7 +28,7 @@ from ..runner import cores, last_run_stats
 from ..stages import finished, finished_outputs, recipe_stages
 from ..synth.astronaut import AstronautVideo, write_video
 from ..workspace import Workspace
-from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_workspace
+from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_workspace, step
 
 PAPER_HOURS = 20.8  # 3D-VTFSET: 2.25 M frames at 30 fps
 ENCODERS = ("standin", "deca-sized")
@@ -115,6 +115,7 @@ def bench_pipeline(folder: Path, encoder: str = "standin", precision: str = "fp3
     stats = {s.name: last_run_stats(Workspace(work), s.name) for s in recipe_stages(config)}
     stats = {name: figures for name, figures in stats.items() if figures}
 
+    step("timing the bare limits: encoder, decode, detection")
     limit_fps, best_batch = bare_encoder_fps(pack_model(pack, precision), repeats, half=precision == "fp16")
     e2e_fps = frames / wall
     return {

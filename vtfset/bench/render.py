@@ -21,6 +21,7 @@ from ..qa.inputs import load_clip
 from ..qa.metrics import crop_view
 from ..qa.panels import PanelRenderer, RenderModel
 from ..qa.render import render_clip
+from .common import step
 
 
 def bench_render(model: RenderModel | None = None, size: int = 512, repeats: int = 16, clip_seconds: float = 4.0,
@@ -38,6 +39,7 @@ def bench_render(model: RenderModel | None = None, size: int = 512, repeats: int
         crop = np.zeros((size, size, 3), dtype=np.uint8)
         sm = arrays.smoothed
         timings = {"overlay": [], "detail": []}
+        step(f"timing {repeats} overlay and detail renders at {size} px")
         with PanelRenderer(model, config.detail_subdivisions) as renderer:
             for k in range(repeats + 1):
                 f = k % len(arrays)
@@ -52,6 +54,7 @@ def bench_render(model: RenderModel | None = None, size: int = 512, repeats: int
                 if k:  # the first frame pays for the GL context
                     timings["overlay"].append(t1 - t0)
                     timings["detail"].append(t2 - t1)
+        step(f"rendering a {clip_seconds:g} s clip's QA outputs")
         t0 = time.perf_counter()
         record = render_clip(files, model, config, Path(tmp) / "out", crop_size=size)
         clip_s = time.perf_counter() - t0

@@ -66,7 +66,7 @@ def cmd_models_export_deca(args: argparse.Namespace) -> int:
     say(f"exporting {args.checkpoint} and {args.flame} to a deca pack (two ResNet-50s: seconds to a minute)")
     try:
         report = export_deca(Path(args.checkpoint), Path(args.flame), Path(args.out),
-                             Path(args.landmarks) if args.landmarks else None)
+                             Path(args.landmarks) if args.landmarks else None, log=lambda line: say(f"  {line}"))
     except DecaExportError as e:
         raise CliError(str(e)) from None
     differences = report["max_abs_difference"]

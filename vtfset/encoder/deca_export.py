@@ -25,7 +25,7 @@ import tempfile
 import time
 import warnings
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -59,9 +59,10 @@ class DecaExportError(ValueError):
     """A checkpoint, FLAME file or output folder that the exporter refuses; the message says why."""
 
 
-def export_deca(checkpoint: Path, flame: Path, out: Path, landmarks: Path | None = None) -> dict:
+def export_deca(checkpoint: Path, flame: Path, out: Path, landmarks: Path | None = None,
+                log: Callable[[str], None] = lambda line: None) -> dict:
     """Export DECA's checkpoint and FLAME's model (and DECA's landmark_embedding.npy, when given)
-    into a `deca` pack at out; returns a report."""
+    into a `deca` pack at out; returns a report. `log` hears each step as it starts."""
     started = time.perf_counter()
     checkpoint, flame, out = Path(checkpoint), Path(flame), Path(out)
     landmarks = None if landmarks is None else Path(landmarks)
@@ -71,6 +72,7 @@ def export_deca(checkpoint: Path, flame: Path, out: Path, landmarks: Path | None
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise DecaExportError(f"{out}: already exists and is not an empty folder; choose a new --out or remove it")
 
+    log(f"reading {checkpoint}")
     state_dicts, ignored_entries = load_checkpoint(checkpoint)
     networks = build_deca()
     for key in CHECKPOINT_KEYS:
@@ -83,8 +85,11 @@ def export_deca(checkpoint: Path, flame: Path, out: Path, landmarks: Path | None
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.partial-"))
     try:
+        log("exporting the encoder (E_flame + E_detail) to ONNX")
         export_encoder(networks, staging / ENCODER_FILE)
+        log("exporting the detail decoder (D_detail) to ONNX")
         export_detail_decoder(networks["D_detail"], staging / DETAIL_DECODER_FILE)
+        log("checking ONNX Runtime against torch")
         differences = {"encoder": encoder_difference(networks, staging / ENCODER_FILE),
                        "detail_decoder": detail_decoder_difference(networks["D_detail"], staging / DETAIL_DECODER_FILE)}
         for role, difference in differences.items():

@@ -46,11 +46,13 @@ STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
                 "/static/app.js": ("app.js", "text/javascript; charset=utf-8"),
                 "/static/style.css": ("style.css", "text/css; charset=utf-8")}
 CONTENT_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".mp4": "video/mp4",
-                 ".json": "application/json", ".exr": "image/x-exr"}
+                 ".wav": "audio/wav", ".json": "application/json", ".exr": "image/x-exr"}
 MAX_BODY = 16 * 1024  # a decision is a few hundred bytes; a note at most a few KB
 DEFAULT_PORT = 8765
 WILDCARD_HOSTS = ("0.0.0.0", "::", "")
-INDEX_PATH_KEYS = ("sheet", "plot", "video")
+# "video": the overlay video (with sound); without one, "crop_video" and "audio": the crop and the
+# clip's sound, which the page plays together so a reviewer can still check lip sync.
+INDEX_PATH_KEYS = ("sheet", "plot", "video", "crop_video", "audio")
 SECURITY_HEADERS = {
     "Content-Security-Policy": "default-src 'self'; img-src 'self'; style-src 'self'; script-src 'self'; "
                                "frame-ancestors 'none'; base-uri 'none'; form-action 'none'",

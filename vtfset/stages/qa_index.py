@@ -18,10 +18,16 @@ def clips_index(workdir: str) -> list[dict]:
         raise NoRenderRecords(f"{workdir}: no finished render records; run the pipeline through the render stage "
                               f"first (vtfset run ... --until render)")
     far = far_clips(r.result for r in finished(workdir, "identity").values())
+    crops = finished(workdir, "crop")
+    root = Path(workdir).resolve()
     index = []
     for clip, result in sorted(renders.items()):
-        entry = clip_entry(clip, result.result, str(result.dir.relative_to(Path(workdir).resolve())),
-                           result.result.get("subject"))
+        entry = clip_entry(clip, result.result, str(result.dir.relative_to(root)), result.result.get("subject"))
+        if "video" not in entry and clip in crops:  # no overlay video: the crop and its sound instead
+            entry["crop_video"] = str(crops[clip].path("video").relative_to(root))
+            audio = crops[clip].path("audio")
+            if audio.is_file():
+                entry["audio"] = str(audio.relative_to(root))
         entry["flags"] = clip_flags(entry.get("flags", []), clip in far)  # the subject's other clips disagree
         index.append(entry)
     return index

@@ -18,6 +18,17 @@ function fileUrl(relative) {
   return "/files/" + relative.split("/").map(encodeURIComponent).join("/");
 }
 
+// The crop video and the separate sound track move together: the video's controls drive both.
+function keepSoundInStep() {
+  const player = $("player"), sound = $("sound");
+  const follow = () => { if (sound.src && Math.abs(sound.currentTime - player.currentTime) > 0.05) sound.currentTime = player.currentTime; };
+  player.addEventListener("play", () => { if (sound.src) { follow(); sound.play().catch(() => {}); } });
+  player.addEventListener("pause", () => sound.pause());
+  player.addEventListener("seeked", follow);
+  player.addEventListener("ratechange", () => { sound.playbackRate = player.playbackRate; });
+  player.addEventListener("volumechange", () => { sound.volume = player.volume; sound.muted = player.muted; });
+}
+
 async function load() {
   const response = await fetch("/api/clips", { cache: "no-store" });
   const data = await response.json();
@@ -101,10 +112,18 @@ function renderCurrent() {
     const img = $(key);
     if (c && c[key]) img.src = fileUrl(c[key]); else img.removeAttribute("src");
   }
-  const player = $("player");
+  const player = $("player"), sound = $("sound");
   player.pause();
-  $("player-box").hidden = !(c && c.video);
-  if (c && c.video) player.src = fileUrl(c.video); else player.removeAttribute("src");
+  sound.pause();
+  const video = c && (c.video || c.crop_video);
+  $("player-box").hidden = !video;
+  if (video) player.src = fileUrl(video); else player.removeAttribute("src");
+  // Without an overlay video the crop plays with the clip's sound beside it, kept in step.
+  if (video && !c.video && c.audio) sound.src = fileUrl(c.audio); else sound.removeAttribute("src");
+  $("player-caption").textContent = c && c.video
+    ? "overlay video, with the clip's sound: check the lips against the speech"
+    : (c && c.audio ? "the crop, with the clip's sound (no overlay video: render.full_video = false): check the lips against the speech"
+                    : "the crop (no sound, no overlay video)");
   const frames = (c && c.frames) || [];
   $("frames").replaceChildren(...frames.map((f, i) => el("a", { href: fileUrl(f), target: "_blank", rel: "noopener", text: `${i + 1}` })));
   $("frames-box").hidden = frames.length === 0;
@@ -168,5 +187,6 @@ document.addEventListener("DOMContentLoaded", () => {
   $("save-note").addEventListener("click", saveNote);
   for (const id of ["filter-flag", "filter-subject", "filter-status"]) $(id).addEventListener("change", renderList);
   document.addEventListener("keydown", onKey);
+  keepSoundInStep();
   load();
 });
