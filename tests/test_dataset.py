@@ -147,6 +147,27 @@ def test_a_manifest_with_too_few_subjects_is_refused_before_any_media_work(tmp_p
     assert "subject alice" in capsys.readouterr().err
 
 
+
+def test_a_run_the_workspace_disk_cannot_hold_is_refused_before_any_media_work(tmp_path, capsys, astronaut_videos):
+    import shutil
+
+    from vtfset.cli import main
+    from vtfset.manifest import Video, write_manifest_csv
+    from vtfset.recipes import recipe_path
+
+    rows = [Video(name, str(astronaut_videos[0]), name) for name in ("a", "b", "c")]
+    write_manifest_csv(tmp_path / "m.csv", rows)
+    free_mb = shutil.disk_usage(tmp_path).free / 1e6
+    recipe = tmp_path / "big.toml"  # as if each video wrote more than the disk has
+    recipe.write_text(recipe_path("demo").read_text().replace(
+        "[probe]\n", f"[probe]\nworkspace_mb_per_video = {min(free_mb, 1e6):.0f}\n", 1))
+    work = tmp_path / "work"
+    assert main(["run", "--pipeline", str(recipe), "--manifest", str(tmp_path / "m.csv"), "--workdir", str(work)]) == 2
+    err = capsys.readouterr().err
+    assert "3 new video(s)" in err and "GB free" in err and "--workdir on a larger disk" in err, err
+    assert not list(work.glob("probe/*/record.json")), "no video may be probed before the refusal"
+
+
 # --- sample encoding -------------------------------------------------------------------------------
 
 def test_flac_and_npz_bytes_reproduce_and_round_trip(tmp_path):

@@ -50,7 +50,7 @@ def _prepare_all(stages: list[Stage], config: Any, ws: Workspace, videos: list[V
     for stage in stages:
         try:
             if stage.check is not None:
-                stage.check(ConfigView(config, stage.sections), videos)
+                stage.check(ConfigView(config, stage.sections), videos, ws.root)
             prepared[stage.name] = prepare(stage, config, ws)
             store_prepared(stage, prepared[stage.name], ws)
         except StageRefused as e:

@@ -189,10 +189,11 @@ class Stage:
     # item's fingerprint, except under FACTS: {item id: fact}, each item's own input from the
     # workspace (a reviewer's decision), which reaches that item alone as item.data[FACT].
     prepare: Callable[[ConfigView, Path], dict] | None = None
-    # Called once with the manifest's videos, before any item of any stage runs: it refuses
-    # (StageRefused) what the manifest alone shows the stage cannot do, so that no media work is
-    # spent first (the split stage: fewer subjects than splits).
-    check: Callable[[ConfigView, list], None] | None = None
+    # Called once with the manifest's videos and the workspace folder, before any item of any stage
+    # runs: it refuses (StageRefused) what the manifest alone shows the run cannot do, so that no
+    # media work is spent first (the split stage: fewer subjects than splits; the probe stage: too
+    # little free disk for what the run will write).
+    check: Callable[[ConfigView, list, Path], None] | None = None
     # The stage's own config section, named after the stage: a frozen dataclass of
     # `vtfset.settings.setting` fields, joined into the recipe's PipelineConfig (and its docs table).
     # Such a stage reads it as config.<name>; it is part of its fingerprint like any declared section.

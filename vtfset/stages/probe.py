@@ -9,6 +9,7 @@ codecs. A file that cannot be read as a video fails with a reason instead of cra
 
 from __future__ import annotations
 
+import shutil
 from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
@@ -16,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..lazy import lazy_module
-from ..runner import Budget, ConfigView, Item, ItemError, Result, Stage
+from ..runner import Budget, ConfigView, Item, ItemError, Result, Stage, StageRefused
 from ..settings import setting
 
 av = lazy_module("av")
@@ -28,6 +29,15 @@ class ProbeConfig:
         True, "demux every video packet to count frames and measure the real frame rate "
               "(finds variable frame rate sources; costs one pass over the file without decoding)")
     decode_check: bool = setting(True, "decode the first video frame, so an undecodable stream fails here")
+    # What a run writes into its workspace (render.full_video off), measured on the 21 real
+    # calibration clips (0.46 MB/s to smooth, 9.1 MB per clip rendered; the 12 held-out: 0.42 and
+    # 9.1) and the demo's shard and stats stages (0.2 MB/s): the disk check's estimate. They never
+    # change a result, so (as `speed` keys) they stay out of the fingerprint.
+    workspace_mb_per_second: float = setting(0.65, "workspace megabytes a run writes per second of source video "
+                                                   "(for the free-space check; 0 turns the check off)",
+                                             min=0.0, max=1e6, speed=True)
+    workspace_mb_per_video: float = setting(11.0, "workspace megabytes a run writes per video besides that (its "
+                                                  "clips' QA sheets and frames)", min=0.0, max=1e6, speed=True)
 
 
 VERSION = "1"
@@ -110,4 +120,34 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     return probe_file(item.video.path, config.probe.scan_packets, config.probe.decode_check)
 
 
-STAGE = Stage(name="probe", version=VERSION, run=run, settings=ProbeConfig)
+def check(config: ConfigView, videos: list, root: Path) -> None:
+    """Refuse, before any media work, a run whose workspace disk cannot hold what it will write:
+    the new videos' durations (their containers' headers; a file that does not open counts as
+    nothing here and fails in the probe) at the measured megabytes per second and per video."""
+    cfg = config.probe
+    if cfg.workspace_mb_per_second == 0 and cfg.workspace_mb_per_video == 0:
+        return
+    probed = {p.parent.name for p in (root / "probe").glob("*/record.json")}
+    new = [v for v in videos if v.video_id not in probed]
+    if not new:
+        return
+    seconds = sum(_header_seconds(v.path) for v in new)
+    needed = (seconds * cfg.workspace_mb_per_second + len(new) * cfg.workspace_mb_per_video) * 1e6
+    root.mkdir(parents=True, exist_ok=True)
+    free = shutil.disk_usage(root).free
+    if needed > free:
+        raise StageRefused(f"probe: {root}: the run's {len(new)} new video(s) ({seconds / 3600:.2f} h) need about "
+                           f"{needed / 1e9:.1f} GB of workspace ({cfg.workspace_mb_per_second:g} MB per second and "
+                           f"{cfg.workspace_mb_per_video:g} MB per video), and its disk has {free / 1e9:.1f} GB free; "
+                           "free space or choose a --workdir on a larger disk")
+
+
+def _header_seconds(path: str) -> float:
+    try:
+        with av.open(str(path)) as container:
+            return max(container.duration or 0, 0) / 1e6  # microseconds, as FFmpeg stores it
+    except Exception:  # noqa: BLE001 - unreadable files fail in the probe itself, with their reason
+        return 0.0
+
+
+STAGE = Stage(name="probe", version=VERSION, run=run, settings=ProbeConfig, check=check)

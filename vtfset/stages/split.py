@@ -31,7 +31,7 @@ def _pinned(clips: list[Item], subject: str) -> str | None:
     return next(iter(pins), None)
 
 
-def check(config: ConfigView, videos: list) -> None:
+def check(config: ConfigView, videos: list, root: Path) -> None:
     """Refuse before any media work a split the manifest's subjects cannot fill (every split with a
     positive ratio needs a subject of its own) or a subject pinned to two splits. Which subjects
     yield clips is known only later; this refuses only what no video's outcome could change."""
