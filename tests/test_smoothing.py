@@ -1,6 +1,7 @@
 """The paper's weighted window: rotations averaged as rotations, no window across a clip's edge,
 causal by default, zero-lag when centred, identity as a per-clip constant."""
 
+import os
 import shutil
 
 import numpy as np
@@ -178,3 +179,27 @@ def test_smooth_runs_on_the_encoded_clips_and_reruns_alone(cropped, tmp_path):
     rerun = {e["stage"] for e in again.events() if e["event"] == "start" and e["run"] == again.record("smooth", clip)["run"]}
     assert rerun == {"smooth"}
     assert abs(again.record("smooth", clip)["result"]["lag_frames"]) < 1e-9
+
+
+def test_the_same_bytes_whatever_the_blas_thread_count():
+    """Ray's workers run one BLAS thread, the local ones two: the smoothed bytes (and so the shards'
+    checksums) must not depend on it. A matrix product did (about 1e-9 on some clip lengths)."""
+    import subprocess
+    import sys
+
+    script = ("import hashlib, numpy as np\n"
+              "from vtfset.smoothing import smooth_rotations, smooth_vectors, window\n"
+              "rng = np.random.default_rng(0)\n"
+              "o, w = window([-3, -2, -1, 0], [0.1, 0.2, 0.3, 0.4], False)\n"
+              "h = hashlib.sha256()\n"
+              "for n in (60, 90, 128, 333, 512):\n"
+              "    for d in (3, 100, 184):\n"
+              "        h.update(smooth_vectors(rng.normal(size=(n, d)).astype(np.float32), o, w).tobytes())\n"
+              "    h.update(smooth_rotations(rng.normal(0, 0.3, (n, 3)).astype(np.float32), o, w).tobytes())\n"
+              "print(h.hexdigest())\n")
+    digests = set()
+    for threads in ("1", "2"):
+        env = {**os.environ, "OPENBLAS_NUM_THREADS": threads, "OMP_NUM_THREADS": threads, "MKL_NUM_THREADS": threads}
+        digests.add(subprocess.run([sys.executable, "-c", script], env=env, capture_output=True, text=True,
+                                   check=True).stdout)
+    assert len(digests) == 1

@@ -91,21 +91,29 @@ def lag_frames(offsets: np.ndarray, weights: np.ndarray) -> float:
     return float(-(offsets * weights).sum() / weights.sum())
 
 
-def _window_weights(n: int, offsets: np.ndarray, weights: np.ndarray) -> np.ndarray:
-    """n x n matrix W with W[t, s] the normalised weight of frame s in the average for frame t."""
-    w = np.zeros((n, n))
-    t = np.arange(n)
-    for o, wt in zip(offsets, weights):
-        s = t + o
-        inside = (s >= 0) & (s < n)
-        w[t[inside], s[inside]] += wt
-    sums = w.sum(axis=1, keepdims=True)
-    return w / np.where(sums > 0, sums, 1)
+def _window_mean(x: np.ndarray, offsets: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """out[t] = sum_k w_k x[t + o_k] / sum_k w_k over the offsets that land inside the clip.
+
+    Sums shifted copies in the window's order, element by element, rather than multiplying by an
+    n x n weight matrix: BLAS splits a matrix product differently with its thread count, which
+    made the bytes differ between executors (Ray's one-thread workers against two-thread local
+    ones, about 1e-9); element-wise sums in a fixed order give the same bytes everywhere."""
+    n = len(x)
+    total = np.zeros(x.shape, dtype=np.float64)
+    norm = np.zeros(n, dtype=np.float64)
+    for o, wt in zip(offsets.tolist(), weights.tolist()):
+        first, last = max(0, -o), min(n, n - o)  # frames t whose t + o is inside
+        if first >= last:
+            continue
+        total[first:last] += wt * x[first + o:last + o]
+        norm[first:last] += wt
+    shape = (n,) + (1,) * (x.ndim - 1)
+    return total / np.where(norm > 0, norm, 1).reshape(shape)
 
 
 def smooth_vectors(x: np.ndarray, offsets: np.ndarray, weights: np.ndarray) -> np.ndarray:
     """Weighted sliding average of N x D values, clipped at the clip's edges."""
-    return (_window_weights(len(x), offsets, weights) @ x.astype(np.float64)).astype(x.dtype)
+    return _window_mean(x.astype(np.float64), offsets, weights).astype(x.dtype)
 
 
 def smooth_rotations(rotvecs: np.ndarray, offsets: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -113,10 +121,9 @@ def smooth_rotations(rotvecs: np.ndarray, offsets: np.ndarray, weights: np.ndarr
     n = len(rotvecs)
     if n == 0:
         return rotvecs
-    w = _window_weights(n, offsets, weights)
     from scipy.spatial.transform import Rotation  # scipy loads with the first clip, not with vtfset
     q = Rotation.from_rotvec(rotvecs.astype(np.float64)).as_quat()
-    m = np.einsum("ts,si,sj->tij", w, q, q)  # one 4x4 per frame
+    m = _window_mean(q[:, :, None] * q[:, None, :], offsets, weights)  # one 4x4 per frame
     _, vectors = np.linalg.eigh(m)
     mean = Rotation.from_quat(vectors[:, :, -1]).as_rotvec()
     # An axis-angle rotation has a second spelling, angle - 2 pi about the same axis; keep whichever
