@@ -396,11 +396,21 @@ def test_configs_presets_ablations_and_toml(tmp_path):
     path.write_text("[vqvae]\nlayerz = 3\n")
     with pytest.raises(TrainerError, match="unknown key 'layerz'"):
         load_config(path)
-    for setting, words in (("learning_rate = nan", "learning_rate = nan: expected a positive number"),
-                           ("checkpoint_every = 0", "checkpoint_every = 0: expected at least 1"),
-                           ("epochs = 0", "epochs = 0: expected at least 1")):
-        path.write_text(f"[transformer_optim]\n{setting}\n")
-        with pytest.raises(TrainerError, match=f"transformer_optim.{words}"):
+    for text, words in (("[transformer_optim]\nlearning_rate = nan", "transformer_optim.learning_rate = nan: "
+                                                                      "expected a positive number"),
+                        ("[transformer_optim]\ncheckpoint_every = 0", "checkpoint_every = 0: expected a whole number"),
+                        ("[vqvae_optim]\nepochs = -3", "vqvae_optim.epochs = -3"),
+                        ("[vqvae_optim]\nbatch_size = 0", "vqvae_optim.batch_size = 0"),
+                        ("[vqvae]\ncodebook_size = 0", "vqvae.codebook_size = 0"),
+                        ("[transformer]\ndropout = 2.0", "transformer.dropout = 2.0: expected in \\[0, 1\\)"),
+                        ("[vqvae]\nheads = 3", "vqvae.heads = 3: expected a divisor of d_model \\(64\\)"),
+                        ("window = 100000", "window = 100000: expected a whole number from 1 to 1024"),
+                        (f"seed = {2**63 + 5}", "seed = "),
+                        ("[features]\nn_mels = 0", "features.n_mels = 0"),
+                        ("[features]\nfps = nan", "features.fps = nan"),
+                        ("[transformer_optim]\ngrad_clip = inf", "grad_clip = inf")):
+        path.write_text(text + "\n")
+        with pytest.raises(TrainerError, match=words):
             load_config(path)
     repo = Path(__file__).resolve().parent.parent / "pipelines"
     # The shipped trainer recipes are the presets they name, key for key.
@@ -447,3 +457,40 @@ def test_ablation_rows_give_the_mean_and_spread_over_seeds():
     assert row["below_mean_min"] == 0.30 and "ba" not in row  # a figure one seed lacks is not averaged
     table = markdown({"rows": {"full": row}, "real": {"diversity": 1.0, "audio_jaw_r": 0.9, "ba": 0.4}})
     assert "| 2 ± 1.4 |" in table and "| 32.0% ± 2.8 |" in table
+
+
+def test_non_finite_data_a_loss_gone_nan_and_a_bad_device_stop_in_one_line(samples, tmp_path):
+    import copy
+
+    bad = copy.deepcopy(samples)
+    victim = next(s for s in bad if s["json"].get("split", "train") == "train")
+    name = "exp"
+    victim["npz"][name] = np.array(victim["npz"][name], dtype=np.float32)
+    victim["npz"][name][5, 0] = np.nan
+    with pytest.raises(TrainerError, match=rf"sample {victim['__key__']}: its motion has 1 non-finite value.*frame 5"):
+        train(bad, tiny(epochs=1), tmp_path / "nan", log=lambda line: None)
+    for device, words in (("bogus", "not a torch device"), ("cuda", "sees no CUDA device"), ("meta", "cpu or cuda")):
+        if device == "cuda" and torch.cuda.is_available():
+            continue
+        with pytest.raises(TrainerError, match=words):
+            train(samples, tiny(epochs=1), tmp_path / device, log=lambda line: None, device=device)
+        assert not (tmp_path / device).exists(), "a refused start leaves no run folder"
+
+
+
+def test_a_loss_gone_non_finite_stops_training_before_the_step(samples, tmp_path, monkeypatch):
+    from vtfset.trainer import training
+
+    real = training._vqvae_loss
+    calls = []
+
+    def diverging(model, batch, config):
+        losses, z = real(model, batch, config)
+        calls.append(1)
+        if len(calls) == 2:
+            losses = {**losses, "pose_rec": losses["pose_rec"] * float("nan")}
+        return losses, z
+
+    monkeypatch.setattr(training, "_vqvae_loss", diverging)
+    with pytest.raises(TrainerError, match=r"vqvae epoch 1 step 2: the loss is nan \(pose_rec nan"):
+        train(samples, tiny(epochs=2), tmp_path / "diverged", log=lambda line: None)

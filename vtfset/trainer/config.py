@@ -101,19 +101,63 @@ class TrainConfig:
             raise TrainerError(f"config {self.name!r}: model must be 'window' or 'frame', got {self.model!r}")
         if self.window < 1 or self.frame_context < 1:
             raise TrainerError(f"config {self.name!r}: window and frame_context must be positive")
+        for key, value, ok, expected in self._ranges():
+            if not ok:  # also refuses NaN, which compares false with everything
+                raise TrainerError(f"config {self.name!r}: {key} = {value!r}: expected {expected}")
+
+    def _ranges(self):
+        """(key, value, whether it is allowed, what is) for every numeric setting: a value outside
+        these would be a traceback (or NaN weights) minutes into training rather than one line."""
+        def positive(section, key, value):
+            return f"{section}{key}", value, 0 < value < math.inf, "a positive number"
+
+        def count(section, key, value, least=1, most=None):
+            ok = isinstance(value, int) and value >= least and (most is None or value <= most)
+            return f"{section}{key}", value, ok, f"a whole number from {least}" + (f" to {most}" if most else " up")
+
+        def share(section, key, value, top=1, closed=False):
+            ok = 0 <= value <= top if closed else 0 <= value < top
+            return f"{section}{key}", value, ok, f"in [0, {top}{']' if closed else ')'}"
+
+        yield count("", "window", self.window, 1, 1024)
+        yield count("", "frame_context", self.frame_context, 1, 1024)
+        yield count("", "seed", self.seed, 0, 2**63 - 1)
+        f = self.features
+        yield count("features.", "sample_rate", f.sample_rate, 1000, 192000)
+        yield positive("features.", "fps", f.fps)
+        yield count("features.", "n_mels", f.n_mels, 1, 512)
+        yield count("features.", "n_fft", f.n_fft, 16, 1 << 16)
+        yield count("features.", "hop_length", f.hop_length, 1, 1 << 16)
+        yield "features.f_max", f.f_max, 0 <= f.f_min < f.f_max <= f.sample_rate / 2, \
+            f"above f_min ({f.f_min}) and at most half the sample rate ({f.sample_rate / 2:g})"
+        yield positive("features.", "log_floor", f.log_floor)
+        for name, net in (("vqvae", self.vqvae), ("transformer", self.transformer)):
+            section = f"{name}."
+            yield count(section, "d_model", net.d_model, 1, 8192)
+            yield count(section, "layers", net.layers, 1, 256)
+            yield count(section, "heads", net.heads, 1, 256)
+            yield (f"{section}heads", net.heads, net.d_model % max(net.heads, 1) == 0,
+                   f"a divisor of d_model ({net.d_model})")
+            yield count(section, "ff_mult", net.ff_mult, 1, 64)
+            yield share(section, "dropout", net.dropout)
+        v = self.vqvae
+        yield count("vqvae.", "codebook_size", v.codebook_size, 2, 1 << 16)
+        yield count("vqvae.", "code_dim", v.code_dim, 1, 8192)
+        yield share("vqvae.", "beta", v.beta, math.inf)
+        yield share("vqvae.", "ema_decay", v.ema_decay)
+        t = self.transformer
+        yield share("transformer.", "coefficient_weight", t.coefficient_weight, math.inf)
+        yield share("transformer.", "latent_weight", t.latent_weight, math.inf)
         for section in ("vqvae_optim", "transformer_optim"):
-            optim = getattr(self, section)
-            for key, value, ok, expected in (
-                    ("epochs", optim.epochs, optim.epochs >= 1, "at least 1"),
-                    ("batch_size", optim.batch_size, optim.batch_size >= 1, "at least 1"),
-                    ("learning_rate", optim.learning_rate, 0 < optim.learning_rate < math.inf, "a positive number"),
-                    ("lr_step_epochs", optim.lr_step_epochs, optim.lr_step_epochs >= 0, "0 (off) or more"),
-                    ("lr_gamma", optim.lr_gamma, 0 < optim.lr_gamma <= 1, "in (0, 1]"),
-                    ("weight_decay", optim.weight_decay, 0 <= optim.weight_decay < math.inf, "0 or more"),
-                    ("grad_clip", optim.grad_clip, 0 < optim.grad_clip < math.inf, "a positive number"),
-                    ("checkpoint_every", optim.checkpoint_every, optim.checkpoint_every >= 1, "at least 1")):
-                if not ok:  # also refuses NaN, which compares false with everything
-                    raise TrainerError(f"config {self.name!r}: {section}.{key} = {value!r}: expected {expected}")
+            o = getattr(self, section)
+            yield count(f"{section}.", "epochs", o.epochs)
+            yield count(f"{section}.", "batch_size", o.batch_size, 1, 1 << 20)
+            yield positive(f"{section}.", "learning_rate", o.learning_rate)
+            yield count(f"{section}.", "lr_step_epochs", o.lr_step_epochs, 0)
+            yield f"{section}.lr_gamma", o.lr_gamma, 0 < o.lr_gamma <= 1, "in (0, 1]"
+            yield share(f"{section}.", "weight_decay", o.weight_decay, math.inf)
+            yield positive(f"{section}.", "grad_clip", o.grad_clip)
+            yield count(f"{section}.", "checkpoint_every", o.checkpoint_every)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

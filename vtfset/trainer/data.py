@@ -94,6 +94,14 @@ def clip_from_sample(sample: dict, features: FeatureConfig) -> Clip:
         raise TrainerError(f"sample {key}: {fps} fps, expected {features.fps}")
     motion = motion_from_npz(sample["npz"], f"sample {key}")
     audio = np.asarray(sample["audio"], np.float32).reshape(-1)
+    # A NaN trains to NaN weights without a word (and exit 0): refuse it here, naming where it is.
+    for what, values in (("motion", motion), ("audio", audio)):
+        bad = ~np.isfinite(values)
+        if bad.any():
+            first = int(np.argwhere(bad)[0][0])
+            raise TrainerError(f"sample {key}: its {what} has {int(bad.sum())} non-finite value(s), the first at "
+                               f"{'frame' if what == 'motion' else 'audio sample'} {first}; the trainer reads only "
+                               "finite data (vtfset shards validate checks the dataset)")
     return Clip(key=key, subject=str(meta.get("subject", key)), split=str(meta.get("split", "train")),
                 motion=motion, audio=audio, mel=log_mel_frames(audio, len(motion), features), head=head_of(meta))
 

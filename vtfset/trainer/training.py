@@ -30,9 +30,22 @@ PROGRESS_EVERY_S = 30.0  # a progress line inside long epochs (the paper config'
 
 
 def pick_device(name: str | None = None) -> torch.device:
-    if name:
-        return torch.device(name)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    """The device named (checked against what this torch build has), else CUDA when present."""
+    if not name:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        device = torch.device(name)
+    except (RuntimeError, ValueError):
+        raise TrainerError(f"--device {name!r}: not a torch device (expected cpu, cuda or cuda:N)") from None
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise TrainerError(f"--device {name}: this torch build sees no CUDA device "
+                               f"(torch {torch.__version__}); use --device cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise TrainerError(f"--device {name}: there are {torch.cuda.device_count()} CUDA device(s)")
+    elif device.type != "cpu":
+        raise TrainerError(f"--device {name}: vtfset trains on cpu or cuda, not {device.type}")
+    return device
 
 
 def train(samples_or_shards: str | Path | Iterable[dict], config: TrainConfig, out_dir: str | Path,
@@ -44,8 +57,8 @@ def train(samples_or_shards: str | Path | Iterable[dict], config: TrainConfig, o
     train). on_step is called after every optimiser step (tests use it to interrupt training).
     """
     run = Path(out_dir)
+    dev = pick_device(device)  # before anything is written: a bad --device leaves no run folder behind
     checkpoint.write_run_config(run, config)
-    dev = pick_device(device)
     clips = load_clips(samples_or_shards, "train", config.features)
     if config.detail_identity_removed:
         clips = without_detail_identity(clips)
@@ -122,6 +135,11 @@ def _run_stage(stage: str, model: Talker, prepared: list[tuple[np.ndarray, np.nd
             with torch.autocast(device.type, dtype=torch.bfloat16, enabled=_amp(device, config)):
                 losses, z_e = (_vqvae_loss if stage == "vqvae" else _transformer_loss)(model, batch, config)
             total = sum(losses.values())
+            if not torch.isfinite(total.detach()):  # a step on it would make every weight NaN
+                raise TrainerError(f"{run}: {stage} epoch {epoch + 1} step {step + 1}: the loss is "
+                                   f"{float(total.detach())} ({', '.join(f'{k} {float(v.detach()):.4g}' for k, v in losses.items())}); "
+                                   "training stopped before the step, the checkpoints so far are intact "
+                                   "(a lower learning rate, or data the shards validate, usually cures it)")
             optimiser.zero_grad(set_to_none=True)
             total.backward()
             if optim.grad_clip:
