@@ -11,6 +11,7 @@ import http.client
 import json
 import os
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -128,6 +129,59 @@ def test_bad_decisions_and_big_bodies_are_refused(server):
     status, body = post(srv, {"clip": CLIPS[0], "verdict": "accept", "note": "fine"})
     assert status == 200 and json.loads(body)["progress"] == {"reviewed": 1, "total": 3}
     assert load_decisions(root / "qa" / "decisions.jsonl")[CLIPS[0]].reviewer == "tester"
+
+
+@pytest.mark.parametrize("body,headers", [
+    ('{"clip": "vid-a-000", "verdict": "reject", "note": "\\ud800"}', {}),  # a lone surrogate
+    ('{"clip": "vid-a-000", "verdict": "reject", "note": ' + "9" * 5000 + "}", {}),  # a 5000-digit integer
+    ("[" * 8000 + "]" * 8000, {}),  # nested deeper than the parser's recursion
+    ('{"clip": "vid-a-000", "verdict": "accept"}', {"Content-Length": "\u0661\u0662"}),  # Arabic-Indic digits
+])
+def test_hostile_requests_get_an_answer_and_the_server_keeps_serving(server, body, headers):
+    srv, _ = server
+    host, port = srv.server_address[:2]
+    conn = http.client.HTTPConnection(host, port, timeout=10)
+    try:
+        data = body.encode("utf-8")
+        conn.putrequest("POST", "/api/decisions")
+        conn.putheader("Content-Type", "application/json")
+        length = headers.get("Content-Length", str(len(data)))
+        conn.putheader("Content-Length", length.encode("utf-8").decode("latin-1"))
+        conn.endheaders(data)
+        response = conn.getresponse()
+        assert 400 <= response.status < 500, (response.status, response.read())
+    finally:
+        conn.close()
+    assert request(srv, "GET", "/api/clips")[0] == 200
+    assert request(srv, "GET", "/api/decisions") == (200, b"{}")  # nothing was saved
+
+
+def test_idle_connections_time_out_and_past_the_cap_are_turned_away(server, monkeypatch):
+    import socket
+
+    from vtfset.qa import server as review
+
+    srv, _ = server
+    host, port = srv.server_address[:2]
+    monkeypatch.setattr(srv.RequestHandlerClass, "timeout", 0.5)
+    idle = socket.create_connection((host, port), timeout=10)  # says nothing
+    idle.settimeout(5)
+    assert idle.recv(1) == b"", "the server closes a connection idle past its timeout"
+    idle.close()
+    monkeypatch.setattr(srv.RequestHandlerClass, "timeout", 30)
+    monkeypatch.setattr(srv, "_slots", threading.BoundedSemaphore(3))
+    held = [socket.create_connection((host, port), timeout=10) for _ in range(3)]
+    try:
+        time.sleep(0.2)  # the three are being served (each waits for its request)
+        extra = socket.create_connection((host, port), timeout=10)
+        assert extra.recv(64).startswith(b"HTTP/1.1 503"), "past the cap: turned away at once"
+        extra.close()
+    finally:
+        for sock in held:
+            sock.close()
+    time.sleep(0.2)
+    assert request(srv, "GET", "/api/clips")[0] == 200
+    assert review.MAX_CONNECTIONS >= 16 and review.IDLE_TIMEOUT_S <= 60
 
 
 def test_a_reviewer_rejects_by_keyboard_notes_and_sees_both_after_reload(server, tmp_path):

@@ -48,6 +48,11 @@ STATIC_FILES = {"/": ("index.html", "text/html; charset=utf-8"),
 CONTENT_TYPES = {".png": "image/png", ".jpg": "image/jpeg", ".jpeg": "image/jpeg", ".mp4": "video/mp4",
                  ".wav": "audio/wav", ".json": "application/json", ".exr": "image/x-exr"}
 MAX_BODY = 16 * 1024  # a decision is a few hundred bytes; a note at most a few KB
+# A reviewer's browser holds a handful of connections; these bound what a slow or hostile client can
+# hold: each connection's socket times out after IDLE_TIMEOUT_S without a byte, and past
+# MAX_CONNECTIONS open at once a new one is answered 503 and closed, so threads cannot pile up.
+IDLE_TIMEOUT_S = 30.0
+MAX_CONNECTIONS = 64
 DEFAULT_PORT = 8765
 WILDCARD_HOSTS = ("0.0.0.0", "::", "")
 # "video": the overlay video (with sound); without one, "crop_video" and "audio": the crop and the
@@ -161,6 +166,22 @@ class ReviewHandler(BaseHTTPRequestHandler):
     server_version = "vtfset-review"
     sys_version = ""
     state: ReviewState  # set on the subclass made by make_server
+    timeout = IDLE_TIMEOUT_S  # StreamRequestHandler puts it on the socket
+
+    def handle_one_request(self) -> None:
+        """One request; whatever goes wrong in a handler becomes a 500 with a one-line reason (and
+        one line on stderr), never a dropped connection and a traceback."""
+        try:
+            super().handle_one_request()
+        except (TimeoutError, ConnectionError):
+            self.close_connection = True
+        except Exception as e:  # noqa: BLE001 - the server keeps serving every other request
+            sys.stderr.write(f"review server: {self.command} {self.path!r}: {type(e).__name__}: {e}\n")
+            self.close_connection = True
+            try:
+                self._error(HTTPStatus.INTERNAL_SERVER_ERROR, f"internal error ({type(e).__name__}); nothing was saved")
+            except OSError:
+                pass
 
     def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 - the base class's name
         if self.server.verbose:  # type: ignore[attr-defined]
@@ -251,7 +272,7 @@ class ReviewHandler(BaseHTTPRequestHandler):
         if urlsplit(self.path).path != "/api/decisions":
             return self._error(HTTPStatus.NOT_FOUND, "not found")
         length = self.headers.get("Content-Length")
-        if length is None or not length.isdigit():
+        if length is None or not (length.isascii() and length.isdigit()):
             return self._error(HTTPStatus.LENGTH_REQUIRED, "a Content-Length is required")
         if int(length) > MAX_BODY:
             self.close_connection = True  # the unread body must not be parsed as the next request
@@ -261,8 +282,9 @@ class ReviewHandler(BaseHTTPRequestHandler):
             return self._error(HTTPStatus.UNSUPPORTED_MEDIA_TYPE, "send the decision as application/json")
         try:
             fields = json.loads(body.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError):
-            return self._error(HTTPStatus.BAD_REQUEST, "the body is not JSON")
+            json.dumps(fields, ensure_ascii=False).encode("utf-8")  # a lone surrogate cannot be written
+        except (UnicodeError, ValueError, RecursionError):  # ValueError: JSON's, and a 5000-digit integer's
+            return self._error(HTTPStatus.BAD_REQUEST, "the body is not JSON text (UTF-8, not nested too deep)")
         if not isinstance(fields, dict) or set(fields) - {"clip", "verdict", "note"}:
             return self._error(HTTPStatus.BAD_REQUEST, "expected an object with clip, verdict and note")
         decision = Decision(clip=fields.get("clip"), verdict=fields.get("verdict"), note=fields.get("note", ""),
@@ -282,6 +304,36 @@ class ReviewServer(ThreadingHTTPServer):
     daemon_threads = True
     verbose = False
     allowed_hosts: set[str] | None
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._slots = threading.BoundedSemaphore(MAX_CONNECTIONS)
+
+    def process_request(self, request, client_address) -> None:
+        if not self._slots.acquire(blocking=False):
+            try:
+                request.sendall(b"HTTP/1.1 503 Service Unavailable\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
+            except OSError:
+                pass
+            self.shutdown_request(request)
+            return
+        try:
+            super().process_request(request, client_address)
+        except BaseException:
+            self._slots.release()
+            raise
+
+    def process_request_thread(self, request, client_address) -> None:
+        try:
+            super().process_request_thread(request, client_address)
+        finally:
+            self._slots.release()
+
+    def handle_error(self, request, client_address) -> None:
+        """One line, not socketserver's traceback: a client that hangs up mid-request is routine."""
+        error = sys.exc_info()[1]
+        if self.verbose or not isinstance(error, (ConnectionError, TimeoutError)):
+            sys.stderr.write(f"review server: {client_address[0]}: {type(error).__name__}: {error}\n")
 
 
 def make_server(workspace_root: str | Path, clips_index: list[dict], host: str = "127.0.0.1",
