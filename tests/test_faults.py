@@ -232,6 +232,9 @@ def test_models_check_refuses_a_batch_below_one(tmp_path, capsys):
     (["bench", "media", "--repeats", "0"], "--repeats 0: expected at least 1"),
     (["qa", "serve", "{tmp}", "--port", "99999"], "--port 99999: expected 0 to 65535"),
     (["models", "train-standin", "--out", "{tmp}"], "exists and is not an empty folder"),
+    (["models", "train-standin", "--samples", "1", "--out", "{tmp}/new"], "--samples 1: expected at least 2"),
+    (["models", "quantize", "standin", "--crops", "{tmp}", "--frames", "0"], "--frames 0: expected at least 1"),
+    (["models", "quantize", "{tmp}/nopack", "--crops", "{tmp}"], "no pack.toml"),
 ])
 def test_out_of_range_command_options_are_one_line_before_any_work(tmp_path, capsys, args, expected):
     (tmp_path / "taken.txt").write_text("not a pack")

@@ -90,7 +90,8 @@ def cmd_models_export_deca(args: argparse.Namespace) -> int:
 def cmd_models_train_standin(args: argparse.Namespace) -> int:
     from ..encoder.standin_train import config_from_args, train_standin
 
-    for name, value, least in (("--samples", args.samples, 1), ("--epochs", args.epochs, 1),
+    # Two samples at least: training normalises each target by its spread over the samples.
+    for name, value, least in (("--samples", args.samples, 2), ("--epochs", args.epochs, 1),
                                ("--refine-epochs", args.refine_epochs, 0)):
         if value is not None and value < least:
             raise CliError(f"{name} {value}: expected at least {least}")
@@ -106,10 +107,16 @@ def cmd_models_train_standin(args: argparse.Namespace) -> int:
 
 
 def cmd_models_quantize(args: argparse.Namespace) -> int:
-    from ..encoder.packs import resolve
-    from ..encoder.quantize import quantize_pack
+    from ..encoder.packs import PackError, load_pack, resolve
+    from ..encoder.quantize import QuantizeError, quantize_pack
 
-    target = quantize_pack(resolve(args.pack), finished_outputs(args.crops, "crop", "video"), args.frames)
+    if args.frames < 1:
+        raise CliError(f"--frames {args.frames}: expected at least 1 calibration frame")
+    try:
+        load_pack(resolve(args.pack))  # the pack first: it is what the command changes
+        target = quantize_pack(resolve(args.pack), finished_outputs(args.crops, "crop", "video"), args.frames)
+    except (PackError, QuantizeError) as e:
+        raise CliError(str(e)) from None
     say(f"int8 encoder: {target} (listed in {target.parent / 'pack.toml'} as encoder_int8); "
          "encode.precision = \"auto\" (the default) runs it where the CPU has VNNI or AMX, \"int8\" everywhere")
     return 0

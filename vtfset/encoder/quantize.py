@@ -25,12 +25,16 @@ from .frames import frames_224
 INT8_ROLE = "encoder_int8"
 
 
+class QuantizeError(ValueError):
+    """Nothing to calibrate on, or a calibration that cannot run; the message says what to do."""
+
+
 class CropFrames(CalibrationDataReader):
     """Batches of 224 crops from a workspace's crop stage, up to `limit` frames, spread over clips."""
 
     def __init__(self, videos: list[Path], limit: int, batch: int = 8):
         if not videos:
-            raise ValueError("no finished crops to calibrate on (run the pipeline --until crop)")
+            raise QuantizeError("no finished crops to calibrate on (run the pipeline --until crop)")
         self._batches = self._read(videos, max(1, limit // len(videos)), limit, batch)
 
     @staticmethod
@@ -85,6 +89,8 @@ def output_heads(model_path: Path) -> list[str]:
 def quantize_pack(pack_dir: Path, crop_videos: list[Path], frames: int = 256) -> Path:
     """Write `encoder_int8.onnx` into the pack, calibrated on frames of the given crop videos, and
     list it in pack.toml; returns its path."""
+    if frames < 1:
+        raise QuantizeError(f"--frames {frames}: expected at least 1 calibration frame")
     pack = load_pack(pack_dir)
     with tempfile.TemporaryDirectory() as tmp:
         prepared = Path(tmp) / "prepared.onnx"
