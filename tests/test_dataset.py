@@ -495,6 +495,44 @@ def test_schema_shape_nonfinite_and_alignment_problems_name_shard_and_key(tmp_pa
     assert "member dot.v2.npz: a dot in its key" in problems[("dot", "member")].message
 
 
+def test_a_zip_bomb_or_a_forged_array_shape_is_a_problem_not_a_memory_error(tmp_path):
+    """Checked before anything is decompressed: validate stays within its memory, the readers
+    refuse the sample naming it."""
+    import io
+    import resource
+    import zipfile
+
+    from vtfset.dataset.format import SampleError, decode_sample
+
+    def npz_of(shape, zeros: int, compress) -> bytes:
+        header = io.BytesIO()
+        np.lib.format.write_array_header_1_0(header, {"descr": "<f4", "fortran_order": False, "shape": shape})
+        out = io.BytesIO()
+        with zipfile.ZipFile(out, "w", compression=compress) as archive, \
+                archive.open("exp.npy", "w", force_zip64=True) as member:
+            member.write(header.getvalue())
+            block = bytes(2**24)
+            for start in range(0, zeros, len(block)):  # streamed, so the test itself stays small
+                member.write(block[:zeros - start])
+        return out.getvalue()
+
+    good = clip_members(ClipSpec("ok-000", "s1", "train", 15), tmp_path)
+    meta = json.loads(good["json"])
+    bomb = npz_of((150_000_000,), 600_000_000, zipfile.ZIP_DEFLATED)  # 600 MB of zeros in under 1 MB
+    forged = npz_of((10**12,), 16, zipfile.ZIP_STORED)
+    assert len(bomb) < 2_000_000
+    samples = {name: {**good, "json": encode_json({**meta, "key": name, "video_id": name[:-4]}), "npz": data}
+               for name, data in (("bomb-000", bomb), ("forged-000", forged))}
+    _write_raw(tmp_path / "hostile", samples)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    problems = {(p.key, p.kind): p.message for p in validate(tmp_path / "hostile")}
+    assert (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) * 1024 < 300 * 2**20
+    assert "over the limit" in problems[("bomb-000", "array")]
+    assert "its header declares (1000000000000,)" in problems[("forged-000", "array")]
+    with pytest.raises(SampleError, match="forged-000: cannot decode its json or npz"):
+        decode_sample(samples["forged-000"], "forged-000")
+
+
 def test_arrays_a_sample_declares_are_checked_and_undeclared_ones_refused(tmp_path):
     good = clip_members(ClipSpec("ok-000", "s1", "train", 15), tmp_path)
     arrays = dict(np.load(__import__("io").BytesIO(good["npz"])))
@@ -558,6 +596,17 @@ def test_stats_say_no_motion_when_the_data_holds_none(tmp_path):
     _write_raw(tmp_path / "still", {spec.key: {**members, "npz": encode_npz(arrays)}})
     t = dataset_stats(tmp_path / "still")["table1"]
     assert (t["Mouth movement"], t["Detailed shape"], t["Head pose"], t["In-the-wild"]) == ("no", "no", "no", "no")
+
+
+def test_stats_refuse_a_frame_count_the_arrays_do_not_hold(tmp_path):
+    """The hours come from the json's frame count: a count of 9 million for a 20-frame clip must not
+    become 9,259,259 hours in Table 1."""
+    spec = ClipSpec("liar-000", "s1", "train", 20)
+    members = clip_members(spec, tmp_path)
+    meta = json.loads(members["json"])
+    _write_raw(tmp_path / "liar", {spec.key: {**members, "json": encode_json({**meta, "frames": 9_000_000})}})
+    with pytest.raises(ValueError, match="liar-000: not a valid sample .*9000000 frames, its arrays hold 20"):
+        dataset_stats(tmp_path / "liar")
 
 
 def test_shard_order_depends_on_keys_and_seed_only():

@@ -204,9 +204,46 @@ def encode_npz(arrays: Mapping[str, np.ndarray]) -> bytes:
     return buffer.getvalue()
 
 
+# What one sample's npz may hold. A 30-minute clip's arrays are about 60 MB; these bound what a
+# damaged or hostile member can make a reader allocate (a 1.6 MB zip bomb took validate to 2 GB,
+# a header declaring a huge shape was a MemoryError): checked before anything is decompressed.
+MAX_NPZ_ARRAY_BYTES = 512 * 2**20
+MAX_NPZ_BYTES = 1024 * 2**20
+
+
 def decode_npz(data: bytes) -> dict[str, np.ndarray]:
-    with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-        return {name: npz[name] for name in npz.files}
+    """A sample's arrays, each member's size and its .npy header's declared shape checked against
+    the limits above before its bytes are read (so neither a zip bomb nor a forged shape is
+    allocated). Raises ValueError (or zipfile.BadZipFile) naming the member."""
+    arrays, total = {}, 0
+    with zipfile.ZipFile(io.BytesIO(data)) as archive:
+        for info in archive.infolist():
+            name = info.filename
+            if not name.endswith(".npy"):
+                raise ValueError(f"npz member {name!r}: expected only .npy members")
+            if info.file_size > MAX_NPZ_ARRAY_BYTES or total + info.file_size > MAX_NPZ_BYTES:
+                raise ValueError(f"npz member {name!r}: {info.file_size} bytes uncompressed, over the limit of "
+                                 f"{MAX_NPZ_ARRAY_BYTES} per array and {MAX_NPZ_BYTES} per sample")
+            total += info.file_size
+            with archive.open(info) as member:
+                version = np.lib.format.read_magic(member)
+                read_header = {(1, 0): np.lib.format.read_array_header_1_0,
+                               (2, 0): np.lib.format.read_array_header_2_0}.get(version)
+                if read_header is None:
+                    raise ValueError(f"npz member {name!r}: unsupported .npy version {version}")
+                shape, fortran, dtype = read_header(member)
+                if dtype.hasobject:
+                    raise ValueError(f"npz member {name!r}: object arrays are not allowed")
+                declared = math.prod(shape) * dtype.itemsize
+                if declared > info.file_size:  # the header claims more than the member holds
+                    raise ValueError(f"npz member {name!r}: its header declares {shape} {dtype} "
+                                     f"({declared} bytes) in a {info.file_size}-byte member")
+                raw = member.read(declared)
+            if len(raw) != declared:
+                raise ValueError(f"npz member {name!r}: {len(raw)} bytes of data, its header declares {declared}")
+            array = np.frombuffer(raw, dtype=dtype)
+            arrays[name[:-4]] = (array.reshape(shape[::-1]).T if fortran else array.reshape(shape)).copy()
+    return arrays
 
 
 def encode_json(obj: Mapping) -> bytes:

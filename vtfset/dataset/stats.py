@@ -75,6 +75,8 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
                 try:
                     meta = json.loads(members["json"])
                     arrays = decode_npz(members["npz"])
+                    if meta["frames"] != len(arrays["pose"]):  # hours come from the count: it must be the arrays'
+                        raise ValueError(f"its json says {meta['frames']!r} frames, its arrays hold {len(arrays['pose'])}")
                     seconds = meta["frames"] / meta["fps"]
                     figures = clip_motion(arrays)
                 except (KeyError, ValueError, TypeError, OSError) as e:
