@@ -65,6 +65,35 @@ def packed_encoder(path: Path, order: tuple[str, ...] = PACKED_ORDER) -> Path:
     return export(packed, ["flame", "code"], path)
 
 
+class _Narrowed(nn.Module):
+    """The named encoder with its `shape` output cut to 7 columns by a width computed from the batch
+    size at run time, which no shape inference can see through."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.inner = TinyEncoder(OUTPUTS)
+
+    def forward(self, image):
+        outs = list(self.inner(image))
+        i = list(OUTPUTS).index("shape")
+        width = image.shape[0] * 0 + 7
+        outs[i] = outs[i][:, :width]
+        return tuple(outs)
+
+
+def lying_encoder(path: Path) -> Path:
+    """Declares the contract's shapes, but its `shape` output is really 7 wide: only running it shows."""
+    import onnx
+
+    torch.manual_seed(0)
+    export(_Narrowed(), list(OUTPUTS), path)
+    model = onnx.load(str(path))
+    output = next(o for o in model.graph.output if o.name == "shape")
+    output.type.tensor_type.shape.dim[1].dim_value = OUTPUTS["shape"]
+    onnx.save(model, str(path))
+    return path
+
+
 def bad_encoder(path: Path) -> Path:
     """Misses the contract: exp has 10 values, no detail output, fixed batch."""
     widths = {k: (10 if k == "exp" else v) for k, v in OUTPUTS.items() if k != "detail"}

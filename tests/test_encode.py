@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from encoder_fixtures import bad_encoder, make_pack, named_encoder, packed_encoder
+from encoder_fixtures import bad_encoder, lying_encoder, make_pack, named_encoder, packed_encoder
 from pipeline_fixtures import RECIPE
 from vtfset.cli import main
 from vtfset.encoder.contract import OUTPUTS, PACKED_ORDER, Encoder
@@ -122,6 +122,19 @@ def test_model_missing_the_contract_is_refused_before_any_clip(cropped, tmp_path
     assert "output 'exp': shape [2, 10], expected ['N', 50]" in err and "output 'detail': missing" in err
     assert not (work / "encode").exists() or not any((work / "encode").glob("*/record.json"))
     assert clips(Workspace(work)) == clips(Workspace(cropped / "work")), "earlier work is kept"
+
+
+def test_a_model_whose_real_outputs_differ_from_its_declared_ones_is_refused_before_any_clip(cropped, tmp_path,
+                                                                                              capsys):
+    lying = lying_encoder(tmp_path / "lying.onnx")
+    assert main(["models", "check", str(lying)]) == 1
+    assert "output 'shape': returned [2, 7], expected [2, 100]" in capsys.readouterr().out
+    code, ws = run_with(cropped, tmp_path, make_pack(tmp_path / "pack", lying))
+    err = capsys.readouterr().err
+    assert code == 2 and "output 'shape': returned [2, 7]" in err, err
+    before = {p.relative_to(cropped): p.read_bytes() for p in (cropped / "work" / "encode").glob("*/record.json")}
+    after = {p.relative_to(tmp_path): p.read_bytes() for p in (ws.root / "encode").glob("*/record.json")}
+    assert before == after, "no clip was encoded: the earlier records stand"
 
 
 def test_damaged_pack_is_refused(cropped, tmp_path, capsys):

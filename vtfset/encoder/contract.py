@@ -159,8 +159,17 @@ class Encoder:
         return cls(session, str(path))
 
     def __call__(self, images: np.ndarray) -> dict[str, np.ndarray]:
-        """images: float32 N x 3 x 224 x 224 in [0, 1]."""
+        """images: float32 N x 3 x 224 x 224 in [0, 1]. Raises ContractError when what the model
+        returns is not what it declares (a graph whose real output width differs)."""
         values = self.session.run(self._names, {INPUT_NAME: np.ascontiguousarray(images, dtype=np.float32)})
+        n = len(images)
+        expected = ({name: OUTPUTS[name] for name in self._names} if self.report.layout == "named"
+                    else dict(zip(self._names, (PACKED_WIDTH, OUTPUTS["detail"]))))
+        wrong = [f"output {name!r}: returned {list(np.shape(value))}, expected [{n}, {expected[name]}]"
+                 for name, value in zip(self._names, values) if np.shape(value) != (n, expected[name])]
+        if wrong:
+            raise ContractError(self.path, ContractReport(self.path, self.report.layout, wrong, self.report.dynamic_batch,
+                                                          self.report.inputs, self.report.outputs))
         if self.report.layout == "named":
             return dict(zip(self._names, values))
         packed, detail = values
@@ -170,6 +179,21 @@ class Encoder:
             start += OUTPUTS[name]
         out["detail"] = detail
         return out
+
+    def try_once(self, batch: int = 2) -> None:
+        """One inference on a tiny random batch: a model whose declared outputs are not what it
+        returns, or that cannot run at all (an allocation it cannot make), raises ContractError
+        here rather than in the middle of a run."""
+        images = np.random.default_rng(0).random((batch, 3, INPUT_SIZE, INPUT_SIZE), dtype=np.float32)
+        try:
+            self(images)
+        except ContractError:
+            raise
+        except Exception as e:  # noqa: BLE001 - onnxruntime raises several unrelated types
+            problem = f"onnxruntime could not run it on {batch} frames: {str(e).splitlines()[0][:300]}"
+            raise ContractError(self.path, ContractReport(self.path, self.report.layout, [problem],
+                                                          self.report.dynamic_batch, self.report.inputs,
+                                                          self.report.outputs)) from None
 
 
 def check_model(path: str | Path, batch: int = 8, threads: int = 1) -> ContractReport:
@@ -184,9 +208,17 @@ def check_model(path: str | Path, batch: int = 8, threads: int = 1) -> ContractR
     report = inspect(session, path)
     if report.ok:
         encoder = Encoder(session, path)
-        images = np.random.default_rng(0).random((batch, 3, INPUT_SIZE, INPUT_SIZE), dtype=np.float32)
-        encoder(images)  # warm-up: the first run allocates
-        t0 = time.perf_counter()
-        encoder(images)
+        try:
+            encoder.try_once()  # the outputs it really returns, on a tiny batch first
+            images = np.random.default_rng(0).random((batch, 3, INPUT_SIZE, INPUT_SIZE), dtype=np.float32)
+            encoder(images)  # warm-up: the first run allocates
+            t0 = time.perf_counter()
+            encoder(images)
+        except ContractError as e:
+            report.problems.extend(e.report.problems)
+            return report
+        except Exception as e:  # noqa: BLE001 - onnxruntime raises several unrelated types
+            report.problems.append(f"onnxruntime could not run it on {batch} frames: {str(e).splitlines()[0][:300]}")
+            return report
         report.batch_ms, report.timed_batch = 1000 * (time.perf_counter() - t0), batch
     return report

@@ -62,7 +62,7 @@ def prepare(config: ConfigView, workspace: Path) -> dict:
         raise StageRefused(f"encode: {e}") from None
     model = pack.path(_role(precision))
     try:
-        Encoder.load(model, threads=1, half=precision == "fp16")
+        Encoder.load(model, threads=1, half=precision == "fp16").try_once()
     except ContractError as e:
         raise StageRefused(f"encode: {e}") from None
     except Exception as e:  # noqa: BLE001 - onnxruntime raises several unrelated types for bad files
