@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from .config import WindowConfig
-from .format import decode_sample
-from .shards import INDEX, iter_tar_samples, shard_paths
+from .format import SampleError, decode_sample
+from .shards import INDEX, TarMemberError, iter_tar_samples, shard_paths
 
 
 def resolve_shards(paths: str | Path | Iterable[str | Path], split: str | None = None) -> list[Path]:
@@ -51,8 +51,11 @@ def iter_samples(paths: str | Path | Iterable[str | Path], split: str | None = N
     (and "mp4" bytes when the sample has one), reading each tar as a stream."""
     for path in resolve_shards(paths, split):
         with open(path, "rb") as file:
-            for key, members in iter_tar_samples(file):
-                yield decode_sample(members, key)
+            try:
+                for key, members in iter_tar_samples(file):
+                    yield decode_sample(members, key)
+            except (TarMemberError, SampleError) as e:  # which file, as well as which member or sample
+                raise type(e)(f"{path}: {e}") from None
 
 
 def windows(sample: dict, config: WindowConfig = WindowConfig()) -> Iterator[dict]:

@@ -301,12 +301,15 @@ class TarMemberError(ValueError):
 def iter_members(file: BinaryIO) -> Iterator[tarfile.TarInfo | tuple[tarfile.TarInfo, bytes]]:
     """(info, data) for each regular member of a tar read as a stream (one member in memory at a
     time); other entries (directories, links) are yielded as their bare TarInfo."""
-    with tarfile.open(fileobj=file, mode="r|") as tar:
-        for info in tar:
-            if not info.isreg():
-                yield info
-                continue
-            yield info, tar.extractfile(info).read()
+    try:
+        with tarfile.open(fileobj=file, mode="r|") as tar:
+            for info in tar:
+                if not info.isreg():
+                    yield info
+                    continue
+                yield info, tar.extractfile(info).read()
+    except (tarfile.TarError, EOFError) as e:  # truncated, empty or not a tar at all
+        raise TarMemberError(f"not a readable tar ({e})") from None
 
 
 def split_name(name: str) -> tuple[str, str]:
