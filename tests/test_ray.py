@@ -301,3 +301,45 @@ def test_a_real_node_with_its_own_folder_at_the_workspace_path_is_named(cluster,
     message = str(refused.value)
     assert "1 of 2 node(s)" in message and joined["NodeID"][:12] in message
     assert "not the same shared folder on this node" in message and str(work) in message
+
+
+def test_ray_failing_to_start_is_one_line_and_exit_2(monkeypatch, tmp_path, capsys):
+    from vtfset.cli import main
+    from vtfset.recipes import recipe_path
+
+    def refuse(**kwargs):
+        raise ConnectionError("Could not find any running Ray instance. Please specify the one to connect to.")
+
+    monkeypatch.setattr(ray, "is_initialized", lambda: False)
+    monkeypatch.setattr(ray, "init", refuse)
+    videos = toystages.make_videos(tmp_path / "in", 1)
+    from vtfset.manifest import write_manifest_csv
+
+    write_manifest_csv(tmp_path / "m.csv", videos)
+    assert main(["run", "--pipeline", str(recipe_path("demo")), "--manifest", str(tmp_path / "m.csv"),
+                 "--workdir", str(tmp_path / "w"), "--executor", "ray", "--address", "10.0.0.1:6379"]) == 2
+    err = capsys.readouterr().err
+    assert "Ray could not start or join the cluster at --address 10.0.0.1:6379" in err and "Traceback" not in err
+
+
+@pytest.mark.slow  # a Ray cluster
+def test_ray_dying_mid_run_stops_in_one_line_and_the_rerun_resumes(cluster, reference, tmp_path, monkeypatch):
+    from vtfset.runner.ray import ClusterFailed
+
+    _, videos, expected, _ = reference
+    videos = toystages.make_videos(tmp_path / "in", len(videos))
+    real_wait, calls = ray.wait, []
+
+    def dying(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 3:
+            raise ray.exceptions.LocalRayletDiedError()
+        return real_wait(*args, **kwargs)
+
+    monkeypatch.setattr(ray, "wait", dying)
+    with pytest.raises(ClusterFailed, match="the Ray cluster failed mid-run .*LocalRayletDiedError.*run the same "
+                                            "command again to resume"):
+        run_toys(tmp_path / "w", videos, RayExecutor())
+    monkeypatch.setattr(ray, "wait", real_wait)
+    summary = run_toys(tmp_path / "w", videos, RayExecutor())
+    assert not any(c["failed"] for c in summary["stages"].values()) and outputs(tmp_path / "w") == expected

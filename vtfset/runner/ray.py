@@ -46,6 +46,11 @@ class RayMissing(RuntimeError):
     """--executor ray on a machine without Ray."""
 
 
+class ClusterFailed(StageRefused):
+    """Ray itself failed (it could not start or join a cluster, its raylet or GCS died mid-run):
+    the run stops in one line, exit 2, and a rerun resumes from the finished items."""
+
+
 class ClusterRefused(StageRefused):
     """The cluster cannot run this workspace (a node cannot see or write it); nothing was scheduled."""
 
@@ -69,6 +74,11 @@ def run_once(task: Task, budget: Budget) -> Outcome:
         return Outcome(task.stage.name, task.item.id, True, float(record.get("seconds", 0.0)),
                        started=float(record.get("started", 0.0)))
     return run_task(task, budget)
+
+
+def _first_line(error: BaseException) -> str:
+    text = str(error).strip()
+    return text.splitlines()[0][:300] if text else "no message"
 
 
 class StageActor:
@@ -149,8 +159,13 @@ class RayExecutor(Executor):
         if not ray.is_initialized():
             # Worker output goes to the Ray session's log files, not the console: each item's outcome,
             # error and traceback are in its record or failure record already.
-            ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
-                     logging_level=logging.WARNING, configure_logging=True)
+            try:
+                ray.init(address=self.address, include_dashboard=False, log_to_driver=False,
+                         logging_level=logging.WARNING, configure_logging=True)
+            except (ConnectionError, RuntimeError, ValueError, TimeoutError) as e:
+                where = f"the cluster at --address {self.address}" if self.address else "a local Ray cluster"
+                raise ClusterFailed(f"Ray could not start or join {where} ({type(e).__name__}: "
+                                    f"{_first_line(e)}); nothing ran") from None
             self._owns_session = True
         return self
 
@@ -296,6 +311,12 @@ class RayExecutor(Executor):
                     if finished is not None:
                         finished(ref)
                     on_outcome(self._outcome(ref, task))
+        except ray.exceptions.RayError as e:
+            if isinstance(e, ray.exceptions.RayTaskError):
+                raise  # an item's own error that escaped run_task: the workspace's, not Ray's
+            raise ClusterFailed(f"the Ray cluster failed mid-run ({type(e).__name__}: {_first_line(e)}); "
+                                f"{len(in_flight)} item(s) in flight are lost, finished items are kept: run the "
+                                "same command again to resume (under Ray or the local executor)") from None
         except KeyboardInterrupt:
             print(f"stopping: cancelling {len(in_flight)} item(s) in flight; finished items are kept",
                   flush=True)
