@@ -609,6 +609,25 @@ def test_stats_refuse_a_frame_count_the_arrays_do_not_hold(tmp_path):
         dataset_stats(tmp_path / "liar")
 
 
+@pytest.mark.parametrize("damage", ["truncated", "not a tar", "index not json", "index of another format"])
+def test_stats_on_a_damaged_dataset_is_one_line(dataset, tmp_path, capsys, damage):
+    from vtfset.cli import main
+
+    root = _copy(dataset[0], tmp_path)
+    shard = _tar_paths(root)[0]
+    if damage == "truncated":
+        shard.write_bytes(shard.read_bytes()[:5000])
+    elif damage == "not a tar":
+        shard.write_bytes(b"garbage")
+    elif damage == "index not json":
+        (root / "index.json").write_text("[1, 2")
+    else:
+        (root / "index.json").write_text('{"shards": 5}')
+    assert main(["stats", str(root)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and len(err.strip().splitlines()) == 1 and "shards validate" in err, err
+
+
 def test_shard_order_depends_on_keys_and_seed_only():
     keys = [f"k{i}" for i in range(20)]
     assert shard_order(keys, 0) == shard_order(list(reversed(keys)), 0)

@@ -6,7 +6,7 @@ import argparse
 
 from ..stages import dataset_root
 from ..atomic import dumps
-from .common import say
+from .common import CliError, say
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -38,6 +38,9 @@ def cmd_stats(args: argparse.Namespace) -> int:
     from ..dataset.stats import dataset_stats, to_markdown
 
     root = dataset_root(args.dir)
-    stats = dataset_stats(root, name=args.name)
+    try:
+        stats = dataset_stats(root, name=args.name)
+    except ValueError as e:  # a damaged index, shard or sample: its message names the file
+        raise CliError(f"{e}; `vtfset shards validate {args.dir}` lists every problem") from None
     print(dumps(stats, indent=2) if args.format == "json" else to_markdown(stats))
     return 0

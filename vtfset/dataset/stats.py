@@ -26,7 +26,7 @@ from ..heads.layout import GLOBAL_ROTATION
 from ..pose import jaw_degrees
 from .config import StatsConfig
 from .format import decode_npz
-from .shards import iter_tar_samples, read_index
+from .shards import TarMemberError, iter_tar_samples, read_index
 
 TABLE1_COLUMNS = ("Dataset", "Subjects", "Sentences", "Hours", "Mouth movement", "Detailed shape", "Head pose",
                   "In-the-wild")
@@ -59,6 +59,14 @@ def _checks(meta: dict) -> dict:
             **{f"encoder_{k}_r": agree.get(k) for k in ("jaw", "yaw", "pitch")}}
 
 
+def _samples_of(file, name: str):
+    """The shard's samples; a shard that is not a readable tar names itself in the error."""
+    try:
+        yield from iter_tar_samples(file)
+    except TarMemberError as e:
+        raise ValueError(f"{name}: {e}") from None
+
+
 def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: str | None = None) -> dict:
     """Statistics of the dataset at root (json-ready). Streams the shards; keeps a few numbers per clip."""
     root = Path(root)
@@ -71,7 +79,7 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
     coefficients = Counter()
     for entry in index["shards"]:
         with open(root / entry["path"], "rb") as file:
-            for key, members in iter_tar_samples(file):
+            for key, members in _samples_of(file, entry["path"]):
                 try:
                     meta = json.loads(members["json"])
                     arrays = decode_npz(members["npz"])
