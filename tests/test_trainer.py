@@ -357,6 +357,9 @@ def test_missing_and_corrupt_checkpoints_give_one_line_errors(run, tmp_path, sam
     with pytest.raises(TrainerError, match="model.pt: corrupt or unreadable checkpoint") as error:
         evaluate(broken, samples)
     assert "\n" not in str(error.value) and isinstance(error.value, ValueError)
+    torch.save(torch.zeros(3), broken / "model.pt")  # a weights-only file, but a bare tensor
+    with pytest.raises(TrainerError, match="model.pt: not a trainer weights file .*found Tensor"):
+        evaluate(broken, samples)
     truncated = tmp_path / "truncated-run"
     truncated.mkdir()
     (truncated / "run.json").write_text((run / "run.json").read_text())
@@ -371,6 +374,9 @@ def test_missing_and_corrupt_checkpoints_give_one_line_errors(run, tmp_path, sam
     (resumed / "checkpoints").mkdir()
     (resumed / "checkpoints" / "vqvae-epoch-0001.pt").write_bytes(b"\x00" * 64)
     with pytest.raises(TrainerError, match="vqvae-epoch-0001.pt: corrupt"):
+        train(samples, tiny(), resumed, log=lambda line: None)
+    torch.save(torch.zeros(3), resumed / "checkpoints" / "vqvae-epoch-0001.pt")
+    with pytest.raises(TrainerError, match="vqvae-epoch-0001.pt: checkpoint does not fit"):
         train(samples, tiny(), resumed, log=lambda line: None)
 
 
@@ -469,6 +475,7 @@ def test_non_finite_data_a_loss_gone_nan_and_a_bad_device_stop_in_one_line(sampl
     victim["npz"][name][5, 0] = np.nan
     with pytest.raises(TrainerError, match=rf"sample {victim['__key__']}: its motion has 1 non-finite value.*frame 5"):
         train(bad, tiny(epochs=1), tmp_path / "nan", log=lambda line: None)
+    assert not (tmp_path / "nan").exists(), "a refused start leaves no run folder to block the rerun"
     for device, words in (("bogus", "not a torch device"), ("cuda", "sees no CUDA device"), ("meta", "cpu or cuda")):
         if device == "cuda" and torch.cuda.is_available():
             continue

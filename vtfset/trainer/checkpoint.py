@@ -60,17 +60,27 @@ def latest(run: Path, stage: str) -> tuple[int, Path] | None:
     return max(found) if found else None
 
 
+def check_run_config(run: Path, config: TrainConfig) -> bool:
+    """Whether run.json exists; an existing one must hold the same config (a run resumes, it does
+    not change), else TrainerError. Reads only: asked before the data loads, so a wrong --out is
+    refused at once and a refused start writes nothing."""
+    path = run / "run.json"
+    if not path.is_file():
+        return False
+    try:
+        existing = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise TrainerError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(existing, dict) or existing.get("config") != json.loads(json.dumps(config.to_dict())):
+        raise TrainerError(f"{path}: this run was started with another config; use a new --out folder")
+    return True
+
+
 def write_run_config(run: Path, config: TrainConfig) -> None:
-    """run.json; an existing one must hold the same config (a run resumes, it does not change)."""
+    """run.json, unless it is there already (with the same config: check_run_config)."""
     path = run / "run.json"
     wanted = {"config": config.to_dict()}
-    if path.is_file():
-        try:
-            existing = json.loads(path.read_text())
-        except json.JSONDecodeError as e:
-            raise TrainerError(f"{path}: not valid JSON ({e})") from None
-        if existing.get("config") != json.loads(json.dumps(wanted["config"])):
-            raise TrainerError(f"{path}: this run was started with another config; use a new --out folder")
+    if check_run_config(run, config):
         return
     run.mkdir(parents=True, exist_ok=True)
     temporary = path.with_name("run.json.partial")
@@ -96,10 +106,13 @@ def load_model(run: Path):
     run = Path(run)
     config = read_run_config(run)
     state = load(run / "model.pt")
+    if not isinstance(state, dict) or not isinstance(state.get("model"), dict):
+        raise TrainerError(f"{run / 'model.pt'}: not a trainer weights file (expected a dict with 'model', "
+                           f"found {type(state).__name__})")
     model = Talker(config)
     try:
         model.load_state_dict(state["model"])
-    except (KeyError, RuntimeError, TypeError) as e:
+    except (KeyError, RuntimeError, TypeError, ValueError) as e:
         reason = str(e).splitlines()[0]
         raise TrainerError(f"{run / 'model.pt'}: weights do not fit the run's config ({reason})") from None
     return model.eval()

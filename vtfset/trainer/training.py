@@ -57,9 +57,12 @@ def train(samples_or_shards: str | Path | Iterable[dict], config: TrainConfig, o
     train). on_step is called after every optimiser step (tests use it to interrupt training).
     """
     run = Path(out_dir)
-    dev = pick_device(device)  # before anything is written: a bad --device leaves no run folder behind
-    checkpoint.write_run_config(run, config)
+    # Nothing is written until the device, the run folder and the data are known good: a refused
+    # start leaves no run folder that would block the corrected rerun.
+    dev = pick_device(device)
+    checkpoint.check_run_config(run, config)
     clips = load_clips(samples_or_shards, "train", config.features)
+    checkpoint.write_run_config(run, config)
     if config.detail_identity_removed:
         clips = without_detail_identity(clips)
     normaliser = Normaliser.fit(clips)
@@ -102,10 +105,13 @@ def _run_stage(stage: str, model: Talker, prepared: list[tuple[np.ndarray, np.nd
     if found is not None:
         start, path = found
         state = checkpoint.load(path)
+        if not isinstance(state, dict) or not isinstance(state.get("model"), dict):
+            raise TrainerError(f"{path}: checkpoint does not fit this run's config (a {type(state).__name__}, "
+                               "not a checkpoint's dict)")
         try:
             model.load_state_dict(state["model"])
             optimiser.load_state_dict(state["optimizer"])
-        except (KeyError, RuntimeError, ValueError, TypeError) as e:
+        except (KeyError, IndexError, RuntimeError, ValueError, TypeError) as e:
             raise TrainerError(f"{path}: checkpoint does not fit this run's config ({str(e).splitlines()[0]})") from None
         log(f"{stage}: resuming after epoch {start} from {path}")
     if start >= optim.epochs:
