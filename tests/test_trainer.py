@@ -18,7 +18,7 @@ from vtfset.trainer.animation import animate, read_audio
 from vtfset.trainer.commands import add_commands
 from vtfset.trainer.config import (FeatureConfig, OptimConfig, TransformerConfig, VQConfig, load_config, preset)
 from vtfset.trainer.errors import TrainerError
-from vtfset.trainer.eval import evaluate
+from vtfset.trainer.eval import evaluate, format_report
 from vtfset.trainer.features import group_windows, log_mel_frames, mel_filterbank
 from vtfset.trainer.synthetic import SyntheticConfig, synthetic_samples
 from vtfset.trainer.training import train
@@ -301,6 +301,29 @@ def test_eval_reports_metrics_and_baselines(run, samples):
     # What the codebooks keep of the real motion is closer to it than the mean is; the real clips vary.
     assert report["vqvae_reconstruction"]["mouth_l2"] < report["mean_motion"]["mouth_l2"]
     assert report["real"]["diversity"] > 0 and report["model"]["seconds"] > 0
+
+
+@pytest.mark.parametrize("ablation", ["full", "wo-wint"])
+def test_batched_prediction_is_each_clips_own(samples, tmp_path, ablation):
+    """Eval predicts many clips in one pass: each clip's result must be what it gets alone (the
+    shorter ones read silence past their end, which is cut off), for the window and the
+    frame-causal model alike."""
+    from vtfset.trainer import checkpoint
+    from vtfset.trainer.data import load_clips
+
+    out = train(samples, tiny(ablation, epochs=1), tmp_path / ablation, log=lambda line: None)
+    model = checkpoint.load_model(out.parent)
+    clips = load_clips(samples, "train", model.config.features)[:5]
+    mels = [model.normaliser.mel(c.mel) for c in clips]
+    assert len({len(m) for m in mels}) > 1  # clips of different lengths
+    alone = [model.predict(m) for m in mels]
+    together = model.predict_many(mels)
+    for a, b in zip(alone, together):
+        assert a.shape == b.shape
+        np.testing.assert_allclose(a, b, atol=1e-5)
+    report = evaluate(out.parent, samples, split="test", baselines=False, device="cpu")
+    assert report["device"] == "cpu" and report["model"]["windows_per_s"] > 0
+    assert "windows/s on cpu" in format_report(report)
 
 
 # ---- animate ----

@@ -68,7 +68,10 @@ def test_on_the_stand_in_a_wrong_jaw_opening_is_millimetres_of_lip_error():
     real[:, 3] = 0.2  # the jaw open 0.2 rad (11.5 degrees) throughout
     report = metrics([np.zeros((4, 184))], [real], [np.zeros((4, 8))])
     closed, opened = metrics.pose(np.zeros((1, 184))), metrics.pose(real[:1])
-    assert report["mod_mm"] == pytest.approx(float(vm.mouth_opening(opened, regions)[0] - vm.mouth_opening(closed, regions)[0]))
+    posed = metrics.posed_regions  # pose() gives the regions' vertices only
+    assert report["mod_mm"] == pytest.approx(float(vm.mouth_opening(opened, posed)[0] - vm.mouth_opening(closed, posed)[0]))
+    full = standin.head.vertices(np.zeros((1, 100)), np.zeros((1, 50)), np.array([[0, 0, 0, 0.2, 0, 0]]))
+    np.testing.assert_allclose(opened[0, posed.lips], full[0, regions.lips] * 1000, atol=1e-9)  # as the whole mesh poses them
     assert 10 < report["mod_mm"] < 30 and report["lve_mm"] >= report["mod_mm"] / 2
     assert report["fdd_mm"] == pytest.approx(0.0, abs=1e-9)  # the jaw moves no upper-face vertex
     assert metrics([real], [real], [np.zeros((4, 8))])["lve_mm"] == 0.0

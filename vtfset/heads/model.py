@@ -8,7 +8,7 @@ project's procedural stand-in head both produce one.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, fields
 from functools import cached_property
 from typing import TYPE_CHECKING, Any
@@ -203,6 +203,36 @@ class HeadModel:
         return lbs.skin(
             torch, self._torch_arrays[key], self.parents, coefficients, _joint_rotvecs(torch, pose)
         )
+
+    def subset_poser(self, indices: np.ndarray) -> Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]:
+        """A function (shape, exp, pose) -> N x len(indices) x 3 posing only those vertices, as
+        `vertices` poses them (the joints still come from the whole shaped mesh, through the joint
+        regressor folded into the blend basis once). Metrics that read a few hundred lip and brow
+        vertices then skip skinning the rest of the mesh."""
+        idx = np.asarray(indices, dtype=np.int64)
+        arrays = self._numpy_arrays
+        k, v = arrays.blend_basis.shape[0], self.n_vertices
+        basis = arrays.blend_basis.reshape(k, v, 3)
+        joint_basis = np.einsum("jv,kvc->kjc", arrays.joint_regressor, basis).reshape(k, -1)
+        rest_joints = arrays.joint_regressor @ arrays.template
+        sub_basis = basis[:, idx].reshape(k, -1)
+        sub_template = arrays.template[idx]
+        sub_pose_basis = (None if arrays.pose_basis is None
+                          else arrays.pose_basis.reshape(-1, v, 3)[:, idx].reshape(arrays.pose_basis.shape[0], -1))
+        sub_weights = arrays.skinning_weights[idx]
+
+        def pose_subset(shape: np.ndarray, exp: np.ndarray, pose: np.ndarray) -> np.ndarray:
+            shape, exp, pose = (np.asarray(a, dtype=np.float64) for a in (shape, exp, pose))
+            self._check_parameters(shape, exp, pose)
+            coefficients = np.concatenate([shape, exp], 1)
+            n = len(coefficients)
+            joints = rest_joints + (coefficients @ joint_basis).reshape(n, -1, 3)
+            shaped = sub_template + (coefficients @ sub_basis).reshape(n, len(idx), 3)
+            rotations, offsets, posed = lbs.blend_transforms(np, shaped, joints, _joint_rotvecs(np, pose), self.parents,
+                                                             sub_weights, sub_pose_basis)
+            return (rotations @ posed[..., None])[..., 0] + offsets
+
+        return pose_subset
 
     @cached_property
     def _numpy_arrays(self) -> lbs.SkinningArrays:

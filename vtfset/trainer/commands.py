@@ -25,6 +25,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--shards", required=True, help="a dataset folder (W/stats/dataset) or a workspace")
     p.add_argument("--split", default="test")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
+    p.add_argument("--device", default=None, help="torch device (default: cuda when present, else cpu)")
     p.set_defaults(func=cmd_eval)
 
     p = subparsers.add_parser("animate", help="animate the stand-in head from an audio file with a trained run")
@@ -54,7 +55,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
     from vtfset.stages import dataset_root
 
-    report = evaluate(Path(args.run), dataset_root(args.shards, require_index=False), split=args.split)
+    report = evaluate(Path(args.run), dataset_root(args.shards, require_index=False), split=args.split,
+                      device=args.device)
     print(json.dumps(report, indent=2, sort_keys=True) if args.json else format_report(report))
     return 0
 

@@ -49,12 +49,12 @@ def reconstruct_clip(model: Talker, motion: np.ndarray) -> np.ndarray:
         detail = GROUPS["detail"]
         motion = motion.copy()
         motion[:, detail] += normaliser.motion_mean[detail] - motion[:, detail].mean(0)
-    windows = torch.from_numpy(group_windows(normaliser.motion(motion), w))
+    windows = torch.from_numpy(group_windows(normaliser.motion(motion), w)).to(model.motion_mean.device)
     out = torch.zeros_like(windows)
     for name, s in model.streams.items():
         vq = model.vqvaes[name]
         out[..., s] = vq.decode(vq.latents(windows[..., s]))
-    return normaliser.unmotion(out.reshape(-1, out.shape[-1]).numpy()[:len(motion)])
+    return normaliser.unmotion(out.reshape(-1, out.shape[-1]).cpu().numpy()[:len(motion)])
 
 
 class NearestNeighbour:
@@ -78,11 +78,17 @@ class NearestNeighbour:
         return self.values[nearest].reshape(-1, self.values.shape[-1])[:n]
 
 
+EVAL_BATCH = 64  # clips predicted together: one autoregressive pass for all (memory grows with it)
+
+
 def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], split: str = "test",
-             baselines: bool = True) -> dict:
+             baselines: bool = True, device: str | None = None) -> dict:
     """Metrics of the run's model (and the baselines) on a split; the training split feeds the
-    nearest-neighbour baseline."""
-    model = checkpoint.load_model(Path(run))
+    nearest-neighbour baseline. `device`: cpu, cuda[:N] (default: cuda when present)."""
+    from vtfset.trainer.training import pick_device
+
+    dev = pick_device(device)
+    model = checkpoint.load_model(Path(run)).to(dev)
     config = model.config
     samples = samples_or_shards if isinstance(samples_or_shards, (str, Path)) else list(samples_or_shards)
     clips = load_clips(samples, split, config.features)
@@ -95,11 +101,17 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
     normaliser = model.normaliser
     scale = normaliser.motion_scale.astype(np.float64)  # the training set's group scales: one yardstick for all
     started = time.perf_counter()
-    predicted = [normaliser.unmotion(model.predict(normaliser.mel(c.mel))) for c in clips]
+    predicted = []
+    for a in range(0, len(clips), EVAL_BATCH):
+        batch = clips[a:a + EVAL_BATCH]
+        predicted += [normaliser.unmotion(p) for p in model.predict_many([normaliser.mel(c.mel) for c in batch])]
     seconds = time.perf_counter() - started
+    windows = sum(-(-c.frames // config.window) for c in clips)
     report["model"] = all_metrics(predicted, real, envelopes, fps, scale)
     report["model"]["seconds"] = seconds
     report["model"]["realtime_factor"] = report["frames"] / fps / max(seconds, 1e-9)
+    report["model"]["windows_per_s"] = windows / max(seconds, 1e-9)
+    report["device"] = str(dev)
     if baselines:
         mean = [np.broadcast_to(normaliser.motion_mean, c.motion.shape).copy() for c in clips]
         report["mean_motion"] = all_metrics(mean, real, envelopes, fps, scale)
@@ -145,12 +157,15 @@ def format_report(report: dict) -> str:
                "lve_mm", "fdd_mm", "mod_mm", "ba"]
     lines = [f"eval {report['config']} on {report['split']}: {report['clips']} clips, {report['frames']} frames, "
              f"subjects {', '.join(report['subjects'])}",
-             f"{'':<18}" + "".join(f"{c:>12}" for c in columns)]
+             f"{'':<21}" + "".join(f"{c:>12}" for c in columns)]
     for name in ("model", "mean_motion", "nearest_neighbour", "vqvae_reconstruction", "real"):
         if name in report:
             row = report[name]
-            lines.append(f"{name:<18}" + "".join(f"{row[c]:>12.4f}" if row.get(c) is not None else f"{'':>12}"
+            lines.append(f"{name:<21}" + "".join(f"{row[c]:>12.4f}" if row.get(c) is not None else f"{'':>12}"
                                                  for c in columns))
     if "vertex_metrics" in report:
         lines.append(f"lve_mm, fdd_mm, mod_mm, ba: {report['vertex_metrics']}")
+    if "windows_per_s" in report.get("model", {}):
+        lines.append(f"model inference: {report['model']['windows_per_s']:.0f} windows/s on {report.get('device', '?')} "
+                     f"({report['model']['realtime_factor']:.0f}x real time), {EVAL_BATCH} clips per batch")
     return "\n".join(lines)

@@ -70,30 +70,42 @@ class Talker(nn.Module):
     def predict(self, mel: np.ndarray) -> np.ndarray:
         """Normalised motion (N x 184) for normalised log-mel features (N x n_mels), autoregressively
         from rest. N need not be a multiple of the window: the last window reads silence past the end."""
+        return self.predict_many([mel])[0]
+
+    @torch.no_grad()
+    def predict_many(self, mels: list[np.ndarray]) -> list[np.ndarray]:
+        """`predict` for several clips at once: their windows go through the networks as one batch
+        (a clip shorter than the longest reads silence past its end, and that part is dropped), so
+        evaluation pays one autoregressive pass for the batch instead of one per clip. Each clip's
+        result is its own pass's: no clip sees another's audio."""
+        if not mels:
+            return []
         device = self.motion_mean.device
-        n = len(mel)
         w = self.config.window
-        count = max(1, math.ceil(n / w))
+        lengths = [len(m) for m in mels]
+        count = max(1, math.ceil(max(lengths) / w))
         silence = (math.log(self.config.features.log_floor) - self.mel_mean) / self.mel_std
-        audio = silence.expand(count * w, -1).clone()
-        audio[:n] = torch.as_tensor(mel, dtype=torch.float32, device=device)
-        out = torch.zeros(count * w, N_MOTION, device=device)
+        audio = silence.expand(len(mels), count * w, -1).clone()  # B x count*w x n_mels
+        for b, mel in enumerate(mels):
+            audio[b, :len(mel)] = torch.as_tensor(mel, dtype=torch.float32, device=device)
+        out = torch.zeros(len(mels), count * w, N_MOTION, device=device)
         for name, s in self.streams.items():
             vq, predictor = self.vqvaes[name], self.predictors[name]
-            rest = self.rest_latents(name)
+            rest = self.rest_latents(name)  # w x code_dim
             if self.config.model == "window":
-                previous = rest[None]
+                previous = rest.expand(len(mels), -1, -1)
                 for k in range(count):
-                    predicted = predictor(audio[None, k * w:(k + 1) * w], previous)
+                    predicted = predictor(audio[:, k * w:(k + 1) * w], previous)
                     previous = vq.quantizer.quantize(predicted)
-                    out[k * w:(k + 1) * w, s] = vq.decode(previous)[0]
+                    out[:, k * w:(k + 1) * w, s] = vq.decode(previous)
             else:
-                latents = torch.empty(count * w, rest.shape[1], device=device)
+                latents = torch.empty(len(mels), count * w, rest.shape[1], device=device)
                 context = predictor.context
+                start = rest[-1:].expand(len(mels), 1, -1)
                 for t in range(count * w):
                     a = max(0, t + 1 - context)
-                    previous = torch.cat([rest[-1:], latents[:t]])[a:t + 1]
-                    predicted = predictor(audio[None, a:t + 1], previous[None])[0, -1]
-                    latents[t] = vq.quantizer.quantize(predicted[None])[0]
-                out[:, s] = vq.decode(latents.reshape(count, w, -1)).reshape(count * w, -1)
-        return out[:n].cpu().numpy()
+                    previous = torch.cat([start, latents[:, :t]], dim=1)[:, a:t + 1]
+                    predicted = predictor(audio[:, a:t + 1], previous)[:, -1]
+                    latents[:, t] = vq.quantizer.quantize(predicted)
+                out[:, :, s] = vq.decode(latents.reshape(len(mels) * count, w, -1)).reshape(len(mels), count * w, -1)
+        return [out[b, :n].cpu().numpy() for b, n in enumerate(lengths)]

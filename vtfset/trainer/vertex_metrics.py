@@ -31,7 +31,7 @@ guessed.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 
@@ -138,33 +138,41 @@ class VertexMetrics:
 
     def __init__(self, head: HeadModel, regions: FaceRegions):
         self.head, self.regions = head, regions
+        # Only the regions' vertices are posed (a few hundred of the mesh's thousands): `pose`
+        # returns those, and `posed_regions` indexes them.
+        used = np.unique(np.concatenate([regions.lips, regions.upper_face, regions.upper_lip, regions.lower_lip]))
+        local = {int(v): i for i, v in enumerate(used.tolist())}
+        self.posed_regions = FaceRegions(*(np.array([local[int(v)] for v in getattr(regions, f.name)], dtype=np.int64)
+                                           for f in fields(FaceRegions)))
+        self._pose_subset = head.subset_poser(used)
+        self._template = head.template[used] * MM
 
     def pose(self, motion: np.ndarray) -> np.ndarray:
         """Motion (frames x 184: global 3, jaw 3, exp 50, ...) on the neutral head, no head
-        rotation: frames x V x 3 in millimetres."""
+        rotation: frames x U x 3 in millimetres, the regions' U vertices (see `posed_regions`)."""
         n = len(motion)
         exp = np.asarray(motion[:, GROUPS["exp"]], dtype=np.float64)
         pose = np.zeros((n, N_POSE))
         pose[:, JAW_ROTATION] = motion[:, GROUPS["jaw"]]
-        out = np.empty((n, self.head.n_vertices, 3))
+        out = np.empty((n, len(self._template), 3))
         for a in range(0, n, VERTEX_CHUNK):
             b = min(n, a + VERTEX_CHUNK)
-            out[a:b] = self.head.vertices(np.zeros((b - a, N_SHAPE)), exp[a:b], pose[a:b])
+            out[a:b] = self._pose_subset(np.zeros((b - a, N_SHAPE)), exp[a:b], pose[a:b])
         return out * MM
 
     def __call__(self, predicted: list[np.ndarray], real: list[np.ndarray], mels: list[np.ndarray],
                  real_vertices: list[np.ndarray] | None = None) -> dict:
         """`real_vertices`: `pose(r)` of each real clip, when several rows are compared with them."""
         lve, mod, fdd, ba = [], [], [], []
-        template = self.head.template * MM
+        regions, template = self.posed_regions, self._template
         posed = real_vertices or [None] * len(real)
         for p, r, mel, rv in zip(predicted, real, mels, posed):
             n = min(len(p), len(r))
             pv = self.pose(p[:n])
             rv = self.pose(r[:n]) if rv is None else rv[:n]
-            lve.append(lip_vertex_error(pv, rv, self.regions.lips))
-            mod.append(np.abs(mouth_opening(pv, self.regions) - mouth_opening(rv, self.regions)))
-            fdd.append(upper_face_dynamics_deviation(pv, rv, template, self.regions.upper_face))
+            lve.append(lip_vertex_error(pv, rv, regions.lips))
+            mod.append(np.abs(mouth_opening(pv, regions) - mouth_opening(rv, regions)))
+            fdd.append(upper_face_dynamics_deviation(pv, rv, template, regions.upper_face))
             score = beat_alignment(head_beats(p[:n]), audio_beats(mel[:n]))
             if score is not None:
                 ba.append(score)
