@@ -114,16 +114,22 @@ trainer_keys = {"vqvae": ["d_model", "layers", "heads", "dropout", "codebook_siz
                 "features": ["n_mels", "fps", "n_fft", "hop_length", "f_max"]}
 
 
+def _drawn_config(data, keys_by_section: dict[str, list[str]], folder: Path) -> tuple[Path, str, dict]:
+    """A TOML file of one section with a few of its keys set to drawn values."""
+    section = data.draw(st.sampled_from(sorted(keys_by_section)))
+    keys = data.draw(st.dictionaries(st.sampled_from(keys_by_section[section]), toml_values, min_size=1, max_size=3))
+    path = folder / "config.toml"
+    path.write_text(_toml({section: keys}))
+    return path, section, keys
+
+
 @BOUNDED
 @given(data=st.data())
 def test_trainer_configs_load_or_refuse_in_one_line(tmp_path_factory, data):
     from vtfset.trainer import load_config
     from vtfset.trainer.errors import TrainerError
 
-    section = data.draw(st.sampled_from(sorted(trainer_keys)))
-    keys = data.draw(st.dictionaries(st.sampled_from(trainer_keys[section]), toml_values, min_size=1, max_size=3))
-    path = tmp_path_factory.mktemp("t") / "c.toml"
-    path.write_text(_toml({section: keys}))
+    path, section, keys = _drawn_config(data, trainer_keys, tmp_path_factory.mktemp("t"))
     try:
         config = load_config(path)
     except TrainerError as e:
@@ -144,10 +150,7 @@ pipeline_keys = {"track": ["detect_score", "max_gap_s", "min_face_px"], "smooth"
 def test_pipeline_recipes_load_or_refuse_naming_the_key(tmp_path_factory, data):
     from vtfset.config import ConfigError, load_config
 
-    section = data.draw(st.sampled_from(sorted(pipeline_keys)))
-    keys = data.draw(st.dictionaries(st.sampled_from(pipeline_keys[section]), toml_values, min_size=1, max_size=3))
-    path = tmp_path_factory.mktemp("p") / "r.toml"
-    path.write_text(_toml({section: keys}))
+    path, section, keys = _drawn_config(data, pipeline_keys, tmp_path_factory.mktemp("p"))
     try:
         load_config(path)
     except ConfigError as e:

@@ -7,6 +7,7 @@ Playwright drives it as is, so no browser is downloaded. The test fails, not ski
 
 from __future__ import annotations
 
+import contextlib
 import http.client
 import json
 import os
@@ -251,6 +252,22 @@ def test_files_are_served_by_byte_range_for_the_video_player(server, workspace):
     assert request(srv, "GET", f"/files/{video}", headers={"Range": "bytes=0-1,4-5"}) == (200, (root / video).read_bytes())
 
 
+@contextlib.contextmanager
+def review_page(url: str, clip: str, width: int = 1280, height: int = 900):
+    """Chromium on the review page at `url`, once it shows `clip`."""
+    from playwright import sync_api
+
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": width, "height": height})
+            page.goto(url)
+            page.wait_for_selector(f'#clip-list li[data-clip="{clip}"].current')
+            yield page
+        finally:
+            browser.close()
+
+
 def test_on_a_phone_every_control_fits_and_the_overlay_video_plays_with_sound(server, workspace, tmp_path):
     import av
     from playwright import sync_api
@@ -260,32 +277,25 @@ def test_on_a_phone_every_control_fits_and_the_overlay_video_plays_with_sound(se
     with av.open(str(root / index[0]["video"])) as c:
         assert c.streams.audio, "the overlay video carries the clip's sound"
     url = f"http://127.0.0.1:{srv.server_address[1]}/"
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 360, "height": 740})
-            page.goto(url)
-            page.wait_for_selector(f'#clip-list li[data-clip="{CLIPS[0]}"].current')
-            assert page.evaluate("document.documentElement.scrollWidth") <= 360, "nothing runs off the screen"
-            for button in ("#accept", "#reject", "#save-note"):
-                box = page.locator(button).bounding_box()
-                assert box is not None and box["x"] >= 0 and box["x"] + box["width"] <= 360, (button, box)
-            sync_api.expect(page.locator("#player")).to_be_visible()
-            page.wait_for_function("document.getElementById('player').readyState >= 1", timeout=20_000)
-            assert page.evaluate("document.getElementById('player').duration") > 0
-            page.evaluate("""() => new Promise((done) => { const v = document.getElementById('player');
-                             v.addEventListener('seeked', done, { once: true }); v.currentTime = 0.1; })""")
-            links = page.locator("#frames a")
-            assert links.count() == len(index[0]["frames"]) > 0
-            href = links.first.get_attribute("href")
-            assert page.request.get(url.rstrip("/") + href).status == 200  # a frame at full size
-            page.keyboard.press("Tab")  # keyboard focus is drawn
-            assert page.evaluate("getComputedStyle(document.activeElement).outlineStyle") != "none"
-            shot = Path(os.environ.get("VTFSET_REVIEW_PHONE_SCREENSHOT", tmp_path / "review-phone.png"))
-            page.screenshot(path=str(shot), full_page=True)
-            assert shot.stat().st_size > 10_000
-        finally:
-            browser.close()
+    with review_page(url, CLIPS[0], 360, 740) as page:
+        assert page.evaluate("document.documentElement.scrollWidth") <= 360, "nothing runs off the screen"
+        for button in ("#accept", "#reject", "#save-note"):
+            box = page.locator(button).bounding_box()
+            assert box is not None and box["x"] >= 0 and box["x"] + box["width"] <= 360, (button, box)
+        sync_api.expect(page.locator("#player")).to_be_visible()
+        page.wait_for_function("document.getElementById('player').readyState >= 1", timeout=20_000)
+        assert page.evaluate("document.getElementById('player').duration") > 0
+        page.evaluate("""() => new Promise((done) => { const v = document.getElementById('player');
+                         v.addEventListener('seeked', done, { once: true }); v.currentTime = 0.1; })""")
+        links = page.locator("#frames a")
+        assert links.count() == len(index[0]["frames"]) > 0
+        href = links.first.get_attribute("href")
+        assert page.request.get(url.rstrip("/") + href).status == 200  # a frame at full size
+        page.keyboard.press("Tab")  # keyboard focus is drawn
+        assert page.evaluate("getComputedStyle(document.activeElement).outlineStyle") != "none"
+        shot = Path(os.environ.get("VTFSET_REVIEW_PHONE_SCREENSHOT", tmp_path / "review-phone.png"))
+        page.screenshot(path=str(shot), full_page=True)
+        assert shot.stat().st_size > 10_000
 
 
 def test_without_an_overlay_video_the_crop_plays_with_the_clips_sound_in_step(server):
@@ -293,31 +303,24 @@ def test_without_an_overlay_video_the_crop_plays_with_the_clips_sound_in_step(se
 
     srv, _ = server
     url = f"http://127.0.0.1:{srv.server_address[1]}/#clip={CLIPS[1]}"
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=str(CHROMIUM), args=CHROMIUM_ARGS)
-        try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.goto(url)
-            page.wait_for_selector(f'#clip-list li[data-clip="{CLIPS[1]}"].current')
-            sync_api.expect(page.locator("#player")).to_be_visible()
-            assert page.evaluate("document.getElementById('player').src").endswith("/files/fixture/crop.mp4")
-            assert page.evaluate("document.getElementById('sound').src").endswith("/files/fixture/audio.wav")
-            assert "with the clip's sound" in page.locator("#player-caption").inner_text()
-            page.wait_for_function("document.getElementById('player').readyState >= 1", timeout=20_000)
-            page.evaluate("document.getElementById('player').play()")
-            page.wait_for_function("!document.getElementById('sound').paused", timeout=20_000)
-            page.evaluate("document.getElementById('player').pause()")
-            page.wait_for_function("document.getElementById('sound').paused", timeout=5_000)
-            page.evaluate("""() => new Promise((done) => { const v = document.getElementById('player');
-                             v.addEventListener('seeked', done, { once: true }); v.currentTime = 0.1; })""")
-            drift = page.evaluate("Math.abs(document.getElementById('sound').currentTime - 0.1)")
-            assert drift < 0.06, drift  # a seek moves the sound too
-            # The overlay clip plays its own (sound-carrying) video, with no second track beside it.
-            page.locator(f'#clip-list li[data-clip="{CLIPS[0]}"]').click()
-            page.wait_for_selector(f'#clip-list li[data-clip="{CLIPS[0]}"].current')
-            assert page.evaluate("document.getElementById('sound').getAttribute('src')") is None
-        finally:
-            browser.close()
+    with review_page(url, CLIPS[1]) as page:
+        sync_api.expect(page.locator("#player")).to_be_visible()
+        assert page.evaluate("document.getElementById('player').src").endswith("/files/fixture/crop.mp4")
+        assert page.evaluate("document.getElementById('sound').src").endswith("/files/fixture/audio.wav")
+        assert "with the clip's sound" in page.locator("#player-caption").inner_text()
+        page.wait_for_function("document.getElementById('player').readyState >= 1", timeout=20_000)
+        page.evaluate("document.getElementById('player').play()")
+        page.wait_for_function("!document.getElementById('sound').paused", timeout=20_000)
+        page.evaluate("document.getElementById('player').pause()")
+        page.wait_for_function("document.getElementById('sound').paused", timeout=5_000)
+        page.evaluate("""() => new Promise((done) => { const v = document.getElementById('player');
+                         v.addEventListener('seeked', done, { once: true }); v.currentTime = 0.1; })""")
+        drift = page.evaluate("Math.abs(document.getElementById('sound').currentTime - 0.1)")
+        assert drift < 0.06, drift  # a seek moves the sound too
+        # The overlay clip plays its own (sound-carrying) video, with no second track beside it.
+        page.locator(f'#clip-list li[data-clip="{CLIPS[0]}"]').click()
+        page.wait_for_selector(f'#clip-list li[data-clip="{CLIPS[0]}"].current')
+        assert page.evaluate("document.getElementById('sound').getAttribute('src')") is None
 
 
 def test_qa_on_a_workspace_without_renders_says_what_to_run_first(tmp_path, capsys):
