@@ -219,3 +219,11 @@ def test_a_result_that_breaks_its_declared_contract_fails_its_item_naming_the_ke
     assert failure["reason"] == "output_contract"
     assert "'count' is str 'two'" in failure["message"] and "CountResult declares <class 'int'>" in failure["message"]
     assert not ws.item_dir("counting", "v01").exists()  # nothing published under a broken contract
+    # A record edited (or damaged) after it was written so that it breaks the contract is not done:
+    # the item reruns, rather than a reader finding `count` a string.
+    path = ws.record_path("counting", "v00")
+    record = json.loads(path.read_text())
+    record["result"]["count"] = [5]
+    path.write_text(json.dumps(record))
+    r = toystages.run(ws.root, videos, workers=1, stages=stages)
+    assert r["stages"]["counting"]["done"] == 1 and ws.record("counting", "v00")["result"]["count"] == 2

@@ -6,15 +6,13 @@ from __future__ import annotations
 import shutil
 import time
 import traceback
-import types
-import typing
 import uuid
 from dataclasses import dataclass
 from pathlib import Path
 
 from ..atomic import atomic_write_json
 from ..workspace import RECORD, Workspace
-from .stage import Budget, ConfigView, Item, ItemError, Stage
+from .stage import Budget, ConfigView, Item, ItemError, Stage, result_problem
 
 
 @dataclass(frozen=True)
@@ -81,35 +79,6 @@ def run_task(task: Task, budget: Budget) -> Outcome:
         return Outcome(stage.name, item.id, True, seconds, started=t0,
                        frames=frames if isinstance(frames, int) and not isinstance(frames, bool) else None)
     raise AssertionError("unreachable")
-
-
-def result_problem(stage: Stage, result: dict) -> str:
-    """What breaks the stage's declared result contract (Stage.result), or ""."""
-    if stage.result is None:
-        return ""
-    hints = typing.get_type_hints(stage.result)
-    for key in sorted(stage.result.__required_keys__):
-        if key not in result:
-            return f"{stage.name}: the result lacks {key!r}, which its {stage.result.__name__} declares"
-        if not _is_a(result[key], hints[key]):
-            return (f"{stage.name}: the result's {key!r} is {type(result[key]).__name__} {result[key]!r:.60}, "
-                    f"its {stage.result.__name__} declares {hints[key]}")
-    return ""
-
-
-def _is_a(value, declared) -> bool:
-    options = typing.get_args(declared) if isinstance(declared, types.UnionType) else (declared,)
-    for option in options:
-        option = typing.get_origin(option) or option
-        if option is type(None) and value is None:
-            return True
-        if option is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-            return True
-        if option is int and isinstance(value, int) and not isinstance(value, bool):
-            return True
-        if option not in (float, int, type(None)) and isinstance(value, option):
-            return True
-    return False
 
 
 def _undeclared(stage: Stage, tmp: Path) -> str:

@@ -18,7 +18,8 @@ from typing import Any
 from ..manifest import SAFE_ID, SAFE_ID_TEXT, Video
 from ..workspace import PREPARED, Workspace, WorkspaceError
 from .fingerprint import item_fingerprint
-from .stage import DATASET, DIR, FACT, FACTS, ConfigView, Item, Listed, PerClip, PerGroup, PerVideo, Result, Stage
+from .stage import (DATASET, DIR, FACT, FACTS, ConfigView, Item, Listed, PerClip, PerGroup, PerVideo, Result, Stage,
+                    result_problem)
 
 DONE, FAILED, PENDING, BLOCKED = "done", "failed", "pending", "blocked"
 
@@ -210,7 +211,10 @@ class Planner:
 
     def _state(self, stage: Stage, item: Item, fp: str) -> str:
         record = self.ws.record(stage.name, item.id)
-        if record is not None and record.get("fingerprint") == fp and self._files_present(stage, item):
+        # A record whose result breaks the stage's contract (edited or damaged since it was written)
+        # is not done: the item reruns, and no query reads it.
+        if (record is not None and record.get("fingerprint") == fp and self._files_present(stage, item)
+                and not result_problem(stage, record["result"])):
             return DONE
         failure = self.ws.failure(stage.name, item.id)
         if failure is not None and failure.get("fingerprint") == fp:

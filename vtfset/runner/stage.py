@@ -26,6 +26,8 @@ reading `identity` gets one Result per subject in that split).
 
 from __future__ import annotations
 
+import types
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Union
@@ -213,3 +215,32 @@ class Stage:
     @property
     def is_aggregate(self) -> bool:
         return isinstance(self.items, (PerGroup, Listed))
+
+
+def result_problem(stage: Stage, result: dict) -> str:
+    """What breaks the stage's declared result contract (Stage.result), or ""."""
+    if stage.result is None:
+        return ""
+    hints = typing.get_type_hints(stage.result)
+    for key in sorted(stage.result.__required_keys__):
+        if key not in result:
+            return f"{stage.name}: the result lacks {key!r}, which its {stage.result.__name__} declares"
+        if not _is_a(result[key], hints[key]):
+            return (f"{stage.name}: the result's {key!r} is {type(result[key]).__name__} {result[key]!r:.60}, "
+                    f"its {stage.result.__name__} declares {hints[key]}")
+    return ""
+
+
+def _is_a(value, declared) -> bool:
+    options = typing.get_args(declared) if isinstance(declared, types.UnionType) else (declared,)
+    for option in options:
+        option = typing.get_origin(option) or option
+        if option is type(None) and value is None:
+            return True
+        if option is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return True
+        if option is int and isinstance(value, int) and not isinstance(value, bool):
+            return True
+        if option not in (float, int, type(None)) and isinstance(value, option):
+            return True
+    return False
