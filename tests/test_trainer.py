@@ -346,13 +346,18 @@ def _write_mp3(path: Path, seconds: float, rate: int = 44100) -> None:
             container.mux(packet)
 
 
-def test_animate_a_stereo_mp3_writes_a_playable_mp4_with_audio(run, tmp_path):
+def test_animate_a_stereo_mp3_writes_a_playable_mp4_with_audio(run, tmp_path, monkeypatch):
+    from vtfset.trainer import animation
+
     seconds = 1.5
     mp3 = tmp_path / "speech.mp3"
     _write_mp3(mp3, seconds)
     audio = read_audio(mp3, 16000)
     assert abs(len(audio) / 16000 - seconds) < 0.06  # the mp3 decoder's padding is trimmed
-    video, npz = animate(run, mp3, tmp_path / "out" / "speech.mp4")
+    monkeypatch.setattr(animation, "PROGRESS_EVERY_S", 0.0)
+    said = []
+    video, npz = animate(run, mp3, tmp_path / "out" / "speech.mp4", log=said.append)
+    assert said[0].startswith("predicting 45 frames") and any(line.startswith("rendered 10/") for line in said)
     with np.load(npz) as arrays:
         frames = len(arrays["pose"])
         assert arrays["pose"].shape == (frames, 6) and arrays["exp"].shape == (frames, 50)

@@ -12,6 +12,8 @@ decoder, as `vtfset synth` renders it.
 from __future__ import annotations
 
 import os
+import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,14 +63,21 @@ def read_audio(path: str | os.PathLike[str], rate: int) -> np.ndarray:
     return np.clip(np.concatenate(chunks).astype(np.float32), -1.0, 1.0)
 
 
+PROGRESS_EVERY_S = 5.0  # a long utterance takes minutes to render: say how far it is
+
+
 def animate(run: str | os.PathLike[str], audio_path: str | os.PathLike[str], out: str | os.PathLike[str],
-            config: AnimateConfig = AnimateConfig()) -> tuple[Path, Path]:
-    """Write the video and the coefficients (.npz, same stem); returns both paths."""
+            config: AnimateConfig = AnimateConfig(), log: Callable[[str], None] = lambda line: None) -> tuple[Path, Path]:
+    """Write the video and the coefficients (.npz, same stem); returns both paths. `log` hears
+    each step, and the rendering's frames every PROGRESS_EVERY_S."""
     model = checkpoint.load_model(Path(run))
     features = model.config.features
     audio = read_audio(audio_path, features.sample_rate)
     n_frames = max(1, int(round(len(audio) / features.sample_rate * features.fps)))
+    log(f"predicting {n_frames} frames ({n_frames / features.fps:.1f} s of audio)")
+    started = time.perf_counter()
     motion = predict_clip(model, audio, n_frames)
+    log(f"predicted in {time.perf_counter() - started:.1f} s; rendering")
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     arrays = motion_to_arrays(motion)
@@ -77,12 +86,12 @@ def animate(run: str | os.PathLike[str], audio_path: str | os.PathLike[str], out
     np.savez(partial, **arrays, time=np.arange(n_frames) / features.fps,
              fps=np.float64(features.fps), sample_rate=np.int64(features.sample_rate))
     os.replace(partial, npz_path)
-    render_video(arrays, audio, features.fps, features.sample_rate, out, config)
+    render_video(arrays, audio, features.fps, features.sample_rate, out, config, log)
     return out, npz_path
 
 
 def render_video(arrays: dict[str, np.ndarray], audio: np.ndarray, fps: float, rate: int, out: Path,
-                 config: AnimateConfig = AnimateConfig()) -> Path:
+                 config: AnimateConfig = AnimateConfig(), log: Callable[[str], None] = lambda line: None) -> Path:
     """Render the stand-in head for per-frame pose / exp / detail and mux the audio (H.264 + AAC)."""
     from vtfset.heads.render import AMBIENT_LIGHT, HeadRenderer, crop_view, vertex_normals
     from vtfset.heads.standin import Part, load_standin
@@ -100,7 +109,11 @@ def render_video(arrays: dict[str, np.ndarray], audio: np.ndarray, fps: float, r
     partial = out.with_name(out.stem + ".partial.mp4")
     with VideoWriter(partial, config.size, config.size, fps, crf=config.crf, preset=config.preset,
                      audio_rate=rate) as video, HeadRenderer(head.faces) as renderer:
+        said = time.perf_counter()
         for i in range(len(arrays["pose"])):
+            if time.perf_counter() - said >= PROGRESS_EVERY_S:
+                log(f"rendered {i}/{len(arrays['pose'])} frames")
+                said = time.perf_counter()
             pose, exp = arrays["pose"][i:i + 1], arrays["exp"][i:i + 1]
             vertices = head.vertices(shape, exp, pose)[0]
             displacement = sample_uv_map(decoder.decode(pose[:, JAW_ROTATION], exp, arrays["detail"][i:i + 1]), uv)[0]

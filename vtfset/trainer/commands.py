@@ -72,6 +72,6 @@ def cmd_animate(args: argparse.Namespace) -> int:
     existing = [p for p in (out, out.with_suffix(".npz")) if p.exists()]
     if existing and not args.force:
         raise TrainerError(f"{existing[0]} exists: choose another --out, or --force to replace it")
-    video, npz = animate(Path(args.run), Path(args.audio), Path(args.out))
+    video, npz = animate(Path(args.run), Path(args.audio), Path(args.out), log=lambda line: print(line, flush=True))
     print(f"animated {args.audio}: video {video}, coefficients {npz}")
     return 0
