@@ -157,32 +157,52 @@ def test_hostile_requests_get_an_answer_and_the_server_keeps_serving(server, bod
     assert request(srv, "GET", "/api/decisions") == (200, b"{}")  # nothing was saved
 
 
-def test_idle_connections_time_out_and_past_the_cap_are_turned_away(server, monkeypatch):
+def test_an_idle_connection_is_closed_after_its_timeout(server, monkeypatch):
     import socket
 
     from vtfset.qa import server as review
 
     srv, _ = server
-    host, port = srv.server_address[:2]
     monkeypatch.setattr(srv.RequestHandlerClass, "timeout", 0.5)
-    idle = socket.create_connection((host, port), timeout=10)  # says nothing
+    idle = socket.create_connection(srv.server_address[:2], timeout=10)  # says nothing
     idle.settimeout(5)
     assert idle.recv(1) == b"", "the server closes a connection idle past its timeout"
     idle.close()
-    monkeypatch.setattr(srv.RequestHandlerClass, "timeout", 30)
-    monkeypatch.setattr(srv, "_slots", threading.BoundedSemaphore(3))
-    held = [socket.create_connection((host, port), timeout=10) for _ in range(3)]
+    assert review.IDLE_TIMEOUT_S <= 60 and review.MAX_CONNECTIONS >= 16  # the shipped bounds
+
+
+def _wait_for(condition, seconds: float = 10.0) -> None:
+    deadline = time.monotonic() + seconds
+    while not condition():
+        assert time.monotonic() < deadline, "timed out waiting"
+        time.sleep(0.02)
+
+
+def test_past_the_connection_cap_a_new_connection_is_turned_away(workspace, monkeypatch):
+    import socket
+
+    from vtfset.qa import server as review
+
+    root, index = workspace
+    monkeypatch.setattr(review, "MAX_CONNECTIONS", 3)
+    srv = make_server(root, index, port=0, reviewer="tester")
+    threading.Thread(target=srv.serve_forever, daemon=True).start()
+    held = []
     try:
-        time.sleep(0.2)  # the three are being served (each waits for its request)
-        extra = socket.create_connection((host, port), timeout=10)
+        held = [socket.create_connection(srv.server_address[:2], timeout=10) for _ in range(3)]
+        _wait_for(lambda: srv._slots._value == 0)  # all three accepted, each waiting for its request
+        extra = socket.create_connection(srv.server_address[:2], timeout=10)
         assert extra.recv(64).startswith(b"HTTP/1.1 503"), "past the cap: turned away at once"
         extra.close()
+        for sock in held:
+            sock.close()
+        _wait_for(lambda: srv._slots._value == 3)  # their slots come back as they close
+        assert request(srv, "GET", "/api/clips")[0] == 200
     finally:
         for sock in held:
             sock.close()
-    time.sleep(0.2)
-    assert request(srv, "GET", "/api/clips")[0] == 200
-    assert review.MAX_CONNECTIONS >= 16 and review.IDLE_TIMEOUT_S <= 60
+        srv.shutdown()
+        srv.server_close()
 
 
 def test_a_reviewer_rejects_by_keyboard_notes_and_sees_both_after_reload(server, tmp_path):
