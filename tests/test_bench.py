@@ -61,6 +61,25 @@ def test_accuracy_and_fit_benches_score_against_the_truth(tmp_path):
     assert "fit" in fit_text(fit)
 
 
+def test_a_workdir_the_benches_did_not_make_is_refused_and_a_cut_cache_is_rebuilt(tmp_path, capsys):
+    from vtfset.bench.common import MARKER, bench_video, claim_folder, usable_video
+
+    mine = tmp_path / "my-project"
+    (mine / "work-0").mkdir(parents=True)
+    (mine / "work-0" / "notes.txt").write_text("not the bench's")
+    assert main(["bench", "media", "--workdir", str(mine)]) == 2
+    assert "was not made by vtfset bench" in capsys.readouterr().err
+    assert (mine / "work-0" / "notes.txt").is_file() and not (mine / MARKER).exists()  # untouched
+
+    folder = tmp_path / "bench"
+    claim_folder(folder)
+    claim_folder(folder)  # its own folder again: fine
+    video = bench_video(folder, 1)
+    video.write_bytes(video.read_bytes()[:2000])  # a bench killed while it wrote the cache
+    assert not usable_video(video)
+    assert usable_video(bench_video(folder, 1))  # rebuilt, not measured as it was
+
+
 def test_render_bench_through_the_command_line(capsys):
     assert main(["bench", "render", "--json", "--repeats", "1"]) == 0
     result = json.loads(capsys.readouterr().out)

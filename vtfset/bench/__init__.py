@@ -15,6 +15,10 @@ KINDS = ("media", "encoder", "accuracy", "render", "pipeline", "fit")
 
 def main(kind: str, as_json: bool, folder: Path, repeats: int, encoder: str = "standin",
          precision: str = "fp32", corpus: Path | None = None) -> int:
+    from .common import claim_folder
+
+    if kind != "render":  # the render bench works in a temporary folder of its own
+        claim_folder(folder)
     if kind == "fit":
         from .fit import bench_fit, fit_text
 

@@ -61,9 +61,38 @@ def median_rate(repeats: int, body, label: str | None = None) -> float:
     return statistics.median(rates)
 
 
+MARKER = ".vtfset-bench"  # what makes a folder one the benches may clear parts of
+
+
+class BenchFolderError(ValueError):
+    """--workdir names a folder the benches did not make: they delete and rewrite inside theirs."""
+
+
+def claim_folder(folder: Path) -> None:
+    """The bench's --workdir: new, empty, or made by a bench before (its marker file). The benches
+    delete and rebuild workspaces inside it, so any other folder is refused, untouched."""
+    if folder.exists() and not (folder / MARKER).is_file() and (not folder.is_dir() or any(folder.iterdir())):
+        raise BenchFolderError(f"--workdir {folder}: exists and was not made by vtfset bench (no {MARKER}); the "
+                               "benches delete and rewrite workspaces inside it, so choose a new or empty folder")
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / MARKER).write_text("made by vtfset bench: its inputs and scratch workspaces\n")
+
+
+def usable_video(path: Path) -> bool:
+    """Whether a cached input video opens with a video stream and a duration: a cache cut short
+    by a killed bench or a full disk is rebuilt, not measured."""
+    if not path.is_file():
+        return False
+    try:
+        with av.open(str(path)) as container:
+            return bool(container.streams.video) and (container.duration or 0) > 0
+    except (av.FFmpegError, OSError, ValueError):
+        return False
+
+
 def long_copy(short: Path, out: Path, times: int) -> Path:
     """The short video repeated `times` times by remuxing its packets (no re-encode, so it is fast)."""
-    if out.is_file():
+    if usable_video(out):
         return out
     tmp = out.with_suffix(".tmp.mp4")
     with av.open(str(short)) as src:
@@ -88,7 +117,7 @@ def bench_video(folder: Path, seconds: int) -> Path:
     path = folder / f"talk-{seconds}s-1280x720.mp4"
     if seconds > 60:
         return long_copy(bench_video(folder, 60), path, seconds // 60)
-    if not path.is_file():
+    if not usable_video(path):
         step(f"writing the {seconds} s test video {path.name}")
         write_video(path, AstronautVideo(seconds=seconds, size=(1280, 720), seed=7))
     return path

@@ -18,7 +18,7 @@ from ..manifest import Video
 from ..runner import Budget, ConfigView, Item, Result, cores
 from ..stages import encode, finished, finished_outputs
 from ..synth.astronaut import AstronautVideo, write_video
-from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_media, step
+from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_media, step, usable_video
 
 
 def _encode_figures(name: str, model: Path, crop: Result, folder: Path, repeats: int,
@@ -65,7 +65,7 @@ def bench_encoder(folder: Path, repeats: int = 3, deca_sized: bool = True) -> di
 
     folder.mkdir(parents=True, exist_ok=True)
     video = folder / "talk-4s-1280x720.mp4"
-    if not video.is_file():
+    if not usable_video(video):
         write_video(video, AstronautVideo(seconds=4.0, size=(1280, 720), seed=3))
     work = folder / "encoder-crops"
     if not work.exists():

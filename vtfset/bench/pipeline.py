@@ -28,7 +28,7 @@ from ..runner import cores, last_run_stats
 from ..stages import finished, finished_outputs, recipe_stages
 from ..synth.astronaut import AstronautVideo, write_video
 from ..workspace import Workspace
-from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_workspace, step
+from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_workspace, step, usable_video
 
 PAPER_HOURS = 20.8  # 3D-VTFSET: 2.25 M frames at 30 fps
 ENCODERS = ("standin", "deca-sized")
@@ -40,7 +40,7 @@ def corpus(folder: Path, videos: int, seconds: float) -> list[Video]:
     rows = []
     for i in range(videos):
         path = folder / f"talk-{i}-{seconds:g}s-1280x720.mp4"
-        if not path.is_file():
+        if not usable_video(path):
             write_video(path, AstronautVideo(seconds=seconds, size=(1280, 720), seed=20 + i, tone_hz=150.0 + 30 * i))
         rows.append(Video(f"bench-{i}", str(path), f"subject-{i}"))
     return rows

@@ -29,5 +29,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
     if args.repeats < 1:
         raise CliError(f"--repeats {args.repeats}: expected at least 1 (each figure is the median of the repeats)")
-    return bench_main(args.kind, args.json, Path(args.workdir), args.repeats, args.encoder, args.precision,
-                      corpus=Path(args.corpus) if args.corpus else None)
+    from ..bench.common import BenchFolderError
+
+    try:
+        return bench_main(args.kind, args.json, Path(args.workdir), args.repeats, args.encoder, args.precision,
+                          corpus=Path(args.corpus) if args.corpus else None)
+    except BenchFolderError as e:
+        raise CliError(str(e)) from None
