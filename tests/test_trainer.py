@@ -430,6 +430,9 @@ def test_configs_presets_ablations_and_toml(tmp_path):
     path.write_text("[vqvae]\nlayerz = 3\n")
     with pytest.raises(TrainerError, match="unknown key 'layerz'"):
         load_config(path)
+    path.write_bytes(b"window = 8\n# \xff\xfe\n")
+    with pytest.raises(TrainerError, match="not a text config \\(byte 13 is not UTF-8\\)"):
+        load_config(path)
     for text, words in (("[transformer_optim]\nlearning_rate = nan", "transformer_optim.learning_rate = nan: "
                                                                       "expected a positive number"),
                         ("[transformer_optim]\ncheckpoint_every = 0", "checkpoint_every = 0: expected a whole number"),

@@ -215,7 +215,9 @@ def load_config(name_or_path: str | Path) -> TrainConfig:
     if not path.is_file():
         raise TrainerError(f"trainer config {text!r}: neither a preset ({', '.join(PRESETS)}) nor a readable file")
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise TrainerError(f"{path}: not a text config (byte {e.start} is not UTF-8); expected a TOML file") from None
     except tomllib.TOMLDecodeError as e:
         raise TrainerError(f"{path}: not valid TOML ({e})") from None
     return from_dict(data, str(path))
