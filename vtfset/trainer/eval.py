@@ -36,25 +36,34 @@ def predict_clip(model: Talker, audio: np.ndarray, n_frames: int) -> np.ndarray:
 
 
 @torch.no_grad()
-def reconstruct_clip(model: Talker, motion: np.ndarray) -> np.ndarray:
+def reconstruct_clips(model: Talker, motions: list[np.ndarray]) -> list[np.ndarray]:
     """The real motion through the VQ-VAEs (encode, quantize, decode), window by window: what the
-    codebook keeps of it, the best the transformer can reach through the frozen decoders.
+    codebook keeps of it, the best the transformer can reach through the frozen decoders. Every
+    clip's windows go through as one batch.
 
     With detail_identity_removed the clip's detail mean is replaced by the training mean first, as
     training saw it: an unseen face's static detail offset is far outside what the encoder was
     trained on and would throw its codes (jaw and expression included) off."""
-    normaliser = model.normaliser
-    w = model.config.window
-    if model.config.detail_identity_removed:
-        detail = GROUPS["detail"]
-        motion = motion.copy()
-        motion[:, detail] += normaliser.motion_mean[detail] - motion[:, detail].mean(0)
-    windows = torch.from_numpy(group_windows(normaliser.motion(motion), w)).to(model.motion_mean.device)
+    normaliser, w = model.normaliser, model.config.window
+    prepared = []
+    for motion in motions:
+        if model.config.detail_identity_removed:
+            detail = GROUPS["detail"]
+            motion = motion.copy()
+            motion[:, detail] += normaliser.motion_mean[detail] - motion[:, detail].mean(0)
+        prepared.append(group_windows(normaliser.motion(motion), w))
+    windows = torch.from_numpy(np.concatenate(prepared)).to(model.motion_mean.device)
     out = torch.zeros_like(windows)
     for name, s in model.streams.items():
         vq = model.vqvaes[name]
         out[..., s] = vq.decode(vq.latents(windows[..., s]))
-    return normaliser.unmotion(out.reshape(-1, out.shape[-1]).cpu().numpy()[:len(motion)])
+    out = out.cpu().numpy()
+    results, start = [], 0
+    for motion, windowed in zip(motions, prepared):
+        mine = out[start:start + len(windowed)]
+        start += len(windowed)
+        results.append(normaliser.unmotion(mine.reshape(-1, mine.shape[-1])[:len(motion)]))
+    return results
 
 
 class NearestNeighbour:
@@ -119,7 +128,7 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
         retrieval = NearestNeighbour(train, normaliser, config.window)
         retrieved = [retrieval.predict(c.mel) for c in clips]
         report["nearest_neighbour"] = all_metrics(retrieved, real, envelopes, fps, scale)
-    reconstructed = [reconstruct_clip(model, c.motion) for c in clips]
+    reconstructed = reconstruct_clips(model, [c.motion for c in clips])
     report["vqvae_reconstruction"] = all_metrics(reconstructed, real, envelopes, fps, scale)
     report["real"] = {"diversity": diversity(real, scale)}
     report["real"]["audio_jaw_r"], report["real"]["audio_jaw_lag_s"] = audio_jaw_correlation(real, envelopes, fps)

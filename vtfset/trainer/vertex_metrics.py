@@ -151,6 +151,8 @@ class VertexMetrics:
         """Motion (frames x 184: global 3, jaw 3, exp 50, ...) on the neutral head, no head
         rotation: frames x U x 3 in millimetres, the regions' U vertices (see `posed_regions`)."""
         n = len(motion)
+        if n > 1 and np.array_equal(motion[1:], np.broadcast_to(motion[0], motion[1:].shape)):
+            return np.broadcast_to(self.pose(motion[:1]), (n, len(self._template), 3))  # one pose, e.g. mean motion
         exp = np.asarray(motion[:, GROUPS["exp"]], dtype=np.float64)
         pose = np.zeros((n, N_POSE))
         pose[:, JAW_ROTATION] = motion[:, GROUPS["jaw"]]
