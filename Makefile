@@ -12,7 +12,7 @@ demo: setup
 	$(BIN)/vtfset demo --workdir vtfset-demo
 
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q --durations=20
 
 # The tests not marked slow (the whole-pipeline, browser, cluster, training and many-frame render runs): under two minutes.
 quick: setup
