@@ -65,9 +65,9 @@ def cmd_synth(args: argparse.Namespace) -> int:
 def _pins(given: list[str], subjects: int) -> dict[str, str]:
     """--pin SUBJECT=SPLIT arguments as {subject: split}, refused in one line before any rendering."""
     from ..manifest import SPLITS
-    from ..synth.corpus import CorpusConfig, subject_ids
+    from ..synth.corpus import subject_ids
 
-    known = subject_ids(CorpusConfig(subjects=subjects))
+    known = subject_ids(subjects)
     pins: dict[str, str] = {}
     for text in given:
         subject, _, split = text.partition("=")
@@ -85,13 +85,13 @@ def _check_truth_shards(folder: Path, subjects: int, ratios: dict[str, float], s
     """Before any video is rendered: the truth shards' folder is new or empty (stale shards of an
     older corpus would be read beside the new ones), and the subjects can fill every split."""
     from ..dataset.split import SplitError, SubjectInfo, assign_splits
-    from ..synth.corpus import CorpusConfig, subject_ids
+    from ..synth.corpus import subject_ids
 
     if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
         raise CliError(f"--truth-shards {folder}: exists and is not an empty folder; choose a new one (its old "
                        "shards would be read beside the new)")
     try:
-        assign_splits({s: SubjectInfo(1, 1.0, pins.get(s)) for s in subject_ids(CorpusConfig(subjects=subjects))},
+        assign_splits({s: SubjectInfo(1, 1.0, pins.get(s)) for s in subject_ids(subjects)},
                       ratios, seed, "subjects")
     except SplitError as e:
         raise CliError(f"--truth-shards with --subjects {subjects}: {e} (or give --split TRAIN VAL TEST, "

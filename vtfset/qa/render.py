@@ -121,7 +121,7 @@ def render_clip(files: ClipFiles, model: RenderModel, config: RenderConfig, out:
     metrics, per_frame = measured["clip"], measured["frames"]
     raised, ratios, suspicion = flags(metrics, config.thresholds)
     missing = unmeasured(metrics, model.head)
-    worst_by = _worst_by(per_frame, metrics, residual_px)
+    worst_by, per_frame["badness"] = _worst_by(per_frame["badness"], metrics, residual_px)
     fps = _fps(arrays)
     even, worst = choose_frames(per_frame["badness"], config.sample_frames, config.worst_frames,
                                 max(1, round(config.worst_min_gap_s * fps)))
@@ -229,16 +229,15 @@ def _finite(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
-def _worst_by(per_frame: dict[str, np.ndarray], metrics: dict, residual_px: np.ndarray | None) -> str | None:
-    """What ranks the frames for the WORST picks, setting per_frame["badness"]: the landmark error
-    and shake against their thresholds; without landmarks, the fit's residual (pixels); else
-    nothing, and no frame is called worst."""
+def _worst_by(badness: np.ndarray, metrics: dict, residual_px: np.ndarray | None) -> tuple[str | None, np.ndarray]:
+    """What ranks the frames for the WORST picks, and each frame's badness by it: the landmark
+    error and shake against their thresholds (`badness` as measured); without landmarks, the fit's
+    residual (pixels); else nothing (all NaN), and no frame is called worst."""
     if metrics.get("landmark_error") is not None:
-        return "landmarks"
+        return "landmarks", badness
     if residual_px is not None and np.any(residual_px >= 0):
-        per_frame["badness"] = np.where(residual_px >= 0, residual_px, np.nan).astype(np.float64)
-        return "fit residual"
-    return None
+        return "fit residual", np.where(residual_px >= 0, residual_px, np.nan).astype(np.float64)
+    return None, badness
 
 
 def _missing_note(missing: dict[str, str], worst_by: str | None) -> str:

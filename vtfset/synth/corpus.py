@@ -66,9 +66,9 @@ def video_id(subject_id: str, utterance: int) -> str:
     return f"{subject_id}-u{utterance + 1:02d}"
 
 
-def subject_ids(config: CorpusConfig) -> list[str]:
-    """The corpus's subject ids, in order (what `pins` may name)."""
-    return [subject_id(k) for k in range(config.subjects)]
+def subject_ids(subjects: int) -> list[str]:
+    """A corpus's subject ids, in order (what `pins` may name)."""
+    return [subject_id(k) for k in range(subjects)]
 
 
 def subject_id(index: int) -> str:
@@ -84,9 +84,9 @@ def write_corpus(out: str | Path, config: CorpusConfig = CorpusConfig(),
     every FRAMES_EVERY_S while a video renders, with its id, frames done and frames in all.
     """
     out = Path(out)
-    unknown = sorted(set(config.pins) - set(subject_ids(config)))
+    unknown = sorted(set(config.pins) - set(subject_ids(config.subjects)))
     if unknown or not set(config.pins.values()) <= set(SPLITS):
-        raise ValueError(f"pins {config.pins}: expected subjects among {', '.join(subject_ids(config))} "
+        raise ValueError(f"pins {config.pins}: expected subjects among {', '.join(subject_ids(config.subjects))} "
                          f"(not {', '.join(unknown) or '-'}) and splits among {', '.join(SPLITS)}")
     if config.fps <= 0 or config.size[0] % 2 or config.size[1] % 2 or min(config.size) < 64:
         raise ValueError(f"fps must be positive and the size even and at least 64 pixels, got {config.fps} fps, "

@@ -128,7 +128,8 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
         retrieval = NearestNeighbour(train, normaliser, config.window)
         retrieved = [retrieval.predict(c.mel) for c in clips]
         report["nearest_neighbour"] = all_metrics(retrieved, real, envelopes, fps, scale)
-    reconstructed = reconstruct_clips(model, [c.motion for c in clips])
+    reconstructed = [r for a in range(0, len(clips), EVAL_BATCH)  # batched as the predictions, to bound memory
+                     for r in reconstruct_clips(model, [c.motion for c in clips[a:a + EVAL_BATCH]])]
     report["vqvae_reconstruction"] = all_metrics(reconstructed, real, envelopes, fps, scale)
     report["real"] = {"diversity": diversity(real, scale)}
     report["real"]["audio_jaw_r"], report["real"]["audio_jaw_lag_s"] = audio_jaw_correlation(real, envelopes, fps)
