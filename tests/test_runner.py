@@ -149,7 +149,12 @@ def test_sigkill_mid_stage_resumes_without_redoing_finished_items(tmp_path):
     restarted = {(e["stage"], e["item"]) for e in ws.events() if e["run"] == second_run and e["event"] == "start"}
     assert not restarted & done_before, "a finished item ran again"
     done_all = Counter((e["stage"], e["item"]) for e in ws.events() if e["event"] == "done")
-    assert max(done_all.values()) == 1 and len(done_all) == n + n + 2 * n + 3 + 1
+    assert max(done_all.values()) == 1
+    # Count published records, not "done" events: a kill between an item's publish and its event
+    # leaves the item finished (and rightly not redone) with no "done" line in the log.
+    published = {s: len(list(ws.stage_dir(s).glob("*/record.json")))
+                 for s in ("first", "second", "third", "subject", "dataset")}
+    assert published == {"first": n, "second": n, "third": 2 * n, "subject": 3, "dataset": 1}
 
     reference = _run_in_subprocess(clean, tmp_path / "in", n, delay=0.0)
     reference.communicate(timeout=120)
