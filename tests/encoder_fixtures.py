@@ -112,3 +112,35 @@ def make_pack(folder: Path, encoder: Path) -> Path:
     return folder
 
 
+
+
+def greedy_encoder(path: Path, side: int = 16384) -> Path:
+    """The named encoder, but each run also fills an N x side x side float tensor (2 GiB for two
+    frames at the default) whose size comes from the batch at run time, so no load-time check sees it."""
+    import numpy as np
+    import onnx
+    from onnx import helper, numpy_helper
+
+    named_encoder(path)
+    model = onnx.load(str(path))
+    graph = model.graph
+    for node in graph.node:
+        node.output[:] = ["shape_raw" if o == "shape" else o for o in node.output]
+    graph.initializer.extend([numpy_helper.from_array(np.array([0], np.int64), "g_zero"),
+                              numpy_helper.from_array(np.array([1], np.int64), "g_one"),
+                              numpy_helper.from_array(np.array([side, side], np.int64), "g_side"),
+                              numpy_helper.from_array(np.array([1, 2], np.int64), "g_axes"),
+                              numpy_helper.from_array(np.array(0, np.float32), "g_nothing")])
+    graph.node.extend([
+        helper.make_node("Shape", ["image"], ["g_shape"]),
+        helper.make_node("Slice", ["g_shape", "g_zero", "g_one"], ["g_n"]),
+        helper.make_node("Concat", ["g_n", "g_side"], ["g_dims"], axis=0),
+        helper.make_node("ConstantOfShape", ["g_dims"], ["g_big"],
+                         value=numpy_helper.from_array(np.array([1], np.float32))),
+        helper.make_node("ReduceSum", ["g_big", "g_axes"], ["g_sum"], keepdims=0),
+        helper.make_node("Unsqueeze", ["g_sum", "g_one"], ["g_col"]),
+        helper.make_node("Mul", ["g_col", "g_nothing"], ["g_zeros"]),
+        helper.make_node("Add", ["shape_raw", "g_zeros"], ["shape"]),
+    ])
+    onnx.save(model, str(path))
+    return path

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from encoder_fixtures import bad_encoder, lying_encoder, make_pack, named_encoder, packed_encoder
+from encoder_fixtures import bad_encoder, greedy_encoder, lying_encoder, make_pack, named_encoder, packed_encoder
 from pipeline_fixtures import RECIPE
 from vtfset.cli import main
 from vtfset.encoder.contract import OUTPUTS, PACKED_ORDER, Encoder
@@ -135,6 +135,20 @@ def test_a_model_whose_real_outputs_differ_from_its_declared_ones_is_refused_bef
     before = {p.relative_to(cropped): p.read_bytes() for p in (cropped / "work" / "encode").glob("*/record.json")}
     after = {p.relative_to(tmp_path): p.read_bytes() for p in (ws.root / "encode").glob("*/record.json")}
     assert before == after, "no clip was encoded: the earlier records stand"
+
+
+def test_models_check_runs_the_model_under_a_memory_limit(tmp_path, capsys):
+    """A graph that allocates 2 GiB for two frames, from a size computed at run time: `models check`
+    runs it in a child process under the limit, so the allocation fails there, in one line."""
+    greedy = greedy_encoder(tmp_path / "greedy.onnx")
+    assert main(["models", "check", str(greedy), "--batch", "2", "--memory-mb", "512"]) == 1
+    out = capsys.readouterr().out
+    assert "running it on 2 frames needs more than the limit of 512 MB beyond the loaded model" in out, out
+    assert "Traceback" not in out and "timing:" not in out
+    assert main(["models", "check", str(named_encoder(tmp_path / "n.onnx")), "--batch", "2"]) == 0
+    assert "MB peak for a batch of 2, model included (checked under a limit of 4096 MB" in capsys.readouterr().out
+    assert main(["models", "check", str(greedy), "--memory-mb", "10"]) == 2
+    assert "--memory-mb 10: expected at least 64" in capsys.readouterr().err
 
 
 def test_damaged_pack_is_refused(cropped, tmp_path, capsys):

@@ -16,12 +16,12 @@ from pathlib import Path
 import pytest
 import ray
 import toystages
-from pipeline_fixtures import tiny_recipe
 from raytoys import first_killed_once, run_toys, second_killed_once, toy_stages
 from vtfset.cli import main
 from vtfset.config import PipelineConfig
 from vtfset.dataset import read_index
 from vtfset.runner import LocalExecutor
+from vtfset.recipes import recipe_path
 from vtfset.runner.ray import ClusterRefused, RayExecutor, probe_workspace
 from vtfset.stages import RECIPE, finished_outputs
 from vtfset.synth.corpus import CorpusConfig, write_corpus
@@ -231,9 +231,6 @@ def test_executor_ray_refuses_local_pool_options(capsys, tmp_path):
     assert not (tmp_path / "w").exists()
 
 
-RECIPE_TOML = tiny_recipe("ray-test", train=0.5, val=0.5, test=0.0)
-
-
 def declared_outputs(workdir: Path) -> dict[str, str]:
     """sha256 of every declared output file of every finished item of the recipe (records aside)."""
     ws = Workspace(workdir)
@@ -250,23 +247,24 @@ def declared_outputs(workdir: Path) -> dict[str, str]:
     return out
 
 
-@pytest.mark.slow  # a Ray cluster
-def test_the_recipe_on_ray_gives_the_local_executors_bytes(cluster, tmp_path, capsys):
-    manifest = write_corpus(tmp_path / "corpus", CorpusConfig(subjects=2, utterances=1, seconds=(1.3, 1.3),
-                                                              size=(320, 180), seed=5))
-    (tmp_path / "recipe.toml").write_text(RECIPE_TOML)
-    args = ["run", "--pipeline", str(tmp_path / "recipe.toml"), "--manifest", str(manifest)]
+@pytest.mark.slow  # a Ray cluster, and the demo's pipeline twice
+def test_the_demo_recipe_on_ray_gives_the_local_executors_bytes(cluster, tmp_path, capsys):
+    """The shipped demo recipe, every stage from probe to stats with its own settings (the fit and
+    the smoothing included), on demo-sized videos: Ray's workers run one BLAS thread and the local
+    ones two, and every output file, shard and index.json must still be the same bytes."""
+    manifest = write_corpus(tmp_path / "corpus", CorpusConfig(subjects=3, utterances=1, seconds=(1.6, 2.0), seed=5))
+    args = ["run", "--pipeline", str(recipe_path("demo")), "--manifest", str(manifest)]
     assert main(args + ["--workdir", str(tmp_path / "local")]) == 0
     assert main(args + ["--workdir", str(tmp_path / "ray"), "--executor", "ray"]) == 0
     assert "Ray cluster of 1 node(s), 2 CPU(s), no GPU" in capsys.readouterr().out
     local, on_ray = declared_outputs(tmp_path / "local"), declared_outputs(tmp_path / "ray")
-    assert len([k for k in local if k.startswith("encode/")]) == 2  # both clips went all the way
+    for stage in ("fit", "smooth"):  # every clip went all the way
+        assert len({k.split("/")[1] for k in local if k.startswith(f"{stage}/")}) == 3, stage
     assert on_ray == local
     (index_local,) = finished_outputs(tmp_path / "local", "stats", "index")
     (index_ray,) = finished_outputs(tmp_path / "ray", "stats", "index")
-    shards = read_index(index_ray.parent)["shards"]
-    assert shards and shards == read_index(index_local.parent)["shards"]
-    assert all(len(s["sha256"]) == 64 for s in shards)
+    assert index_ray.read_bytes() == index_local.read_bytes()
+    assert all(len(s["sha256"]) == 64 for s in read_index(index_ray.parent)["shards"])
 
 
 def _can_unshare_mounts() -> bool:
@@ -305,7 +303,6 @@ def test_a_real_node_with_its_own_folder_at_the_workspace_path_is_named(cluster,
 
 def test_ray_failing_to_start_is_one_line_and_exit_2(monkeypatch, tmp_path, capsys):
     from vtfset.cli import main
-    from vtfset.recipes import recipe_path
 
     def refuse(**kwargs):
         raise ConnectionError("Could not find any running Ray instance. Please specify the one to connect to.")

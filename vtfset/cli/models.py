@@ -15,6 +15,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     mc = models.add_parser("check", help="does an ONNX model meet the DECA-compatible encoder contract?")
     mc.add_argument("model", help="an .onnx file")
     mc.add_argument("--batch", type=int, default=8, help="frames in the timed batch")
+    mc.add_argument("--memory-mb", type=int, default=None,
+                    help="the most memory one batch may take beyond the loaded model (default 4096)")
     mc.set_defaults(fn=cmd_models_check)
     me = models.add_parser("export-deca", help="build a deca pack from DECA's checkpoint and FLAME's model")
     me.add_argument("--checkpoint", required=True, help="DECA's deca_model.tar (yours; vtfset never ships it)")
@@ -49,13 +51,16 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_models_check(args: argparse.Namespace) -> int:
-    from ..encoder.contract import check_model
+    from ..encoder.contract import CHECK_MEMORY_MB, check_model
 
     if not Path(args.model).is_file():
         raise CliError(f"{args.model}: no such file")
     if args.batch < 1:
         raise CliError(f"--batch {args.batch}: expected at least 1 frame")
-    report = check_model(args.model, batch=args.batch)
+    memory_mb = CHECK_MEMORY_MB if args.memory_mb is None else args.memory_mb
+    if memory_mb < 64:
+        raise CliError(f"--memory-mb {memory_mb}: expected at least 64")
+    report = check_model(args.model, batch=args.batch, memory_mb=memory_mb)
     say(report.text())
     return 0 if report.ok else 1
 

@@ -9,6 +9,9 @@ through an adapter that slices the packed output.
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -24,6 +27,9 @@ INPUT_SIZE = 224
 OUTPUTS: dict[str, int] = {"shape": 100, "tex": 50, "exp": 50, "pose": 6, "cam": 3, "light": 27, "detail": 128}
 PACKED_ORDER = ("shape", "tex", "exp", "pose", "cam", "light")
 PACKED_WIDTH = sum(OUTPUTS[k] for k in PACKED_ORDER)  # 236, DECA's E_flame output
+# What one checked inference may take beyond the loaded model: DECA's two ResNet-50s need a few
+# hundred MB for a batch of 8 crops; 4 GiB refuses a graph that would take the machine down.
+CHECK_MEMORY_MB = 4096
 
 
 class ContractError(ValueError):
@@ -44,6 +50,8 @@ class ContractReport:
     outputs: dict[str, list] = field(default_factory=dict)
     batch_ms: float | None = None  # one batch of `timed_batch` frames, when timed
     timed_batch: int = 0
+    peak_mb: float | None = None  # the bounded inference's peak resident memory, model included
+    memory_limit_mb: int | None = None
 
     @property
     def ok(self) -> bool:
@@ -59,6 +67,9 @@ class ContractReport:
             lines.append("contract: NOT met")
             lines += [f"  - {p}" for p in self.problems]
         lines.append(f"dynamic batch: {'yes' if self.dynamic_batch else 'no'}")
+        if self.peak_mb is not None:
+            lines.append(f"memory: {self.peak_mb:.0f} MB peak for a batch of {self.timed_batch}, model included "
+                         f"(checked under a limit of {self.memory_limit_mb} MB beyond the loaded model)")
         if self.batch_ms is not None:
             lines.append(f"timing: {self.batch_ms:.1f} ms for a batch of {self.timed_batch} "
                          f"({1000 * self.timed_batch / self.batch_ms:.1f} frames/s)")
@@ -196,8 +207,11 @@ class Encoder:
                                                           self.report.outputs)) from None
 
 
-def check_model(path: str | Path, batch: int = 8, threads: int = 1) -> ContractReport:
-    """Load a model, compare it with the contract, and time one batch when it meets it."""
+def check_model(path: str | Path, batch: int = 8, threads: int = 1,
+                memory_mb: int = CHECK_MEMORY_MB) -> ContractReport:
+    """Load a model, compare it with the contract, run it on a tiny batch and on `batch` frames in a
+    child process whose memory may grow by at most `memory_mb` past the loaded model, and time one
+    batch here when all that passed."""
     path = str(path)
     try:
         session = ort.InferenceSession(path, session_options(threads), providers=providers())
@@ -206,19 +220,72 @@ def check_model(path: str | Path, batch: int = 8, threads: int = 1) -> ContractR
         report.problems.append(f"onnxruntime cannot load it: {e}")
         return report
     report = inspect(session, path)
-    if report.ok:
-        encoder = Encoder(session, path)
-        try:
-            encoder.try_once()  # the outputs it really returns, on a tiny batch first
-            images = np.random.default_rng(0).random((batch, 3, INPUT_SIZE, INPUT_SIZE), dtype=np.float32)
-            encoder(images)  # warm-up: the first run allocates
-            t0 = time.perf_counter()
-            encoder(images)
-        except ContractError as e:
-            report.problems.extend(e.report.problems)
-            return report
-        except Exception as e:  # noqa: BLE001 - onnxruntime raises several unrelated types
-            report.problems.append(f"onnxruntime could not run it on {batch} frames: {str(e).splitlines()[0][:300]}")
-            return report
-        report.batch_ms, report.timed_batch = 1000 * (time.perf_counter() - t0), batch
+    if not report.ok:
+        return report
+    # A graph may allocate without bound at run time (a shape computed from the input): run it
+    # first where an allocation past the limit fails that process, not this one or the machine.
+    problems, peak = _run_bounded(path, batch, memory_mb)
+    report.memory_limit_mb = memory_mb
+    if problems:
+        report.problems.extend(problems)
+        return report
+    encoder = Encoder(session, path)
+    images = np.random.default_rng(0).random((batch, 3, INPUT_SIZE, INPUT_SIZE), dtype=np.float32)
+    encoder(images)  # warm-up: the first run allocates
+    t0 = time.perf_counter()
+    encoder(images)
+    report.batch_ms, report.timed_batch, report.peak_mb = 1000 * (time.perf_counter() - t0), batch, peak
     return report
+
+
+def _run_bounded(path: str, batch: int, memory_mb: int) -> tuple[list[str], float | None]:
+    """The problems of running the model (2 frames, then `batch`) in a child process under an
+    address-space limit, and the child's peak resident memory in MB."""
+    child = "import sys; from vtfset.encoder.contract import _bounded_child; _bounded_child(*sys.argv[1:])"
+    proc = subprocess.run([sys.executable, "-c", child, path, str(batch), str(memory_mb)],
+                          capture_output=True, text=True)
+    lines = proc.stdout.strip().splitlines()
+    if proc.returncode == 0 and lines:
+        answer = json.loads(lines[-1])
+        return answer["problems"], answer["peak_mb"]
+    how = f"was killed by signal {-proc.returncode}" if proc.returncode < 0 else f"exited with {proc.returncode}"
+    last = (proc.stderr.strip().splitlines() or ["no message"])[-1][:300]
+    return [f"running it on {batch} frames {how} under a memory limit of {memory_mb} MB beyond the loaded "
+            f"model (a graph that allocates more than that at run time): {last}"], None
+
+
+def _bounded_child(path: str, batch: str, memory_mb: str) -> None:
+    import resource
+
+    encoder = Encoder.load(path, threads=1)
+    loaded = _address_space_bytes()
+    if loaded is not None:
+        _, hard = resource.getrlimit(resource.RLIMIT_AS)
+        limit = loaded + int(memory_mb) * 2**20
+        resource.setrlimit(resource.RLIMIT_AS, (limit if hard == resource.RLIM_INFINITY else min(limit, hard), hard))
+    problems: list[str] = []
+    try:
+        for frames in (2, int(batch)):  # a tiny batch first: its outputs' real shapes
+            encoder(np.random.default_rng(0).random((frames, 3, INPUT_SIZE, INPUT_SIZE), dtype=np.float32))
+    except ContractError as e:
+        problems = e.report.problems
+    except Exception as e:  # noqa: BLE001 - onnxruntime raises several unrelated types
+        text = str(e).splitlines()[0] if str(e) else type(e).__name__
+        if isinstance(e, MemoryError) or "Failed to allocate memory" in text:
+            problems = [f"running it on {batch} frames needs more than the limit of {memory_mb} MB beyond the "
+                        "loaded model (an allocation failed); raise --memory-mb if this model really needs it"]
+        else:
+            problems = [f"onnxruntime could not run it on {batch} frames: {text[:300]}"]
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
+    print(json.dumps({"problems": problems, "peak_mb": peak_mb}))
+
+
+def _address_space_bytes() -> int | None:
+    """This process's virtual size (Linux), the base an address-space limit adds to."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmSize:"):
+                return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
