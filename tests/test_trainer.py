@@ -486,6 +486,29 @@ def test_commands_train_and_eval_on_shards(samples, tmp_path, capsys):
         args.func(args)
 
 
+def test_eval_on_flame_clips_needs_flame_region_masks_and_then_reports_the_vertex_metrics(run, samples, tmp_path):
+    """Clips whose coefficients drive a deca pack's FLAME head: without FLAME's region masks the
+    vertex metrics are unavailable (and say what to pass), never guessed; with the pack and the
+    masks they are measured on that head."""
+    from test_vertex_metrics import flame_pack
+
+    pack, masks, _ = flame_pack(tmp_path / "pack")
+    flame_samples = [{**s, "json": {**s["json"], "pack": {"name": "deca-test", "kind": "deca"}}} for s in samples]
+    report = evaluate(run, flame_samples, split="test")
+    assert report["vertex_metrics"].startswith("unavailable") and "--regions FLAME_masks.pkl" in report["vertex_metrics"]
+    assert "lve_mm" not in report["model"] and report["model"]["mouth_l2"] > 0  # the coefficient figures stay
+    report = evaluate(run, flame_samples, split="test", pack=pack, regions=masks)
+    for row in ("model", "mean_motion", "nearest_neighbour", "vqvae_reconstruction"):
+        assert report[row]["lve_mm"] > 0 and report[row]["mod_mm"] >= 0 and report[row]["fdd_mm"] >= 0, row
+    assert "deca pack's head" in report["vertex_metrics"] and str(masks) in report["vertex_metrics"]
+    with pytest.raises(TrainerError, match="needs --pack DIR"):
+        evaluate(run, flame_samples, split="test", regions=masks)
+    with pytest.raises(TrainerError, match="a deca pack, but the clips' coefficients drive the standin head"):
+        evaluate(run, samples, split="test", pack=pack)
+    with pytest.raises(TrainerError, match="whose regions vtfset defines itself"):
+        evaluate(run, samples, split="test", regions=masks)
+
+
 def test_ablation_rows_give_the_mean_and_spread_over_seeds():
     from vtfset.trainer.ablation import markdown, summarise
 

@@ -75,3 +75,69 @@ def test_on_the_stand_in_a_wrong_jaw_opening_is_millimetres_of_lip_error():
     assert 10 < report["mod_mm"] < 30 and report["lve_mm"] >= report["mod_mm"] / 2
     assert report["fdd_mm"] == pytest.approx(0.0, abs=1e-9)  # the jaw moves no upper-face vertex
     assert metrics([real], [real], [np.zeros((4, 8))])["lve_mm"] == 0.0
+
+
+def flame_pack(folder, rng_seed: int = 0):
+    """A deca-kind pack whose head is a synthetic FLAME (random arrays in FLAME's layout) with a
+    DECA-layout landmark file, and FLAME_masks.pkl-like region masks beside it: (pack, masks file, masks)."""
+    import pickle
+
+    from test_flame_loader import flame_arrays, write_flame, write_landmark_embedding
+    from vtfset.encoder.packs import write_pack
+
+    rng = np.random.default_rng(rng_seed)
+    folder.mkdir(parents=True)
+    write_flame(folder / "generic_model.pkl", flame_arrays(rng))
+    write_landmark_embedding(folder / "landmark_embedding.npy", rng)
+    write_pack(folder, "deca", "deca-test", "1", {"head": "generic_model.pkl", "landmarks": "landmark_embedding.npy"})
+    vertices = rng.permutation(5023)
+    masks = {"lips": vertices[:40], "forehead": vertices[40:100], "eye_region": vertices[90:150],
+             "nose": vertices[150:200], "face": vertices[:1000]}
+    (folder.parent / "FLAME_masks.pkl").write_bytes(pickle.dumps(masks, protocol=2))  # FLAME's are protocol 2
+    return folder, folder.parent / "FLAME_masks.pkl", masks
+
+
+def test_flame_regions_are_flame_masks_lips_and_upper_face(tmp_path):
+    from vtfset.encoder.packs import load_pack
+    from vtfset.fit import pack_head
+    from vtfset.heads.layout import JAW_ROTATION
+
+    pack, masks_file, masks = flame_pack(tmp_path / "pack")
+    head = pack_head(load_pack(str(pack), need=("head",)))
+    regions = vm.flame_regions(head, vm.read_flame_masks(masks_file), masks_file)
+    np.testing.assert_array_equal(regions.lips, np.sort(masks["lips"]))
+    np.testing.assert_array_equal(regions.upper_face, np.union1d(masks["forehead"], masks["eye_region"]))  # no nose
+    # The inner lips' midpoints: the three lip vertices nearest iBUG points 62 and 66 with the jaw open.
+    pose = np.zeros((1, 6))
+    pose[0, JAW_ROTATION.start] = vm.OPEN_JAW_RAD
+    opened = head.vertices(np.zeros((1, 100)), np.zeros((1, 50)), pose)[0]
+    point_62 = head.landmarks68.locate(opened[None])[0][62]
+    lips = np.sort(masks["lips"])
+    nearest = lips[np.argsort(np.linalg.norm(opened[lips] - point_62, axis=1))[:3]]
+    assert sorted(regions.upper_lip.tolist()) == sorted(nearest.tolist())
+    assert set(regions.lower_lip.tolist()) <= set(lips.tolist())
+
+
+def test_damaged_or_hostile_region_masks_are_one_line_naming_the_file(tmp_path):
+    import pickle
+
+    from vtfset.encoder.packs import load_pack
+    from vtfset.fit import pack_head
+    from vtfset.heads import UnsafePickleError
+
+    pack, masks_file, masks = flame_pack(tmp_path / "pack")
+    head = pack_head(load_pack(str(pack), need=("head",)))
+    bad = tmp_path / "bad.pkl"
+    for content, message in (({k: v for k, v in masks.items() if k != "lips"}, "region 'lips' is missing"),
+                             ({**masks, "forehead": np.array([0, 6000])}, "region 'forehead' is not a list of vertex indices"),
+                             ([1, 2], "expected a pickled dict")):
+        bad.write_bytes(pickle.dumps(content, protocol=2))
+        with pytest.raises(vm.RegionError, match=message) as caught:
+            vm.flame_regions(head, vm.read_flame_masks(bad), bad)
+        assert str(bad) in str(caught.value)
+    bad.write_bytes(pickle.dumps(__import__("os").getcwd))  # a pickle naming code: refused, never run
+    with pytest.raises(UnsafePickleError):
+        vm.read_flame_masks(bad)
+    bad.write_bytes(b"\x80\x02not a pickle")
+    with pytest.raises(vm.RegionError, match="not a readable FLAME_masks.pkl"):
+        vm.read_flame_masks(bad)

@@ -230,7 +230,8 @@ class HeadModel:
             shaped = sub_template + (coefficients @ sub_basis).reshape(n, len(idx), 3)
             rotations, offsets, posed = lbs.blend_transforms(np, shaped, joints, _joint_rotvecs(np, pose), self.parents,
                                                              sub_weights, sub_pose_basis)
-            return (rotations @ posed[..., None])[..., 0] + offsets
+            # einsum: numpy's stacked 3 x 3 matmul over N x U vertices is about 3x slower.
+            return np.einsum("nvij,nvj->nvi", rotations, posed) + offsets
 
         return pose_subset
 

@@ -26,6 +26,10 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="test")
     p.add_argument("--json", action="store_true", help="print the report as JSON")
     p.add_argument("--device", default=None, help="torch device (default: cuda when present, else cpu)")
+    p.add_argument("--pack", default=None, help="the model pack the shards were made with (its head poses the "
+                   "vertex metrics; default: the stand-in)")
+    p.add_argument("--regions", default=None, help="FLAME_masks.pkl from the FLAME download: the lip and upper-face "
+                   "regions of a deca pack's head (without it, LVE, FDD and MOD are unavailable on FLAME clips)")
     p.set_defaults(func=cmd_eval)
 
     p = subparsers.add_parser("animate", help="animate the stand-in head from an audio file with a trained run")
@@ -56,7 +60,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
     from vtfset.stages import dataset_root
 
     report = evaluate(Path(args.run), dataset_root(args.shards, require_index=False), split=args.split,
-                      device=args.device)
+                      device=args.device, pack=args.pack, regions=args.regions)
     print(json.dumps(report, indent=2, sort_keys=True) if args.json else format_report(report))
     return 0
 

@@ -91,9 +91,12 @@ EVAL_BATCH = 64  # clips predicted together: one autoregressive pass for all (me
 
 
 def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], split: str = "test",
-             baselines: bool = True, device: str | None = None) -> dict:
+             baselines: bool = True, device: str | None = None, pack: str | Path | None = None,
+             regions: str | Path | None = None) -> dict:
     """Metrics of the run's model (and the baselines) on a split; the training split feeds the
-    nearest-neighbour baseline. `device`: cpu, cuda[:N] (default: cuda when present)."""
+    nearest-neighbour baseline. `device`: cpu, cuda[:N] (default: cuda when present). The vertex
+    metrics pose the motion on the stand-in head, or on the head of `pack` (a model pack folder or
+    name, the one the shards were made with) with a FLAME head's `regions` (FLAME_masks.pkl)."""
     from vtfset.trainer.training import pick_device
 
     dev = pick_device(device)
@@ -101,6 +104,7 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
     config = model.config
     samples = samples_or_shards if isinstance(samples_or_shards, (str, Path)) else list(samples_or_shards)
     clips = load_clips(samples, split, config.features)
+    vertex_metrics, vertex_note = _vertex_setup(clips, pack, regions)  # its files checked before the work
     real = [c.motion for c in clips]
     envelopes = [audio_envelope(c.audio, c.frames, config.features) for c in clips]
     fps = config.features.fps
@@ -133,33 +137,60 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
     report["vqvae_reconstruction"] = all_metrics(reconstructed, real, envelopes, fps, scale)
     report["real"] = {"diversity": diversity(real, scale)}
     report["real"]["audio_jaw_r"], report["real"]["audio_jaw_lag_s"] = audio_jaw_correlation(real, envelopes, fps)
-    _vertex_rows(report, clips, {"model": predicted, "mean_motion": mean if baselines else None,
-                                 "nearest_neighbour": retrieved if baselines else None,
-                                 "vqvae_reconstruction": reconstructed})
+    rows = {"model": predicted, "mean_motion": mean if baselines else None,
+            "nearest_neighbour": retrieved if baselines else None, "vqvae_reconstruction": reconstructed}
+    if vertex_metrics is not None:
+        real, mels = [c.motion for c in clips], [c.mel for c in clips]
+        real_vertices = [vertex_metrics.pose(r) for r in real]  # posed once, compared with every row
+        for name, motion in rows.items():
+            if motion is not None:
+                report[name].update(vertex_metrics(motion, real, mels, real_vertices))
+        report["real"]["ba"] = vertex_metrics.real_beat_alignment(real, mels)
+    report["vertex_metrics"] = vertex_note
     return report
 
 
-def _vertex_rows(report: dict, clips: list[Clip], rows: dict[str, list[np.ndarray] | None]) -> None:
-    """LVE, FDD, MOD (mm) and BA beside each row's coefficient figures, on the head the clips' coefficients
-    drive; on a head without region masks the report says why they are missing."""
-    heads = sorted({c.head for c in clips})
-    if heads != ["standin"]:
-        report["vertex_metrics"] = (f"unavailable: the clips drive {', '.join(heads)}; LVE, FDD and MOD need the "
-                                    "head's lip and upper-face regions, which vtfset defines for the stand-in head "
-                                    "only (FLAME's region masks are not read yet)")
-        return
-    from vtfset.heads.standin import load_standin
-    from vtfset.trainer.vertex_metrics import VertexMetrics, standin_regions
+def _vertex_setup(clips: list[Clip], pack: str | Path | None, regions: str | Path | None):
+    """The vertex metrics for the head the clips' coefficients drive, and the report's note on
+    them; (None, why) when that head's lip and upper-face regions are not known."""
+    from vtfset.encoder.packs import PackError, load_pack
+    from vtfset.fit import pack_head
+    from vtfset.heads import UnsafePickleError, load_standin
+    from vtfset.trainer.errors import TrainerError
+    from vtfset.trainer.vertex_metrics import (RegionError, VertexMetrics, flame_regions, read_flame_masks,
+                                               standin_regions)
 
-    standin = load_standin()
-    metrics = VertexMetrics(standin.head, standin_regions(standin.head, standin.vertex_part))
-    real, mels = [c.motion for c in clips], [c.mel for c in clips]
-    real_vertices = [metrics.pose(r) for r in real]  # posed once, compared with every row
-    for name, predicted in rows.items():
-        if predicted is not None:
-            report[name].update(metrics(predicted, real, mels, real_vertices))
-    report["real"]["ba"] = metrics.real_beat_alignment(real, mels)
-    report["vertex_metrics"] = "stand-in head, neutral identity, no head rotation; millimetres"
+    heads = sorted({c.head for c in clips})
+    if len(heads) != 1:
+        return None, f"unavailable: the clips drive {', '.join(heads) or 'no head'}; the metrics need one head"
+    (kind,) = heads
+    loaded = None
+    if pack is not None:
+        try:
+            loaded = load_pack(str(pack), need=("head",))
+        except PackError as e:
+            raise TrainerError(f"--pack {pack}: {e}") from None
+        if loaded.kind != kind:
+            raise TrainerError(f"--pack {pack}: a {loaded.kind} pack, but the clips' coefficients drive the {kind} head")
+    note = "millimetres, neutral identity, no head rotation"
+    if kind == "standin":
+        if regions is not None:
+            raise TrainerError(f"--regions {regions}: the clips drive the stand-in head, whose regions vtfset "
+                               "defines itself; --regions is FLAME's region masks, for a deca pack's clips")
+        standin = load_standin(loaded.path("head")) if loaded else load_standin()
+        return VertexMetrics(standin.head, standin_regions(standin.head, standin.vertex_part)), f"stand-in head; {note}"
+    if regions is not None and loaded is None:
+        raise TrainerError(f"--regions {regions}: needs --pack DIR, the pack whose FLAME head the regions are of")
+    if loaded is None or regions is None:
+        return None, (f"unavailable: the clips drive the {kind} pack's head (FLAME); LVE, FDD and MOD need its lip "
+                      "and upper-face regions: pass --pack DIR (the pack the shards were made with) and "
+                      "--regions FLAME_masks.pkl (from the FLAME download)")
+    head = pack_head(loaded)
+    try:
+        return VertexMetrics(head, flame_regions(head, read_flame_masks(Path(regions)), regions)), \
+            f"{kind} pack's head ({head.name}) with the regions of {regions}; {note}"
+    except (RegionError, UnsafePickleError) as e:
+        raise TrainerError(f"--regions {e}") from None
 
 
 def format_report(report: dict) -> str:
