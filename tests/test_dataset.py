@@ -457,7 +457,7 @@ def _write_raw(root: Path, members_by_key: dict[str, dict[str, bytes]], split: s
     for members in members_by_key.values():
         try:
             subjects.add(json.loads(members["json"])["subject"])
-        except ValueError:
+        except (ValueError, TypeError, KeyError):  # a json the test made malformed
             pass
     write_index(root, [ShardInfo(f"{split}/{path.name}", split, len(members_by_key), path.stat().st_size,
                                  _sha(path), sorted(subjects))])
@@ -565,6 +565,57 @@ def test_a_shard_missing_from_disk_or_the_index_is_reported(dataset, tmp_path):
     assert ("index", victim.with_name("stray-000009.tar").relative_to(root).as_posix()) in kinds
 
 
+
+@pytest.mark.parametrize("where", ["relative", "absolute", "link"])
+def test_a_shard_path_that_leaves_the_dataset_is_never_opened(dataset, tmp_path, where):
+    """index.json's shard paths are confined to the dataset: `../`, an absolute path or a link to a
+    file elsewhere is a validate problem and a refusal of the readers and stats, never a read."""
+    from vtfset.trainer.config import FeatureConfig
+    from vtfset.trainer.data import load_clips
+    from vtfset.trainer.errors import TrainerError
+
+    root = _copy(dataset[0], tmp_path)
+    index = json.loads((root / "index.json").read_text())
+    entry = next(e for e in index["shards"] if e["split"] == "val")
+    outside = tmp_path / "outside" / "val" / Path(entry["path"]).name
+    outside.parent.mkdir(parents=True)
+    (root / entry["path"]).rename(outside)  # the same bytes, so checksums and sizes still agree
+    if where == "link":
+        (root / entry["path"]).symlink_to(outside)
+    else:
+        entry["path"] = "../outside/" + entry["path"] if where == "relative" else str(outside)
+        (root / "index.json").write_text(json.dumps(index))
+    problems = [p for p in validate(root) if p.shard == entry["path"]]
+    assert problems and problems[0].kind == "index" and "leaves the dataset folder" in problems[0].message
+    with pytest.raises(ValueError, match="is outside the dataset folder"):
+        list(iter_samples(root, "val"))
+    with pytest.raises(ValueError, match="is outside the dataset folder"):
+        dataset_stats(root)
+    with pytest.raises(TrainerError, match="not in the dataset's val/ folder"):
+        load_clips(root, "val", FeatureConfig())
+
+
+@pytest.mark.parametrize("index, expected", [
+    ([1, 2], "a JSON list, expected the index object"),
+    ({"shards": 5}, "expected 'shards' a list"),
+    ({"splits": 5}, "expected 'shards' a list"),
+    ({"splits": {"train": 5}}, "expected 'shards' a list"),
+    ({"shards": [5]}, "shard entry 5: expected path, split"),
+    ({"shards": [{"path": ["train"], "split": "train"}]}, "expected path, split"),
+])
+def test_a_malformed_index_is_a_validate_problem_and_a_one_line_refusal(dataset, tmp_path, capsys, index, expected):
+    from vtfset.cli import main
+
+    root = _copy(dataset[0], tmp_path)
+    good = json.loads((root / "index.json").read_text())
+    (root / "index.json").write_text(json.dumps({**good, **index} if isinstance(index, dict) else index))
+    problems = validate(root)
+    assert any(expected in p.message for p in problems), problems
+    assert main(["stats", str(root)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+
+
 # --- statistics ------------------------------------------------------------------------------------
 
 def test_stats_on_the_tiny_set(dataset, tmp_path):
@@ -607,6 +658,27 @@ def test_stats_refuse_a_frame_count_the_arrays_do_not_hold(tmp_path):
     _write_raw(tmp_path / "liar", {spec.key: {**members, "json": encode_json({**meta, "frames": 9_000_000})}})
     with pytest.raises(ValueError, match="liar-000: not a valid sample .*9000000 frames, its arrays hold 20"):
         dataset_stats(tmp_path / "liar")
+
+
+@pytest.mark.parametrize("edit", [
+    {"fps": 0}, {"fps": "30"}, {"subject": ["s1"]}, {"qa": 5}, {"split": None}, "json list", "npz not a zip",
+])
+def test_stats_on_a_malformed_sample_is_one_line_naming_it(tmp_path, capsys, edit):
+    from vtfset.cli import main
+
+    good = clip_members(ClipSpec("bad-000", "s1", "train", 15), tmp_path)
+    meta = json.loads(good["json"])
+    if edit == "json list":
+        members = {**good, "json": encode_json([meta])}
+    elif edit == "npz not a zip":
+        members = {**good, "npz": b"not a zip"}
+    else:
+        members = {**good, "json": encode_json({k: v for k, v in {**meta, **edit}.items() if v is not None})}
+    _write_raw(tmp_path / "ds", {"bad-000": members})
+    assert validate(tmp_path / "ds"), "validate lists it (and never raises)"
+    assert main(["stats", str(tmp_path / "ds")]) == 2
+    err = capsys.readouterr().err
+    assert "bad-000: not a valid sample" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
 
 
 @pytest.mark.parametrize("damage", ["truncated", "not a tar", "index not json", "index of another format"])

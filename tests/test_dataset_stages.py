@@ -189,6 +189,26 @@ def test_qa_calibrate_reports_every_metric_and_writes_a_fragment_the_recipe_acce
     assert strict["sync.min_confidence"] <= fragment["sync"]["min_confidence"]  # lower is worse: a lower bar
 
 
+def test_qa_serve_and_export_pass_over_a_render_record_that_breaks_its_contract(built, tmp_path, capsys):
+    """A render record edited by hand (no `sheet`, `flags: 5`) counts as not done (so it reruns, as
+    test_stage_api checks): the QA commands list the other clips (it was a KeyError or TypeError traceback)."""
+    from vtfset.stages.qa_index import clips_index
+
+    root, _ = built
+    work = tmp_path / "w"
+    shutil.copytree(root / "w", work)
+    first, second, *rest = sorted(finished(work, "render"))
+    for clip, edit in ((first, lambda result: result.pop("sheet")), (second, lambda result: result.update(flags=5))):
+        path = Workspace(work).record_path("render", clip)
+        record = json.loads(path.read_text())
+        edit(record["result"])
+        path.write_text(json.dumps(record))
+    assert [entry["clip"] for entry in clips_index(str(work))] == rest  # what `qa serve` shows
+    assert main(["qa", "export", str(work), "--out", str(tmp_path / "export.json")]) == 0
+    assert json.loads((tmp_path / "export.json").read_text())["unreviewed"] == rest
+    assert "Traceback" not in capsys.readouterr().err
+
+
 def test_no_command_overwrites_the_decision_log_or_follows_a_link_out_of_the_workspace(built, tmp_path, capsys):
     root, args = built
     work = tmp_path / "w"

@@ -232,6 +232,7 @@ def test_models_check_refuses_a_batch_below_one(tmp_path, capsys):
     (["bench", "media", "--repeats", "0"], "--repeats 0: expected at least 1"),
     (["qa", "serve", "{tmp}", "--port", "99999"], "--port 99999: expected 0 to 65535"),
     (["models", "train-standin", "--out", "{tmp}"], "exists and is not an empty folder"),
+    (["models", "train-standin", "--out", "{tmp}/taken.txt"], "exists and is not an empty folder"),  # a file
     (["models", "train-standin", "--samples", "1", "--out", "{tmp}/new"], "--samples 1: expected at least 2"),
     (["models", "quantize", "standin", "--crops", "{tmp}", "--frames", "0"], "--frames 0: expected at least 1"),
     (["models", "quantize", "{tmp}/nopack", "--crops", "{tmp}"], "no pack.toml"),
@@ -242,6 +243,20 @@ def test_out_of_range_command_options_are_one_line_before_any_work(tmp_path, cap
     err = capsys.readouterr().err
     assert expected in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["taken.txt"]  # nothing written
+
+
+@pytest.mark.parametrize("pack_toml, expected", [
+    ("garbage [[[", "not valid TOML"),
+    ('kind = "standin"\nname = "x"\nversion = "1"\n[files.encoder]\npath = "gone.onnx"\nsha256 = "00"\n',
+     "gone.onnx is missing"),
+])
+def test_models_quantize_on_a_damaged_pack_is_one_line(tmp_path, capsys, pack_toml, expected):
+    (tmp_path / "pack").mkdir()
+    (tmp_path / "pack" / "pack.toml").write_text(pack_toml)
+    assert main(["models", "quantize", str(tmp_path / "pack"), "--crops", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert expected in err and "Traceback" not in err and len(err.strip().splitlines()) == 1, err
+    assert sorted(p.name for p in (tmp_path / "pack").iterdir()) == ["pack.toml"]
 
 
 # -- config ---------------------------------------------------------------------------------------

@@ -232,6 +232,25 @@ def test_a_half_written_last_line_is_skipped_with_a_warning(tmp_path):
         assert sorted(load_decisions(log)) == ["a", "c"]
 
 
+@pytest.mark.parametrize("kind", ["folder", "link"])
+def test_a_decision_log_that_is_no_plain_file_is_an_error_not_every_clip_unreviewed(tmp_path, kind):
+    from vtfset.qa.decisions import DecisionLogError
+
+    log = tmp_path / "qa" / "decisions.jsonl"
+    log.parent.mkdir()
+    outside = tmp_path / "elsewhere.jsonl"
+    outside.write_bytes(b"")
+    if kind == "folder":
+        log.mkdir()
+    else:
+        log.symlink_to(outside)
+    with pytest.raises(DecisionLogError, match="symbolic link" if kind == "link" else "not a plain file"):
+        load_decisions(log)
+    with pytest.raises(DecisionLogError):
+        append_decision(log, decision("a", "reject"))
+    assert outside.read_bytes() == b"", "nothing is written through the link"
+
+
 def test_bad_decisions_are_refused(tmp_path):
     log = tmp_path / "decisions.jsonl"
     with pytest.raises(DecisionError, match="verdict"):

@@ -157,6 +157,31 @@ def test_hostile_requests_get_an_answer_and_the_server_keeps_serving(server, bod
     assert request(srv, "GET", "/api/decisions") == (200, b"{}")  # nothing was saved
 
 
+@pytest.mark.parametrize("kind", ["link", "folder"])
+def test_a_decision_log_that_became_a_link_or_a_folder_is_a_500_and_nothing_is_written_through_it(
+        server, tmp_path, kind):
+    from vtfset.qa.decisions import DecisionLogError
+
+    srv, root = server
+    log = root / "qa" / "decisions.jsonl"
+    log.parent.mkdir(exist_ok=True)
+    outside = tmp_path / "elsewhere.jsonl"
+    outside.write_bytes(b"")
+    try:
+        if kind == "link":
+            log.symlink_to(outside)  # while serving: the server opens it afresh for each decision
+        else:
+            log.mkdir()
+        status, body = post(srv, {"clip": CLIPS[0], "verdict": "reject", "note": ""})
+        assert status == 500 and "not saved" in json.loads(body)["error"], (status, body)
+        assert outside.read_bytes() == b"", "nothing was appended through the link"
+        assert request(srv, "GET", "/")[0] == 200  # the server keeps serving
+        with pytest.raises(DecisionLogError):  # and `qa serve` refuses to start on such a log
+            make_server(root, [], port=0, reviewer="tester")
+    finally:
+        log.rmdir() if kind == "folder" else log.unlink()
+
+
 def test_an_idle_connection_is_closed_after_its_timeout(server, monkeypatch):
     import socket
 

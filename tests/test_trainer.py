@@ -445,7 +445,9 @@ def test_configs_presets_ablations_and_toml(tmp_path):
                         (f"seed = {2**63 + 5}", "seed = "),
                         ("[features]\nn_mels = 0", "features.n_mels = 0"),
                         ("[features]\nfps = nan", "features.fps = nan"),
-                        ("[transformer_optim]\ngrad_clip = inf", "grad_clip = inf")):
+                        ("[transformer_optim]\ngrad_clip = inf", "grad_clip = inf"),
+                        ("seed = inf", "seed = inf: expected a whole number"),  # was OverflowError
+                        ("[vqvae]\nlayers = nan", "layers = nan: expected a whole number")):
         path.write_text(text + "\n")
         with pytest.raises(TrainerError, match=words):
             load_config(path)
@@ -537,6 +539,112 @@ def test_non_finite_data_a_loss_gone_nan_and_a_bad_device_stop_in_one_line(sampl
             train(samples, tiny(epochs=1), tmp_path / device, log=lambda line: None, device=device)
         assert not (tmp_path / device).exists(), "a refused start leaves no run folder"
 
+
+
+def _rewritten(shard: Path, change) -> None:
+    """The shard with change(info, data) -> (info, data) applied to every member."""
+    import io
+    import tarfile
+
+    with tarfile.open(shard) as tar:
+        members = [change(info, tar.extractfile(info).read()) for info in tar.getmembers()]
+    out = io.BytesIO()
+    with tarfile.open(fileobj=out, mode="w") as tar:
+        for info, data in members:
+            info.size = len(data) if info.isreg() else 0
+            tar.addfile(info, io.BytesIO(data) if info.isreg() else None)
+    shard.write_bytes(out.getvalue())
+
+
+def _json_edit(edit):
+    def change(info, data):
+        return (info, json.dumps(edit(json.loads(data))).encode()) if info.name.endswith(".json") else (info, data)
+    return change
+
+
+def _link_member(info, data):
+    if info.name.endswith(".flac"):
+        import tarfile
+
+        link = tarfile.TarInfo(info.name)
+        link.type, link.linkname = tarfile.SYMTYPE, "/etc/passwd"
+        return link, b""
+    return info, data
+
+
+def _renamed(info, data):
+    info.name = "../" + info.name
+    return info, data
+
+
+@pytest.mark.parametrize("damage", ["truncated", "empty", "not a tar", "a link member", "bad audio", "json a list",
+                                    "fps a string", "a ../ key", "a key twice"])
+def test_damaged_or_hostile_shards_stop_train_in_one_line_before_anything_is_written(tmp_path, capsys, damage):
+    """Shards without an index (the trainer then reads train/*.tar as they are), damaged or made by
+    hand: `vtfset train` refuses in one line, exit 2, and leaves no run folder."""
+    import shutil
+
+    from dataset_fixtures import ClipSpec, write_dataset
+    from vtfset.cli import main
+
+    root = tmp_path / "shards"
+    write_dataset(root, [ClipSpec("a-v00-000", "alice", "train", 12), ClipSpec("b-v00-000", "bob", "train", 14)],
+                  tmp_path / "work")
+    (root / "index.json").unlink()
+    (shard,) = root.glob("train/*.tar")
+    if damage in ("truncated", "empty", "not a tar"):
+        shard.write_bytes({"truncated": shard.read_bytes()[:3000], "empty": b"", "not a tar": b"garbage" * 100}[damage])
+    elif damage == "a key twice":
+        shutil.copy(shard, shard.with_name("train-000001.tar"))
+    else:
+        _rewritten(shard, {"a link member": _link_member,
+                           "bad audio": lambda i, d: (i, b"not flac" * 8 if i.name.endswith(".flac") else d),
+                           "json a list": _json_edit(lambda meta: [meta]),
+                           "fps a string": _json_edit(lambda meta: {**meta, "fps": "thirty"}),
+                           "a ../ key": _renamed}[damage])
+    out = tmp_path / "run"
+    assert main(["train", "--shards", str(root), "--config", "tiny", "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert not out.exists(), "a refused start leaves no run folder"
+
+
+def test_the_trainer_refuses_another_format_version_and_a_sample_rejected_in_qa(tmp_path):
+    """Even where index.json vouches for the bytes (its checksums re-made by hand)."""
+    import hashlib
+
+    from dataset_fixtures import ClipSpec, write_dataset
+    from vtfset.trainer.data import load_clips
+
+    root = tmp_path / "shards"
+    write_dataset(root, [ClipSpec("a-v00-000", "alice", "train", 12), ClipSpec("b-v00-000", "bob", "train", 14)],
+                  tmp_path / "work")
+    index = json.loads((root / "index.json").read_text())
+    (root / "index.json").write_text(json.dumps({**index, "format_version": 99}))
+    with pytest.raises(TrainerError, match="format_version 99, expected one of"):
+        load_clips(root, "train", FeatureConfig())
+    (entry,) = index["shards"]
+    shard = root / entry["path"]
+    _rewritten(shard, _json_edit(lambda meta: {**meta, "qa": {"verdict": "rejected", "flags": []}}
+                                 if meta["key"] == "a-v00-000" else meta))
+    entry.update(sha256=hashlib.sha256(shard.read_bytes()).hexdigest(), bytes=shard.stat().st_size)
+    (root / "index.json").write_text(json.dumps(index))
+    with pytest.raises(TrainerError, match="sample a-v00-000: rejected in QA"):
+        load_clips(root, "train", FeatureConfig())
+
+
+@pytest.mark.parametrize("text, words", [
+    (b'{"config": [1]}', "its config is a list"),
+    (b"\xff\xfe", "not a trainer run file"),
+    (b'{"config": {"seed": 1e400}}', "seed = inf: expected a whole number"),
+    (b'{"config": {"vqvae": 3}}', "vqvae must be a table"),
+])
+def test_a_tampered_run_json_is_one_line_in_eval(samples, tmp_path, text, words):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "run.json").write_bytes(text)
+    with pytest.raises(TrainerError, match=words) as error:
+        evaluate(tmp_path / "run", samples)
+    assert "\n" not in str(error.value)
 
 
 def test_a_loss_gone_non_finite_stops_training_before_the_step(samples, tmp_path, monkeypatch):

@@ -277,18 +277,39 @@ def read_index(root: str | Path) -> dict:
         raise FileNotFoundError(f"{path}: no index (expected a dataset written by the shard stage)") from None
     except ValueError as e:
         raise ValueError(f"{path}: not valid JSON ({e})") from None
+    if not isinstance(index, dict):
+        raise ValueError(f"{path}: a JSON {type(index).__name__}, expected the index object")
     if index.get("format") != FORMAT_NAME:
         raise ValueError(f"{path}: format {index.get('format')!r}, expected {FORMAT_NAME!r}")
+    splits = index.get("splits", {})
+    if not isinstance(index.get("shards", []), list) or not isinstance(splits, dict) \
+            or not all(isinstance(summary, dict) for summary in splits.values()):
+        raise ValueError(f"{path}: expected 'shards' a list and 'splits' an object of per-split objects")
     return index
+
+
+def shard_file(root: str | Path, entry: object) -> Path:
+    """The file of one index shard entry: its path relative to the dataset root and inside it
+    (after resolving links); ValueError for an entry without a path and split, an absolute path,
+    or one that leaves the dataset (`../`, a link to elsewhere)."""
+    root = Path(root)
+    if not (isinstance(entry, dict) and isinstance(entry.get("path"), str) and isinstance(entry.get("split"), str)):
+        raise ValueError(f"{root / INDEX}: shard entry {entry!r}: expected path, split, samples, bytes, sha256")
+    relative = entry["path"]
+    path = root / relative
+    if Path(relative).is_absolute() or not path.resolve().is_relative_to(root.resolve()):
+        raise ValueError(f"{root / INDEX}: shard path {relative!r} is outside the dataset folder {root}")
+    return path
 
 
 def shard_paths(root: str | Path, split: str | None = None) -> list[Path]:
     """The shards of a dataset (or of one split) in index order."""
     root = Path(root)
     index = read_index(root)
-    paths = [root / s["path"] for s in index["shards"] if split is None or s["split"] == split]
+    paths = [shard_file(root, s) for s in index.get("shards", []) if split is None or (isinstance(s, dict)
+                                                                                         and s.get("split") == split)]
     if split is not None and not paths:
-        raise ValueError(f"{root / INDEX}: no shards of split {split!r} (splits: {sorted(index['splits'])})")
+        raise ValueError(f"{root / INDEX}: no shards of split {split!r} (splits: {sorted(index.get('splits', {}))})")
     return paths
 
 

@@ -15,6 +15,7 @@ to write:
 from __future__ import annotations
 
 import json
+import zipfile
 from collections import Counter
 from pathlib import Path
 
@@ -26,7 +27,7 @@ from ..heads.layout import GLOBAL_ROTATION
 from ..pose import jaw_degrees
 from .config import StatsConfig
 from .format import decode_npz
-from .shards import TarMemberError, iter_tar_samples, read_index
+from .shards import TarMemberError, iter_tar_samples, read_index, shard_file
 
 TABLE1_COLUMNS = ("Dataset", "Subjects", "Sentences", "Hours", "Mouth movement", "Detailed shape", "Head pose",
                   "In-the-wild")
@@ -77,31 +78,36 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
     flags: Counter = Counter()
     synthetic = Counter()
     coefficients = Counter()
-    for entry in index["shards"]:
-        with open(root / entry["path"], "rb") as file:
+    for entry in index.get("shards", []):
+        path = shard_file(root, entry)  # ValueError for an entry without a path or one leaving the dataset
+        with open(path, "rb") as file:
             for key, members in _samples_of(file, entry["path"]):
                 try:
                     meta = json.loads(members["json"])
                     arrays = decode_npz(members["npz"])
                     if meta["frames"] != len(arrays["pose"]):  # hours come from the count: it must be the arrays'
                         raise ValueError(f"its json says {meta['frames']!r} frames, its arrays hold {len(arrays['pose'])}")
+                    fps = meta["fps"]
+                    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
+                        raise ValueError(f"fps {fps!r}, expected a positive number")
                     seconds = meta["frames"] / meta["fps"]
                     figures = clip_motion(arrays)
-                except (KeyError, ValueError, TypeError, OSError) as e:
+                    per_clip.append({"seconds": seconds, **figures, **_checks(meta)})
+                    split = splits.setdefault(meta["split"], {"clips": 0, "subjects": set(), "seconds": 0.0,
+                                                              "frames": 0})
+                    split["clips"] += 1
+                    split["subjects"].add(meta["subject"])
+                    split["seconds"] += seconds
+                    split["frames"] += meta["frames"]
+                    qa = meta.get("qa") or {}
+                    verdicts[qa.get("verdict", "unreviewed")] += 1
+                    flags.update(qa.get("flags") or [])
+                    synthetic[bool(meta.get("synthetic", False))] += 1
+                    coefficients[meta.get("coefficients")] += 1
+                except (KeyError, ValueError, TypeError, OSError, AttributeError, IndexError, EOFError,
+                        zipfile.BadZipFile) as e:  # TypeError: also an unhashable subject, split or flag
                     raise ValueError(f"{entry['path']}:{key}: not a valid sample ({type(e).__name__}: {e}); "
                                      f"`vtfset shards validate {root}` lists every problem") from None
-                per_clip.append({"seconds": seconds, **figures, **_checks(meta)})
-                split = splits.setdefault(meta["split"], {"clips": 0, "subjects": set(), "seconds": 0.0,
-                                                          "frames": 0})
-                split["clips"] += 1
-                split["subjects"].add(meta["subject"])
-                split["seconds"] += seconds
-                split["frames"] += meta["frames"]
-                qa = meta.get("qa") or {}
-                verdicts[qa.get("verdict", "unreviewed")] += 1
-                flags.update(qa.get("flags") or [])
-                synthetic[bool(meta.get("synthetic", False))] += 1
-                coefficients[meta.get("coefficients")] += 1
     subjects = set().union(*(s["subjects"] for s in splits.values())) if splits else set()
     clips = len(per_clip)
     hours = sum(c["seconds"] for c in per_clip) / 3600

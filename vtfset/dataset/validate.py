@@ -26,7 +26,7 @@ from .format import (AUDIO_EXTENSIONS, COEFFICIENT_KINDS, COEFFICIENTS, DECLARED
                      FORMAT_VERSION,
                      IDENTITY_WIDTHS, PER_FRAME_EXTRA, QA_VERDICTS, RAW_PREFIX, REQUIRED_META, SAMPLE_RATE,
                      SampleError, check_key, decode_audio, decode_npz, expected_audio_samples)
-from .shards import INDEX, TarMemberError, iter_tar_samples, read_index
+from .shards import INDEX, TarMemberError, iter_tar_samples, read_index, shard_file
 
 av = lazy_module("av")
 
@@ -77,7 +77,8 @@ def iter_problems(root: str | Path) -> Iterator[Problem]:
         yield Problem(INDEX, None, "index", f"format_version {index.get('format_version')!r}, "
                                             f"expected one of {READABLE_VERSIONS}")
     version = index.get("format_version") if isinstance(index.get("format_version"), int) else FORMAT_VERSION
-    listed = {entry.get("path") for entry in index.get("shards", []) if isinstance(entry, dict)}
+    listed = {entry["path"] for entry in index.get("shards", [])
+              if isinstance(entry, dict) and isinstance(entry.get("path"), str)}
     on_disk = {p.relative_to(root).as_posix() for p in root.glob("*/*.tar")}
     for path in sorted(on_disk - listed):
         yield Problem(path, None, "index", "shard on disk but not in the index")
@@ -92,7 +93,12 @@ def iter_problems(root: str | Path) -> Iterator[Problem]:
         if Path(shard).parent.name != split:
             yield Problem(shard, None, "index", f"listed under split {split!r} but lies in folder "
                                                 f"{Path(shard).parent.name!r}")
-        path = root / shard
+        try:
+            path = shard_file(root, entry)
+        except ValueError:  # absolute, `../` or a link out: never opened
+            yield Problem(shard, None, "index", "the path leaves the dataset folder (absolute, '..' or a link "
+                                                "to elsewhere); shards must lie inside it")
+            continue
         if not path.is_file():
             yield Problem(shard, None, "index", "listed in the index but missing")
             continue
@@ -186,6 +192,8 @@ def check_sample(shard: str, split: str, key: str, members: dict[str, bytes]) ->
     missing = [name for name in REQUIRED_META if name not in meta]
     if missing:
         yield problem("schema", f"json lacks {missing}")
+    if "subject" in meta and not (isinstance(meta["subject"], str) and meta["subject"]):
+        yield problem("schema", f"subject {meta['subject']!r}, expected the subject's id (text)")
     if meta.get("key") != key:
         yield problem("schema", f"json key {meta.get('key')!r} differs from the member key")
     if meta.get("split") != split:
@@ -194,9 +202,12 @@ def check_sample(shard: str, split: str, key: str, members: dict[str, bytes]) ->
         yield problem("schema", f"sample_rate {meta.get('sample_rate')!r}, expected {SAMPLE_RATE}")
     if meta.get("coefficients") not in COEFFICIENT_KINDS:
         yield problem("schema", f"coefficients {meta.get('coefficients')!r}, expected one of {COEFFICIENT_KINDS}")
-    if (meta.get("qa") or {}).get("verdict") not in QA_VERDICTS:
-        yield problem("schema", f"qa.verdict {(meta.get('qa') or {}).get('verdict')!r}, expected one of {QA_VERDICTS}")
-    elif meta["qa"]["verdict"] == "rejected":
+    qa = meta.get("qa") or {}
+    if not isinstance(qa, dict):
+        yield problem("schema", f"qa {qa!r}, expected an object with a verdict")
+    elif qa.get("verdict") not in QA_VERDICTS:
+        yield problem("schema", f"qa.verdict {qa.get('verdict')!r}, expected one of {QA_VERDICTS}")
+    elif qa["verdict"] == "rejected":
         yield problem("schema", "a clip rejected in QA is in a shard")
     fps, frames = meta.get("fps"), meta.get("frames")
     fps_ok = isinstance(fps, (int, float)) and fps > 0

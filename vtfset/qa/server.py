@@ -75,7 +75,8 @@ def clip_entry(clip: str, record: dict, render_dir: str, subject: str | None = N
              "suspicion": record.get("suspicion", 0.0), "flags": list(record.get("flags", [])),
              "metrics": record.get("metrics", {}), "sheet": f"{base}/{record['sheet']}",
              "plot": f"{base}/{record['plot']}",
-             "frames": [f"{base}/{f['image']}" for f in record.get("sampled", []) if f.get("image")]}
+             "frames": [f"{base}/{f['image']}" for f in record.get("sampled", [])
+                        if isinstance(f, dict) and f.get("image")]}
     if record.get("video"):
         entry["video"] = f"{base}/{record['video']}"
     return entry

@@ -42,6 +42,10 @@ class RenderResult(TypedDict):
     flags: list  # the QA flags and every stage's before it
     suspicion: float | None
     subject: str | None
+    sheet: str  # file names in the item's folder, as the clips index names them
+    plot: str
+    metrics: dict
+    sampled: list
 
 
 @lru_cache(maxsize=2)

@@ -68,8 +68,8 @@ def check_run_config(run: Path, config: TrainConfig) -> bool:
     if not path.is_file():
         return False
     try:
-        existing = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
+        existing = json.loads(path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise TrainerError(f"{path}: not valid JSON ({e})") from None
     if not isinstance(existing, dict) or existing.get("config") != json.loads(json.dumps(config.to_dict())):
         raise TrainerError(f"{path}: this run was started with another config; use a new --out folder")
@@ -93,9 +93,11 @@ def read_run_config(run: Path) -> TrainConfig:
     if not path.is_file():
         raise TrainerError(f"{run}: not a trainer run (no run.json); train one with `vtfset train`")
     try:
-        data = json.loads(path.read_text())["config"]
-    except (json.JSONDecodeError, KeyError, TypeError) as e:
+        data = json.loads(path.read_text(encoding="utf-8"))["config"]
+    except (UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError) as e:
         raise TrainerError(f"{path}: not a trainer run file ({e})") from None
+    if not isinstance(data, dict):
+        raise TrainerError(f"{path}: not a trainer run file (its config is a {type(data).__name__}, not an object)")
     return from_dict({"base": "tiny", **data}, str(path))  # every key is given: the base fills nothing
 
 

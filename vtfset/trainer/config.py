@@ -239,6 +239,8 @@ def _merge(base: Any, data: dict[str, Any], where: str) -> Any:
         elif isinstance(current, (int, float)) and not isinstance(current, bool):
             if not isinstance(value, (int, float)) or isinstance(value, bool):
                 raise TrainerError(f"{where}: {key} must be a number, got {value!r}")
+            if isinstance(current, int) and isinstance(value, float) and not value.is_integer():  # nan, inf, 1.5
+                raise TrainerError(f"{where}: {key} = {value!r}: expected a whole number")
             changes[key] = type(current)(value)
         else:
             changes[key] = value

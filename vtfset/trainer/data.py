@@ -87,11 +87,14 @@ def motion_to_arrays(motion: np.ndarray) -> dict[str, np.ndarray]:
 def clip_from_sample(sample: dict, features: FeatureConfig) -> Clip:
     key = str(sample.get("__key__", "?"))
     meta = sample.get("json", {})
+    if not isinstance(meta, dict):
+        raise TrainerError(f"sample {key}: its json is a {type(meta).__name__}, expected an object "
+                           "(`vtfset shards validate` checks the dataset)")
     if int(sample.get("sample_rate", features.sample_rate)) != features.sample_rate:
         raise TrainerError(f"sample {key}: audio at {sample['sample_rate']} Hz, expected {features.sample_rate}")
-    fps = float(meta.get("fps", features.fps))
-    if abs(fps - features.fps) > 1e-6:
-        raise TrainerError(f"sample {key}: {fps} fps, expected {features.fps}")
+    fps = meta.get("fps", features.fps)
+    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not abs(fps - features.fps) <= 1e-6:
+        raise TrainerError(f"sample {key}: {fps!r} fps, expected {features.fps}")
     motion = motion_from_npz(sample["npz"], f"sample {key}")
     audio = np.asarray(sample["audio"], np.float32).reshape(-1)
     # A NaN trains to NaN weights without a word (and exit 0): refuse it here, naming where it is.
@@ -132,8 +135,29 @@ def iter_shard_samples(root: str | Path, split: str) -> Iterator[dict]:
         from vtfset.dataset.reader import iter_samples
     except ImportError as e:
         raise TrainerError(f"the shard reader vtfset.dataset.reader is not available ({e})") from None
-    for sample in iter_samples(paths):
-        verdict = (sample.get("json", {}).get("qa") or {}).get("verdict")
+    from vtfset.dataset.format import SampleError, check_key
+    from vtfset.dataset.shards import TarMemberError
+
+    seen: set[str] = set()
+    samples = iter_samples(paths)
+    while True:
+        try:
+            sample = next(samples, None)
+        except (TarMemberError, SampleError) as e:  # truncated, empty or non-tar shards, links, bad audio
+            raise TrainerError(f"{e} (`vtfset shards validate` lists every problem)") from None
+        if sample is None:
+            return
+        key, meta = sample.get("__key__"), sample.get("json")
+        try:
+            check_key(key)
+        except SampleError as e:
+            raise TrainerError(f"{root / split}: {e}") from None
+        if key in seen:
+            raise TrainerError(f"sample {key}: twice in the {split} shards; a clip is trained on once "
+                               "(`vtfset shards validate` names both)")
+        seen.add(key)
+        qa = meta.get("qa") if isinstance(meta, dict) else None
+        verdict = qa.get("verdict") if isinstance(qa, dict) else None
         if verdict == "rejected":
             raise TrainerError(f"sample {sample.get('__key__')}: rejected in QA, yet in the {split} shards; "
                                "rebuild the dataset (`vtfset run`) so the shard stage leaves it out")
