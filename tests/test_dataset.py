@@ -411,6 +411,40 @@ def _copy(root: Path, tmp_path: Path) -> Path:
     return Path(shutil.copytree(root, tmp_path / "copy"))
 
 
+def test_every_reader_reads_only_what_the_index_vouches_for(dataset, tmp_path):
+    """iter_samples and ShardDataset (not only the trainer) refuse a shard the index does not list,
+    a shard whose bytes changed, another format_version, and a key seen twice, in one DatasetRefused."""
+    import shutil
+
+    from vtfset.dataset.reader import DatasetRefused, ShardDataset
+
+    root = _copy(dataset[0], tmp_path)
+    readers = (lambda: list(iter_samples(root, "train")), lambda: ShardDataset(root, "train"))
+    test_shard = next(p for p in _tar_paths(root) if p.parent.name == "test")
+    leaked = root / "train" / "train-leaked.tar"
+    shutil.copy(test_shard, leaked)
+    for read in readers:
+        with pytest.raises(DatasetRefused, match="train-leaked.tar: in .* but not in .*index.json; a shard the index"):
+            read()
+    leaked.unlink()
+    victim = next(p for p in _tar_paths(root) if p.parent.name == "train")
+    original = victim.read_bytes()
+    victim.write_bytes(original[:1000] + bytes([original[1000] ^ 1]) + original[1001:])
+    for read in readers:
+        with pytest.raises(DatasetRefused, match="sha256 .* the shard changed after the dataset was written"):
+            read()
+    victim.write_bytes(original)
+    index = json.loads((root / "index.json").read_text())
+    (root / "index.json").write_text(json.dumps({**index, "format_version": 99}))
+    for read in readers:
+        with pytest.raises(DatasetRefused, match="format_version 99, expected one of"):
+            read()
+    (root / "index.json").write_text(json.dumps(index))
+    assert len(list(iter_samples(root, "train"))) == index["splits"]["train"]["samples"]
+    with pytest.raises(DatasetRefused, match="a second time; each clip is in a dataset once"):
+        list(iter_samples([victim, victim]))  # bare shards: no index, the same samples twice
+
+
 def test_one_flipped_byte_is_caught(dataset, tmp_path):
     root = _copy(dataset[0], tmp_path)
     shard = _tar_paths(root)[0]
@@ -591,7 +625,7 @@ def test_a_shard_path_that_leaves_the_dataset_is_never_opened(dataset, tmp_path,
         list(iter_samples(root, "val"))
     with pytest.raises(ValueError, match="is outside the dataset folder"):
         dataset_stats(root)
-    with pytest.raises(TrainerError, match="not in the dataset's val/ folder"):
+    with pytest.raises(TrainerError, match="is outside the dataset folder"):  # the same reader
         load_clips(root, "val", FeatureConfig())
 
 

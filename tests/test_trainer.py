@@ -629,7 +629,7 @@ def test_the_trainer_refuses_another_format_version_and_a_sample_rejected_in_qa(
                                  if meta["key"] == "a-v00-000" else meta))
     entry.update(sha256=hashlib.sha256(shard.read_bytes()).hexdigest(), bytes=shard.stat().st_size)
     (root / "index.json").write_text(json.dumps(index))
-    with pytest.raises(TrainerError, match="sample a-v00-000: rejected in QA"):
+    with pytest.raises(TrainerError, match="sample a-v00-000 was rejected in QA"):
         load_clips(root, "train", FeatureConfig())
 
 

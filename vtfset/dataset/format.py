@@ -32,6 +32,7 @@ FORMAT_NAME = "vtfset-webdataset"
 # whether the coefficients were fitted to the face mesh or are the encoder's.
 # 3: every key is its clip's id, `<video_id>-NNN` (truth shards used `<video_id>-c00` before).
 FORMAT_VERSION = 3
+READABLE_VERSIONS = (1, 2, FORMAT_VERSION)  # 2 only adds optional, declared members; 3 fixes the key
 SAMPLE_RATE = 16000
 AUDIO_EXTENSIONS = ("flac", "wav")
 EXTENSIONS = ("json", "flac", "wav", "npz", "mp4")

@@ -1,6 +1,13 @@
 """Reading shards: a plain-`tarfile` sample reader, and the trainer's torch IterableDataset of
 fixed-length, time-aligned windows built on the `webdataset` library.
 
+Both read a dataset (a folder with index.json) through the index, and only what it vouches for
+(`verified_shards`): a readable format_version, subject-disjoint splits, only the shards it lists,
+each inside its split's folder and with its listed sha256 (hashed before the first sample is
+read), no unlisted .tar beside them (a test shard copied into train/ is how a test set leaks).
+Every sample, from a dataset or a bare .tar, must have a safe key, appear once, and not be
+rejected in QA. A refusal is a `DatasetRefused` naming the file or sample.
+
     for sample in iter_samples("shards/", split="val"):     # needs neither torch nor webdataset
         sample["npz"]["pose"], sample["audio"], sample["json"]["subject"]
 
@@ -15,14 +22,102 @@ and W a multiple of 3) the last sample may belong to the next frame.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
 
 from .config import WindowConfig
-from .format import SampleError, decode_sample
-from .shards import INDEX, TarMemberError, iter_tar_samples, shard_paths
+from .format import READABLE_VERSIONS, SampleError, check_key, decode_sample
+from .shards import INDEX, TarMemberError, iter_tar_samples, read_index, shard_file
+
+HASH_CHUNK = 1 << 20
+
+
+class DatasetRefused(ValueError):
+    """A dataset or sample the readers will not read; the message names the file or sample and why."""
+
+
+def verified_shards(root: str | Path, split: str | None = None) -> list[Path]:
+    """The shards of a dataset (or of one split) in index order, each checked before any is read
+    (see the module's docstring)."""
+    root = Path(root)
+    try:
+        index = read_index(root)
+    except (OSError, ValueError) as e:
+        raise DatasetRefused(str(e)) from None
+    where = root / INDEX
+    if index.get("format_version") not in READABLE_VERSIONS:
+        raise DatasetRefused(f"{where}: format_version {index.get('format_version')!r}, expected one of "
+                             f"{READABLE_VERSIONS}")
+    owner: dict[str, str] = {}
+    for name, entry in sorted(index.get("splits", {}).items()):
+        for subject in entry.get("subject_ids", []) if isinstance(entry.get("subject_ids"), list) else []:
+            if owner.setdefault(str(subject), name) != name:
+                raise DatasetRefused(f"{where}: subject {subject!r} is in both {owner[str(subject)]} and {name}; "
+                                     "the splits must be subject-disjoint (`vtfset shards validate` lists it)")
+    out: list[Path] = []
+    for entry in index.get("shards", []):
+        if split is not None and not (isinstance(entry, dict) and entry.get("split") == split):
+            continue
+        try:
+            path = shard_file(root, entry)
+        except ValueError as e:
+            raise DatasetRefused(str(e)) from None
+        folder = root / entry["split"]
+        if path.resolve().parent != folder.resolve():
+            raise DatasetRefused(f"{where}: shard path {entry['path']!r} is not in the dataset's {entry['split']}/ folder")
+        digest = _sha256(path, where)
+        if digest != entry.get("sha256"):
+            raise DatasetRefused(f"{path}: sha256 {digest[:12]}..., but {where} lists {str(entry.get('sha256'))[:12]}...; "
+                                 "the shard changed after the dataset was written (`vtfset shards validate`)")
+        out.append(path)
+    if split is not None and not out:
+        raise DatasetRefused(f"{where}: no shards of split {split!r} (splits: {sorted(index.get('splits', {}))})")
+    listed = {p.resolve() for p in out}
+    for folder in sorted({p.parent for p in out}):
+        extra = sorted(p for p in folder.glob("*.tar") if p.resolve() not in listed)
+        if extra:
+            raise DatasetRefused(f"{extra[0]}: in {folder} but not in {where}; a shard the index does not list is "
+                                 "never read (`vtfset shards validate` names every such file)")
+    return out
+
+
+def _sha256(path: Path, where: Path) -> str:
+    digest = hashlib.sha256()
+    try:
+        with open(path, "rb") as f:
+            while chunk := f.read(HASH_CHUNK):
+                digest.update(chunk)
+    except OSError as e:
+        raise DatasetRefused(f"{path}: listed in {where} but cannot be read ({e.strerror or e})") from None
+    return digest.hexdigest()
+
+
+class SampleChecks:
+    """The checks every sample read passes, whatever its shard: a key that cannot name a path
+    outside the dataset, each key once in the stream, and no clip rejected in QA."""
+
+    def __init__(self) -> None:
+        self.seen: set[str] = set()
+
+    def __call__(self, sample: dict, where: str | Path) -> dict:
+        key = sample.get("__key__")
+        try:
+            check_key(key)
+        except SampleError as e:
+            raise DatasetRefused(f"{where}: {e}") from None
+        if key in self.seen:
+            raise DatasetRefused(f"{where}: sample {key} a second time; each clip is in a dataset once "
+                                 "(`vtfset shards validate` names both)")
+        self.seen.add(key)
+        meta = sample.get("json")
+        qa = meta.get("qa") if isinstance(meta, dict) else None
+        if isinstance(qa, dict) and qa.get("verdict") == "rejected":
+            raise DatasetRefused(f"{where}: sample {key} was rejected in QA, yet it is in the shards; rebuild "
+                                 "the dataset (`vtfset run`) so the shard stage leaves it out")
+        return sample
 
 
 def resolve_shards(paths: str | Path | Iterable[str | Path], split: str | None = None) -> list[Path]:
@@ -33,7 +128,7 @@ def resolve_shards(paths: str | Path | Iterable[str | Path], split: str | None =
     out: list[Path] = []
     for path in map(Path, paths):
         if path.is_dir() and (path / INDEX).is_file():
-            out += shard_paths(path, split)
+            out += verified_shards(path, split)
         elif path.is_dir():
             found = sorted(path.glob("*.tar"))
             if not found:
@@ -48,12 +143,14 @@ def resolve_shards(paths: str | Path | Iterable[str | Path], split: str | None =
 
 def iter_samples(paths: str | Path | Iterable[str | Path], split: str | None = None) -> Iterator[dict]:
     """Every sample of the shards, in order, as {"__key__", "json", "npz", "audio", "sample_rate"}
-    (and "mp4" bytes when the sample has one), reading each tar as a stream."""
+    (and "mp4" bytes when the sample has one), reading each tar as a stream; a dataset through its
+    index (`verified_shards`), every sample through `SampleChecks`."""
+    checks = SampleChecks()
     for path in resolve_shards(paths, split):
         with open(path, "rb") as file:
             try:
                 for key, members in iter_tar_samples(file):
-                    yield decode_sample(members, key)
+                    yield checks(decode_sample(members, key), path)
             except (TarMemberError, SampleError) as e:  # which file, as well as which member or sample
                 raise type(e)(f"{path}: {e}") from None
 

@@ -15,7 +15,7 @@ from torch.utils.data import IterableDataset
 
 from .config import ReaderConfig, WindowConfig
 from .format import decode_sample
-from .reader import resolve_shards, windows
+from .reader import SampleChecks, resolve_shards, windows
 
 
 class _Windows:
@@ -31,9 +31,17 @@ class _Windows:
                        for name, value in window.items()}
 
 
-def _decode(raw: dict) -> dict:
-    members = {name: value for name, value in raw.items() if not name.startswith("__")}
-    return decode_sample(members, raw["__key__"])
+class _Decoded:
+    """Decodes each raw sample and passes it through the readers' SampleChecks. One per worker: a
+    key repeated in shards that two different workers read is not seen here (`vtfset shards
+    validate` finds it; iter_samples and the trainer, which read one stream, refuse it)."""
+
+    def __init__(self) -> None:
+        self.checks = SampleChecks()
+
+    def __call__(self, raw: dict) -> dict:
+        members = {name: value for name, value in raw.items() if not name.startswith("__")}
+        return self.checks(decode_sample(members, raw["__key__"]), raw.get("__url__", "?"))
 
 
 class ShardDataset(IterableDataset):
@@ -75,7 +83,7 @@ class ShardDataset(IterableDataset):
         # across workers so that their buffers do not shuffle in step.
         stream = f"{self.config.seed}:{self.epoch}:{rank}/{world}:{worker}/{workers}"
         stages = [functools.partial(iter, self._shard_list()), wds.split_by_node, wds.split_by_worker,
-                  wds.tarfile_to_samples(), wds.map(_decode)]
+                  wds.tarfile_to_samples(), wds.map(_Decoded())]
         if self.config.shuffle_samples > 0:
             stages.append(wds.shuffle(self.config.shuffle_samples, initial=self.config.shuffle_samples,
                                       rng=random.Random(f"samples:{stream}")))

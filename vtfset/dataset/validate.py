@@ -23,14 +23,13 @@ import numpy as np
 from ..lazy import lazy_module
 from ..manifest import is_clip_id
 from .format import (AUDIO_EXTENSIONS, COEFFICIENT_KINDS, COEFFICIENTS, DECLARED_ARRAYS, DTYPES, EXTENSIONS,
-                     FORMAT_VERSION,
+                     FORMAT_VERSION, READABLE_VERSIONS,
                      IDENTITY_WIDTHS, PER_FRAME_EXTRA, QA_VERDICTS, RAW_PREFIX, REQUIRED_META, SAMPLE_RATE,
                      SampleError, check_key, decode_audio, decode_npz, expected_audio_samples)
 from .shards import INDEX, TarMemberError, iter_tar_samples, read_index, shard_file
 
 av = lazy_module("av")
 
-READABLE_VERSIONS = (1, 2, FORMAT_VERSION)  # 2 only adds optional, declared members; 3 fixes the key
 AUDIO_TOLERANCE = 1  # samples: frames vs audio may differ by this rounding (docs/data-format.md)
 _TIME_TOLERANCE = 1e-9  # seconds
 

@@ -12,7 +12,6 @@ group (an expression component that hardly moves stays small) while groups with 
 
 from __future__ import annotations
 
-import glob
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,96 +118,29 @@ def head_of(meta: dict) -> str:
 
 
 def iter_shard_samples(root: str | Path, split: str) -> Iterator[dict]:
-    """The samples of one split of a shard set through the dataset's reader: a dataset's shards as
-    its index.json lists them (indexed_shards), or root/<split>/*.tar where there is no index (shards
-    made in memory by tests and tools)."""
+    """The samples of one split of a shard set through the dataset's reader, which reads a dataset
+    through its index and only what it vouches for (vtfset.dataset.reader), or root/<split>/*.tar
+    where there is no index (shards made in memory by tests and tools)."""
+    from vtfset.dataset.format import SampleError
+    from vtfset.dataset.reader import DatasetRefused, iter_samples
+    from vtfset.dataset.shards import TarMemberError
+
     root = Path(root)
     if not root.is_dir():
         raise TrainerError(f"{root}: no such shard directory")
-    if (root / INDEX).is_file():
-        paths = indexed_shards(root, split)
-    else:
-        paths = sorted(glob.glob(str(root / split / "*.tar")))
-    if not paths:
-        raise TrainerError(f"{root}: no {split} shards (expected {root / split / (split + '-000000.tar')})")
-    try:
-        from vtfset.dataset.reader import iter_samples
-    except ImportError as e:
-        raise TrainerError(f"the shard reader vtfset.dataset.reader is not available ({e})") from None
-    from vtfset.dataset.format import SampleError, check_key
-    from vtfset.dataset.shards import TarMemberError
-
-    seen: set[str] = set()
-    samples = iter_samples(paths)
+    if not (root / INDEX).is_file():
+        if not sorted((root / split).glob("*.tar")):
+            raise TrainerError(f"{root}: no {split} shards (expected {root / split / (split + '-000000.tar')})")
+        root = root / split
+    samples = iter_samples(root, split)
     while True:
         try:
             sample = next(samples, None)
-        except (TarMemberError, SampleError) as e:  # truncated, empty or non-tar shards, links, bad audio
+        except (DatasetRefused, TarMemberError, SampleError) as e:  # truncated shards, links, bad audio, ...
             raise TrainerError(f"{e} (`vtfset shards validate` lists every problem)") from None
         if sample is None:
             return
-        key, meta = sample.get("__key__"), sample.get("json")
-        try:
-            check_key(key)
-        except SampleError as e:
-            raise TrainerError(f"{root / split}: {e}") from None
-        if key in seen:
-            raise TrainerError(f"sample {key}: twice in the {split} shards; a clip is trained on once "
-                               "(`vtfset shards validate` names both)")
-        seen.add(key)
-        qa = meta.get("qa") if isinstance(meta, dict) else None
-        verdict = qa.get("verdict") if isinstance(qa, dict) else None
-        if verdict == "rejected":
-            raise TrainerError(f"sample {sample.get('__key__')}: rejected in QA, yet in the {split} shards; "
-                               "rebuild the dataset (`vtfset run`) so the shard stage leaves it out")
         yield sample
-
-
-def indexed_shards(root: Path, split: str) -> list[str]:
-    """The split's shards as index.json lists them, each checked before any is read: a readable
-    format version, a path inside the dataset and in the split's folder, the listed sha256; no
-    .tar in the split's folder the index does not list (a shard copied in from another split is
-    how a test set leaks into training); no subject in two splits."""
-    import hashlib
-
-    from vtfset.dataset.shards import read_index
-    from vtfset.dataset.validate import READABLE_VERSIONS
-
-    try:
-        index = read_index(root)
-    except (OSError, ValueError) as e:
-        raise TrainerError(str(e)) from None
-    where = root / INDEX
-    if index.get("format_version") not in READABLE_VERSIONS:
-        raise TrainerError(f"{where}: format_version {index.get('format_version')!r}, expected one of "
-                           f"{READABLE_VERSIONS}")
-    owner: dict[str, str] = {}
-    for name, entry in sorted((index.get("splits") or {}).items()):
-        for subject in entry.get("subject_ids", []):
-            if owner.setdefault(subject, name) != name:
-                raise TrainerError(f"{where}: subject {subject!r} is in both {owner[subject]} and {name}; the "
-                                   "splits must be subject-disjoint (`vtfset shards validate` lists it)")
-    listed, out = set(), []
-    for entry in index.get("shards", []):
-        if entry.get("split") != split:
-            continue
-        path = (root / str(entry.get("path", ""))).resolve()
-        if path.parent != (root / split).resolve():
-            raise TrainerError(f"{where}: shard path {entry.get('path')!r} is not in the dataset's {split}/ folder")
-        try:
-            digest = hashlib.sha256(path.read_bytes()).hexdigest()
-        except OSError as e:
-            raise TrainerError(f"{path}: listed in {where} but cannot be read ({e.strerror})") from None
-        if digest != entry.get("sha256"):
-            raise TrainerError(f"{path}: sha256 {digest[:12]}..., but {where} lists {str(entry.get('sha256'))[:12]}...; "
-                               "the shard changed after the dataset was written (`vtfset shards validate`)")
-        listed.add(path)
-        out.append(str(path))
-    extra = sorted(p for p in (root / split).glob("*.tar") if p.resolve() not in listed)
-    if extra:
-        raise TrainerError(f"{extra[0]}: in {root / split} but not in {where}; a shard the index does not list is "
-                           "never trained on (`vtfset shards validate` names every such file)")
-    return out
 
 
 def load_clips(samples_or_shards: str | Path | Iterable[dict], split: str, features: FeatureConfig) -> list[Clip]:
