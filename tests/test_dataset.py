@@ -445,6 +445,19 @@ def test_every_reader_reads_only_what_the_index_vouches_for(dataset, tmp_path):
         list(iter_samples([victim, victim]))  # bare shards: no index, the same samples twice
 
 
+def test_a_flipped_byte_in_the_audio_is_caught_even_under_new_checksums():
+    """FFmpeg decodes past a damaged FLAC frame; the MD5 of the signal in FLAC's own header is
+    checked, so a sample whose audio changed is refused even when the shard's sha256 was re-made."""
+    audio = (0.3 * np.sin(np.arange(3 * SAMPLE_RATE) / 10)).astype(np.float32)
+    data = encode_flac(audio, SAMPLE_RATE)
+    assert decode_audio(data, "flac")[0].shape == audio.shape
+    for position in range(64, len(data), len(data) // 12):
+        damaged = bytearray(data)
+        damaged[position] ^= 0x10
+        with pytest.raises(SampleError, match="flac: "):
+            decode_audio(bytes(damaged), "flac")
+
+
 def test_one_flipped_byte_is_caught(dataset, tmp_path):
     root = _copy(dataset[0], tmp_path)
     shard = _tar_paths(root)[0]
@@ -715,7 +728,8 @@ def test_stats_on_a_malformed_sample_is_one_line_naming_it(tmp_path, capsys, edi
     assert "bad-000: not a valid sample" in err and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
 
 
-@pytest.mark.parametrize("damage", ["truncated", "not a tar", "index not json", "index of another format"])
+@pytest.mark.parametrize("damage", ["truncated", "not a tar", "index not json", "index of another format",
+                                    "another format_version"])
 def test_stats_on_a_damaged_dataset_is_one_line(dataset, tmp_path, capsys, damage):
     from vtfset.cli import main
 
@@ -727,6 +741,8 @@ def test_stats_on_a_damaged_dataset_is_one_line(dataset, tmp_path, capsys, damag
         shard.write_bytes(b"garbage")
     elif damage == "index not json":
         (root / "index.json").write_text("[1, 2")
+    elif damage == "another format_version":
+        (root / "index.json").write_text(json.dumps({**read_index(root), "format_version": "x"}))
     else:
         (root / "index.json").write_text('{"shards": 5}')
     assert main(["stats", str(root)]) == 2

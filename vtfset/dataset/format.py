@@ -8,6 +8,7 @@ reproducible: the same inputs give the same bytes, on any machine with the same 
 
 from __future__ import annotations
 
+import hashlib
 import io
 import json
 import math
@@ -180,7 +181,22 @@ def decode_audio(data: bytes, extension: str) -> tuple[np.ndarray, int]:
     pcm = np.concatenate(chunks) if chunks else np.zeros(0, np.int16)
     if pcm.dtype != np.int16:
         raise SampleError(f"flac: expected 16-bit samples, decoded {pcm.dtype}")
+    signature = _flac_md5(data)
+    # FFmpeg decodes past a damaged frame (a flipped byte) with a warning; the MD5 of the whole
+    # decoded signal that FLAC keeps in its header is what tells the audio changed.
+    if signature is not None and hashlib.md5(pcm.astype("<i2").tobytes()).digest() != signature:
+        raise SampleError("flac: the decoded audio differs from the MD5 signature in the stream's own header "
+                          "(STREAMINFO): the audio was damaged after it was written")
     return from_pcm16(pcm), rate
+
+
+def _flac_md5(data: bytes) -> bytes | None:
+    """The MD5 of the unencoded audio that a FLAC stream's STREAMINFO block carries (its last 16 of
+    34 bytes; FLAC format, section METADATA_BLOCK_STREAMINFO), or None when absent or all zero."""
+    if data[:4] != b"fLaC" or len(data) < 42 or data[4] & 0x7F != 0 or int.from_bytes(data[5:8], "big") != 34:
+        return None
+    signature = data[8 + 18:8 + 34]
+    return None if signature == bytes(16) else signature
 
 
 # --- arrays ----------------------------------------------------------------------------------------

@@ -26,8 +26,8 @@ from vtfset import __version__
 from ..heads.layout import GLOBAL_ROTATION
 from ..pose import jaw_degrees
 from .config import StatsConfig
-from .format import decode_npz
-from .shards import TarMemberError, iter_tar_samples, read_index, shard_file
+from .format import READABLE_VERSIONS, decode_npz
+from .shards import INDEX, TarMemberError, iter_tar_samples, read_index, shard_file
 
 TABLE1_COLUMNS = ("Dataset", "Subjects", "Sentences", "Hours", "Mouth movement", "Detailed shape", "Head pose",
                   "In-the-wild")
@@ -72,6 +72,9 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
     """Statistics of the dataset at root (json-ready). Streams the shards; keeps a few numbers per clip."""
     root = Path(root)
     index = read_index(root)
+    if index.get("format_version") not in READABLE_VERSIONS:
+        raise ValueError(f"{root / INDEX}: format_version {index.get('format_version')!r}, expected one of "
+                         f"{READABLE_VERSIONS} (`vtfset shards validate {root}` lists every problem)")
     per_clip: list[dict] = []
     splits: dict[str, dict] = {}
     verdicts: Counter = Counter()
