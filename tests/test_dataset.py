@@ -441,6 +441,10 @@ def test_every_reader_reads_only_what_the_index_vouches_for(dataset, tmp_path):
             read()
     (root / "index.json").write_text(json.dumps(index))
     assert len(list(iter_samples(root, "train"))) == index["splits"]["train"]["samples"]
+    shutil.copy(test_shard, leaked)
+    with pytest.raises(DatasetRefused, match="train-leaked.tar: in .* but not in"):
+        list(iter_samples(root / "train"))  # a dataset's split folder named directly: the index still rules
+    leaked.unlink()
     with pytest.raises(DatasetRefused, match="a second time; each clip is in a dataset once"):
         list(iter_samples([victim, victim]))  # bare shards: no index, the same samples twice
 
@@ -456,6 +460,11 @@ def test_a_flipped_byte_in_the_audio_is_caught_even_under_new_checksums():
         damaged[position] ^= 0x10
         with pytest.raises(SampleError, match="flac: "):
             decode_audio(bytes(damaged), "flac")
+    twelve_bit = bytearray(data)  # STREAMINFO byte 12's low bit and byte 13's top 4: bits per sample - 1
+    twelve_bit[8 + 12] = (twelve_bit[8 + 12] & 0xFE) | (11 >> 4)
+    twelve_bit[8 + 13] = (twelve_bit[8 + 13] & 0x0F) | ((11 & 0xF) << 4)
+    with pytest.raises(SampleError, match="expected 16-bit samples, the stream has 12-bit"):
+        decode_audio(bytes(twelve_bit), "flac")
 
 
 def test_one_flipped_byte_is_caught(dataset, tmp_path):

@@ -41,6 +41,7 @@ def cmd_stats(args: argparse.Namespace) -> int:
     try:
         stats = dataset_stats(root, name=args.name)
     except ValueError as e:  # a damaged index, shard or sample: its message names the file
-        raise CliError(f"{e}; `vtfset shards validate {args.dir}` lists every problem") from None
+        hint = "" if "shards validate" in str(e) else f"; `vtfset shards validate {args.dir}` lists every problem"
+        raise CliError(f"{e}{hint}") from None
     print(dumps(stats, indent=2) if args.format == "json" else to_markdown(stats))
     return 0

@@ -167,6 +167,9 @@ def decode_audio(data: bytes, extension: str) -> tuple[np.ndarray, int]:
             return from_pcm16(np.frombuffer(w.readframes(w.getnframes()), dtype="<i2")), w.getframerate()
     if extension != "flac":
         raise SampleError(f"audio member .{extension}: expected one of {AUDIO_EXTENSIONS}")
+    depth = _flac_bits_per_sample(data)
+    if depth is not None and depth != 16:  # FFmpeg would widen it to int16; the format is 16-bit
+        raise SampleError(f"flac: expected 16-bit samples, the stream has {depth}-bit")
     chunks, rate = [], None
     try:
         with av.open(io.BytesIO(data), format="flac") as container:
@@ -190,10 +193,22 @@ def decode_audio(data: bytes, extension: str) -> tuple[np.ndarray, int]:
     return from_pcm16(pcm), rate
 
 
+def _has_streaminfo(data: bytes) -> bool:
+    return data[:4] == b"fLaC" and len(data) >= 42 and data[4] & 0x7F == 0 and int.from_bytes(data[5:8], "big") == 34
+
+
+def _flac_bits_per_sample(data: bytes) -> int | None:
+    """STREAMINFO's bits per sample (5 bits, stored minus one, after 20 bits of rate and 3 of channels)."""
+    if not _has_streaminfo(data):
+        return None
+    packed = int.from_bytes(data[8 + 10:8 + 18], "big")  # rate 20, channels-1 3, bits-1 5, samples 36
+    return ((packed >> 36) & 0x1F) + 1
+
+
 def _flac_md5(data: bytes) -> bytes | None:
     """The MD5 of the unencoded audio that a FLAC stream's STREAMINFO block carries (its last 16 of
     34 bytes; FLAC format, section METADATA_BLOCK_STREAMINFO), or None when absent or all zero."""
-    if data[:4] != b"fLaC" or len(data) < 42 or data[4] & 0x7F != 0 or int.from_bytes(data[5:8], "big") != 34:
+    if not _has_streaminfo(data):
         return None
     signature = data[8 + 18:8 + 34]
     return None if signature == bytes(16) else signature

@@ -129,6 +129,8 @@ def resolve_shards(paths: str | Path | Iterable[str | Path], split: str | None =
     for path in map(Path, paths):
         if path.is_dir() and (path / INDEX).is_file():
             out += verified_shards(path, split)
+        elif path.is_dir() and (path.parent / INDEX).is_file():  # a dataset's split folder: its index still rules
+            out += verified_shards(path.parent, path.name)
         elif path.is_dir():
             found = sorted(path.glob("*.tar"))
             if not found:

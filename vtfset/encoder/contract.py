@@ -231,9 +231,16 @@ def check_model(path: str | Path, batch: int = 8, threads: int = 1,
         return report
     encoder = Encoder(session, path)
     images = np.random.default_rng(0).random((batch, 3, INPUT_SIZE, INPUT_SIZE), dtype=np.float32)
-    encoder(images)  # warm-up: the first run allocates
-    t0 = time.perf_counter()
-    encoder(images)
+    try:
+        encoder(images)  # warm-up: the first run allocates
+        t0 = time.perf_counter()
+        encoder(images)
+    except ContractError as e:
+        report.problems.extend(e.report.problems)
+        return report
+    except Exception as e:  # noqa: BLE001 - e.g. a GPU provider failing where the CPU child did not
+        report.problems.append(f"onnxruntime could not run it on {batch} frames: {str(e).splitlines()[0][:300]}")
+        return report
     report.batch_ms, report.timed_batch, report.peak_mb = 1000 * (time.perf_counter() - t0), batch, peak
     return report
 
@@ -244,20 +251,26 @@ def _run_bounded(path: str, batch: int, memory_mb: int) -> tuple[list[str], floa
     child = "import sys; from vtfset.encoder.contract import _bounded_child; _bounded_child(*sys.argv[1:])"
     proc = subprocess.run([sys.executable, "-c", child, path, str(batch), str(memory_mb)],
                           capture_output=True, text=True)
-    lines = proc.stdout.strip().splitlines()
-    if proc.returncode == 0 and lines:
-        answer = json.loads(lines[-1])
-        return answer["problems"], answer["peak_mb"]
+    for line in reversed(proc.stdout.strip().splitlines()):  # the answer, whatever else was printed
+        try:
+            answer = json.loads(line)
+        except ValueError:
+            continue
+        if isinstance(answer, dict) and "problems" in answer:
+            return answer["problems"], answer["peak_mb"]
     how = f"was killed by signal {-proc.returncode}" if proc.returncode < 0 else f"exited with {proc.returncode}"
     last = (proc.stderr.strip().splitlines() or ["no message"])[-1][:300]
-    return [f"running it on {batch} frames {how} under a memory limit of {memory_mb} MB beyond the loaded "
-            f"model (a graph that allocates more than that at run time): {last}"], None
+    return [f"running it on {batch} frames in a checking process {how} (its memory limit: {memory_mb} MB beyond "
+            f"the loaded model): {last}"], None
 
 
 def _bounded_child(path: str, batch: str, memory_mb: str) -> None:
+    import os
     import resource
 
-    encoder = Encoder.load(path, threads=1)
+    # CPU only: the limit bounds host memory, and a GPU provider reserves address space of its own
+    # (and may hold an exclusive GPU the parent already has); the parent's run covers the GPU.
+    encoder = Encoder.load(path, threads=1, provider_list=["CPUExecutionProvider"])
     loaded = _address_space_bytes()
     if loaded is not None:
         _, hard = resource.getrlimit(resource.RLIMIT_AS)
@@ -277,7 +290,8 @@ def _bounded_child(path: str, batch: str, memory_mb: str) -> None:
         else:
             problems = [f"onnxruntime could not run it on {batch} frames: {text[:300]}"]
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # KiB on Linux
-    print(json.dumps({"problems": problems, "peak_mb": peak_mb}))
+    print(json.dumps({"problems": problems, "peak_mb": peak_mb}), flush=True)
+    os._exit(0)  # the answer is out: no teardown of onnxruntime under the limit can change it
 
 
 def _address_space_bytes() -> int | None:

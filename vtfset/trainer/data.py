@@ -137,7 +137,8 @@ def iter_shard_samples(root: str | Path, split: str) -> Iterator[dict]:
         try:
             sample = next(samples, None)
         except (DatasetRefused, TarMemberError, SampleError) as e:  # truncated shards, links, bad audio, ...
-            raise TrainerError(f"{e} (`vtfset shards validate` lists every problem)") from None
+            hint = "" if "shards validate" in str(e) else " (`vtfset shards validate` lists every problem)"
+            raise TrainerError(f"{e}{hint}") from None
         if sample is None:
             return
         yield sample
