@@ -89,15 +89,15 @@ def iter_problems(root: str | Path) -> Iterator[Problem]:
             yield Problem(INDEX, None, "index", f"shard entry {entry!r}: expected path, split, samples, bytes, sha256")
             continue
         shard, split = entry["path"], entry["split"]
-        if Path(shard).parent.name != split:
-            yield Problem(shard, None, "index", f"listed under split {split!r} but lies in folder "
-                                                f"{Path(shard).parent.name!r}")
         try:
             path = shard_file(root, entry)
         except ValueError:  # absolute, `../` or a link out: never opened
             yield Problem(shard, None, "index", "the path leaves the dataset folder (absolute, '..' or a link "
                                                 "to elsewhere); shards must lie inside it")
             continue
+        if Path(shard).parent.as_posix() != split:  # exactly <split>/<name>.tar, as the readers require
+            yield Problem(shard, None, "index", f"listed under split {split!r} but lies in folder "
+                                                f"{Path(shard).parent.as_posix()!r}")
         if not path.is_file():
             yield Problem(shard, None, "index", "listed in the index but missing")
             continue
