@@ -140,7 +140,7 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
     rows = {"model": predicted, "mean_motion": mean if baselines else None,
             "nearest_neighbour": retrieved if baselines else None, "vqvae_reconstruction": reconstructed}
     if vertex_metrics is not None:
-        real, mels = [c.motion for c in clips], [c.mel for c in clips]
+        mels = [c.mel for c in clips]
         real_vertices = [vertex_metrics.pose(r) for r in real]  # posed once, compared with every row
         for name, motion in rows.items():
             if motion is not None:
