@@ -93,11 +93,12 @@ class Talker(nn.Module):
             vq, predictor = self.vqvaes[name], self.predictors[name]
             rest = self.rest_latents(name)  # w x code_dim
             if self.config.model == "window":
-                previous = rest.expand(len(mels), -1, -1)
+                latents = [rest.expand(len(mels), -1, -1)]
                 for k in range(count):
-                    predicted = predictor(audio[:, k * w:(k + 1) * w], previous)
-                    previous = vq.quantizer.quantize(predicted)
-                    out[:, k * w:(k + 1) * w, s] = vq.decode(previous)
+                    latents.append(vq.quantizer.quantize(predictor(audio[:, k * w:(k + 1) * w], latents[-1])))
+                # The decoder reads each window on its own: all windows decode as one batch at the end.
+                windows = torch.stack(latents[1:], 1).reshape(len(mels) * count, w, -1)
+                out[:, :, s] = vq.decode(windows).reshape(len(mels), count * w, -1)
             else:
                 latents = torch.empty(len(mels), count * w, rest.shape[1], device=device)
                 context = predictor.context
