@@ -142,7 +142,8 @@ def bench_accuracy(folder: Path, corpus_config: CorpusConfig = BENCH_CORPUS) -> 
     def run(config: PipelineConfig, smoothed: str, raw: str | None = None) -> None:
         """Run the pipeline (only stages whose config changed rerun) and score it; `raw` scores encode."""
         step(f"variant: {smoothed}")
-        run_workspace(config, videos, work, cores())
+        # Up to smooth: what is scored; the renders and shards after it would be remade for each variant.
+        run_workspace(config, videos, work, cores(), until="smooth")
         if raw is not None:
             results[raw] = workspace_errors(work, corpus, "encode")
             if config.fit.enabled:
