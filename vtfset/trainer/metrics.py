@@ -21,10 +21,8 @@
 
 from __future__ import annotations
 
-import warnings
 
 import numpy as np
-from scipy import linalg
 
 from vtfset.trainer.data import GROUPS
 
@@ -61,12 +59,14 @@ def frechet_distance(predicted: list[np.ndarray], real: list[np.ndarray], scale:
     mu_p, mu_r = p.mean(0), r.mean(0)
     cov_p, cov_r = np.cov(p, rowvar=False), np.cov(r, rowvar=False)
     # The mean-motion baseline has zero covariance, and few frames make singular ones: nudge both
-    # covariances off singularity (as FID implementations do) before the matrix square root.
+    # covariances off singularity (as FID implementations do). tr sqrt(A B) is the sum of the square
+    # roots of the eigenvalues of A^1/2 B A^1/2, a symmetric matrix: two symmetric eigensolves, about
+    # 3x faster than sqrtm of the non-symmetric product A B, and no complex round-off to drop.
     offset = np.eye(len(mu_p)) * 1e-6
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", linalg.LinAlgWarning)
-        root = linalg.sqrtm((cov_p + offset) @ (cov_r + offset))
-    return float(np.sum((mu_p - mu_r) ** 2) + np.trace(cov_p + cov_r - 2 * np.real(root)))
+    values, vectors = np.linalg.eigh(cov_p + offset)
+    half = (vectors * np.sqrt(np.clip(values, 0, None))) @ vectors.T
+    trace_root = np.sum(np.sqrt(np.clip(np.linalg.eigvalsh(half @ (cov_r + offset) @ half), 0, None)))
+    return float(np.sum((mu_p - mu_r) ** 2) + np.trace(cov_p + cov_r) - 2 * trace_root)
 
 
 def diversity(sequences: list[np.ndarray], scale: np.ndarray, pairs: int = 200, seed: int = 0) -> float:
