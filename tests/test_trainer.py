@@ -663,3 +663,21 @@ def test_a_loss_gone_non_finite_stops_training_before_the_step(samples, tmp_path
     monkeypatch.setattr(training, "_vqvae_loss", diverging)
     with pytest.raises(TrainerError, match=r"vqvae epoch 1 step 2: the loss is nan \(pose_rec nan"):
         train(samples, tiny(epochs=2), tmp_path / "diverged", log=lambda line: None)
+
+
+def test_frechet_distance_matches_the_closed_form_and_the_matrix_square_root():
+    from scipy import linalg
+
+    from vtfset.trainer.metrics import frechet_distance
+
+    # Diagonal covariances: FD = |mu_p - mu_r|^2 + sum_i (a_i + b_i - 2 sqrt(a_i b_i)).
+    p = np.array([[1.0, 0], [-1, 0], [0, 2], [0, -2]])  # mean 0, covariance diag(2/3, 8/3)
+    r = 3 * p + 1                                          # mean (1, 1), covariance 9x
+    expected = 2 + 4 * (2 / 3 + 8 / 3)
+    assert frechet_distance([p[:2], p[2:]], [r], np.ones(2)) == pytest.approx(expected, abs=1e-4)
+    # Covariances that do not commute: the textbook tr(A + B - 2 sqrtm(A B)).
+    rng = np.random.default_rng(0)
+    a, b = rng.normal(size=(200, 5)), rng.normal(size=(300, 5)) @ rng.normal(size=(5, 5)) + 0.5
+    cov_a, cov_b = np.cov(a, rowvar=False), np.cov(b, rowvar=False)
+    textbook = np.sum((a.mean(0) - b.mean(0)) ** 2) + np.trace(cov_a + cov_b - 2 * np.real(linalg.sqrtm(cov_a @ cov_b)))
+    assert frechet_distance([a], [b], np.ones(5)) == pytest.approx(textbook, rel=1e-5)

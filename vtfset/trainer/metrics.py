@@ -21,7 +21,6 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from vtfset.trainer.data import GROUPS
