@@ -343,6 +343,19 @@ def test_webdataset_reads_every_sample_and_the_tarfile_reader_agrees(dataset):
     assert len(list(iter_samples(root, split="val"))) == sum(s.split == "val" for s in specs)
 
 
+def test_a_reader_asking_for_some_arrays_gets_those_arrays_unchanged(dataset):
+    """The trainer reads three of a sample's arrays: it gets them as written, and no others."""
+    root, _ = dataset
+    whole = {s["__key__"]: s for s in iter_samples(root)}
+    some = {s["__key__"]: s for s in iter_samples(root, arrays=("exp", "pose", "not-there"))}
+    assert some.keys() == whole.keys()
+    for key, sample in some.items():
+        assert sorted(sample["npz"]) == ["exp", "pose"]
+        for name in ("exp", "pose"):
+            assert np.array_equal(sample["npz"][name], whole[key]["npz"][name])
+        assert np.array_equal(sample["audio"], whole[key]["audio"]) and sample["json"] == whole[key]["json"]
+
+
 def test_windows_are_time_aligned_and_the_last_is_padded():
     n, fps = 29, 30.0
     audio = np.arange(round(n * SAMPLE_RATE / fps), dtype=np.float32)  # each sample holds its own index

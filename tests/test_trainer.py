@@ -180,7 +180,8 @@ def test_motion_positions_never_see_the_audio_in_any_layer():
     audio = torch.randn(1, W, 80, requires_grad=True)
     latents = torch.randn(1, W, 8, requires_grad=True)
     model(audio, latents)
-    for hidden in captured:  # every layer's motion positions: no gradient path to the audio
+    assert [h.shape[1] for h in captured] == [2 * W, 2 * W, W]  # the last layer computes what is read only
+    for hidden in captured[:-1]:  # every layer's motion positions: no gradient path to the audio
         (grad,) = torch.autograd.grad(hidden[:, W:].sum(), audio, retain_graph=True)
         assert torch.all(grad == 0)
     (grad_audio,) = torch.autograd.grad(captured[-1][:, :W].sum(), audio, retain_graph=True)
@@ -195,6 +196,17 @@ def test_motion_positions_never_see_the_audio_in_any_layer():
     assert not torch.allclose(first, second)  # the prediction follows the audio...
     third = model(audio.detach(), latents.detach() + torch.randn_like(latents))
     assert not torch.allclose(first, third)  # ...and the current window's motion
+
+
+def test_the_last_layer_left_at_the_audio_positions_predicts_as_the_whole_layer():
+    """Only the audio positions of the last layer are read, so only they are computed; asking for
+    the attention maps computes the whole layer, and the prediction must be the same either way."""
+    model = _window_model()
+    audio, latents = torch.randn(3, W, 80), torch.randn(3, W, 8)
+    pruned = model(audio, latents)
+    whole, attention = model(audio, latents, return_attention=True)
+    assert attention[-1].shape == (3, 4, 2 * W, 2 * W)
+    torch.testing.assert_close(pruned, whole, rtol=1e-6, atol=1e-6)
 
 
 def test_frame_transformer_is_causal():
@@ -306,8 +318,8 @@ def test_eval_reports_metrics_and_baselines(run, samples):
 @pytest.mark.parametrize("ablation", ["full", "wo-wint"])
 def test_batched_prediction_is_each_clips_own(samples, tmp_path, ablation):
     """Eval predicts many clips in one pass: each clip's result must be what it gets alone (the
-    shorter ones read silence past their end, which is cut off), for the window and the
-    frame-causal model alike."""
+    window model stops a shorter clip at its end, the frame-causal one runs it on silence past
+    its end and cuts that off)."""
     from vtfset.trainer import checkpoint
     from vtfset.trainer.data import load_clips
 

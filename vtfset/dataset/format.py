@@ -15,7 +15,7 @@ import math
 import re
 import wave
 import zipfile
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -178,7 +178,10 @@ def decode_audio(data: bytes, extension: str) -> tuple[np.ndarray, int]:
                 raise SampleError(f"flac: expected mono, got {stream.channels} channels")
             rate = stream.sample_rate
             for frame in container.decode(stream):
-                chunks.append(frame.to_ndarray().reshape(-1))
+                # One plane of mono samples: read as a view (to_ndarray's copy and stacking of
+                # each small FLAC frame was half the decode's time).
+                chunks.append(np.frombuffer(frame.planes[0], dtype=np.int16, count=frame.samples)
+                              if frame.format.name in ("s16", "s16p") else frame.to_ndarray().reshape(-1))
     except av.error.FFmpegError as e:
         raise SampleError(f"flac: cannot decode ({e})") from None
     pcm = np.concatenate(chunks) if chunks else np.zeros(0, np.int16)
@@ -243,10 +246,11 @@ MAX_NPZ_ARRAY_BYTES = 512 * 2**20
 MAX_NPZ_BYTES = 1024 * 2**20
 
 
-def decode_npz(data: bytes) -> dict[str, np.ndarray]:
-    """A sample's arrays, each member's size and its .npy header's declared shape checked against
-    the limits above before its bytes are read (so neither a zip bomb nor a forged shape is
-    allocated). Raises ValueError (or zipfile.BadZipFile) naming the member."""
+def decode_npz(data: bytes, names: Collection[str] | None = None) -> dict[str, np.ndarray]:
+    """A sample's arrays (only those in `names`, when given: a reader that needs three of a
+    sample's dozen skips parsing the rest), each member's size and its .npy header's declared shape
+    checked against the limits above before its bytes are read (so neither a zip bomb nor a forged
+    shape is allocated). Raises ValueError (or zipfile.BadZipFile) naming the member."""
     arrays, total = {}, 0
     with zipfile.ZipFile(io.BytesIO(data)) as archive:
         for info in archive.infolist():
@@ -257,6 +261,8 @@ def decode_npz(data: bytes) -> dict[str, np.ndarray]:
                 raise ValueError(f"npz member {name!r}: {info.file_size} bytes uncompressed, over the limit of "
                                  f"{MAX_NPZ_ARRAY_BYTES} per array and {MAX_NPZ_BYTES} per sample")
             total += info.file_size
+            if names is not None and name[:-4] not in names:
+                continue
             with archive.open(info) as member:
                 version = np.lib.format.read_magic(member)
                 read_header = {(1, 0): np.lib.format.read_array_header_1_0,
@@ -402,13 +408,15 @@ def _rows(key: str, name: str, value, n: int, trailing: tuple[int, ...], dtype) 
 
 # --- reading one sample ----------------------------------------------------------------------------
 
-def decode_sample(members: Mapping[str, bytes], key: str | None = None) -> dict:
+def decode_sample(members: Mapping[str, bytes], key: str | None = None,
+                  arrays: Collection[str] | None = None) -> dict:
     """The reader's dict for one sample's raw members ({extension: bytes}, as tarfile or WebDataset
-    gives them): {"__key__", "json", "npz", "audio", "sample_rate"}, plus "mp4" bytes when present."""
+    gives them): {"__key__", "json", "npz", "audio", "sample_rate"}, plus "mp4" bytes when present.
+    `arrays`: the npz arrays to read (default all)."""
     key = key if key is not None else members.get("__key__")
     try:
         meta = json.loads(members["json"])
-        arrays = decode_npz(members["npz"])
+        npz = decode_npz(members["npz"], arrays)
     except KeyError as e:
         raise SampleError(f"{key}: no .{e.args[0]} member") from None
     except (ValueError, zipfile.BadZipFile, OSError) as e:
@@ -420,7 +428,7 @@ def decode_sample(members: Mapping[str, bytes], key: str | None = None) -> dict:
         audio, rate = decode_audio(members[extension], extension)
     except SampleError as e:
         raise SampleError(f"{key}: {e}") from None
-    sample = {"__key__": key, "json": meta, "npz": arrays, "audio": audio, "sample_rate": rate}
+    sample = {"__key__": key, "json": meta, "npz": npz, "audio": audio, "sample_rate": rate}
     if "mp4" in members:
         sample["mp4"] = members["mp4"]
     return sample

@@ -23,7 +23,7 @@ and W a multiple of 3) the last sample may belong to the next frame.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Collection, Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -143,16 +143,18 @@ def resolve_shards(paths: str | Path | Iterable[str | Path], split: str | None =
     return out
 
 
-def iter_samples(paths: str | Path | Iterable[str | Path], split: str | None = None) -> Iterator[dict]:
+def iter_samples(paths: str | Path | Iterable[str | Path], split: str | None = None,
+                 arrays: Collection[str] | None = None) -> Iterator[dict]:
     """Every sample of the shards, in order, as {"__key__", "json", "npz", "audio", "sample_rate"}
     (and "mp4" bytes when the sample has one), reading each tar as a stream; a dataset through its
-    index (`verified_shards`), every sample through `SampleChecks`."""
+    index (`verified_shards`), every sample through `SampleChecks`. `arrays`: the npz arrays to
+    read (default all of them)."""
     checks = SampleChecks()
     for path in resolve_shards(paths, split):
         with open(path, "rb") as file:
             try:
                 for key, members in iter_tar_samples(file):
-                    yield checks(decode_sample(members, key), path)
+                    yield checks(decode_sample(members, key, arrays), path)
             except (TarMemberError, SampleError) as e:  # which file, as well as which member or sample
                 raise type(e)(f"{path}: {e}") from None
 

@@ -64,9 +64,12 @@ class Clip:
         return len(self.motion)
 
 
+MOTION_ARRAYS = {"pose": 6, "exp": 50, "detail": 128}  # what the trainer reads of a sample's npz, and widths
+
+
 def motion_from_npz(npz: dict[str, np.ndarray], where: str = "sample") -> np.ndarray:
     """N x 184 motion from a sample's npz arrays (pose N x 6, exp N x 50, detail N x 128)."""
-    for name, width in (("pose", 6), ("exp", 50), ("detail", 128)):
+    for name, width in MOTION_ARRAYS.items():
         if name not in npz:
             raise TrainerError(f"{where}: npz lacks {name!r} (expected N x {width})")
         if npz[name].ndim != 2 or npz[name].shape[1] != width:
@@ -132,7 +135,7 @@ def iter_shard_samples(root: str | Path, split: str) -> Iterator[dict]:
         if not sorted((root / split).glob("*.tar")):
             raise TrainerError(f"{root}: no {split} shards (expected {root / split / (split + '-000000.tar')})")
         root = root / split
-    samples = iter_samples(root, split)
+    samples = iter_samples(root, split, arrays=MOTION_ARRAYS)
     while True:
         try:
             sample = next(samples, None)

@@ -141,10 +141,10 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
             "nearest_neighbour": retrieved if baselines else None, "vqvae_reconstruction": reconstructed}
     if vertex_metrics is not None:
         mels = [c.mel for c in clips]
-        real_vertices = [vertex_metrics.pose(r) for r in real]  # posed once, compared with every row
+        references = vertex_metrics.references(real, mels)  # posed once, compared with every row
         for name, motion in rows.items():
             if motion is not None:
-                report[name].update(vertex_metrics(motion, real, mels, real_vertices))
+                report[name].update(vertex_metrics(motion, real, mels, references))
         report["real"]["ba"] = vertex_metrics.real_beat_alignment(real, mels)
     report["vertex_metrics"] = vertex_note
     return report

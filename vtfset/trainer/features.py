@@ -13,6 +13,7 @@ frame period long, so the interpolated vector describes the sound during that fr
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -22,8 +23,10 @@ from vtfset.media import mel as mel_scale
 from vtfset.trainer.config import FeatureConfig
 
 
+@functools.lru_cache(maxsize=8)  # the same few configs for every clip of a run
 def mel_filterbank(config: FeatureConfig) -> torch.Tensor:
-    """n_mels x (n_fft / 2 + 1) triangular filters (vtfset.media.mel's, as a tensor)."""
+    """n_mels x (n_fft / 2 + 1) triangular filters (vtfset.media.mel's, as a tensor; shared, not
+    to be written to)."""
     filters = mel_scale.mel_filterbank(config.n_mels, config.n_fft, config.sample_rate, config.f_min, config.f_max)
     return torch.from_numpy(filters.astype(np.float32))
 
@@ -50,10 +53,15 @@ def log_mel_frames(audio: np.ndarray, n_frames: int, config: FeatureConfig = Fea
     """
     values, times = log_mel(audio, config)
     frame_times = np.arange(n_frames) / config.fps
-    out = np.empty((n_frames, config.n_mels), np.float32)
-    for band in range(config.n_mels):
-        out[:, band] = np.interp(frame_times, times, values[:, band], right=math.log(config.log_floor))
-    return out
+    # np.interp's arithmetic for every band at once (the grid and the frame times are the same
+    # for all 80): the slope of the STFT frame interval each frame time falls in, times the offset.
+    j = np.clip(np.searchsorted(times, frame_times, side="right") - 1, 0, len(times) - 2)
+    v = values.astype(np.float64)
+    slope = (v[j + 1] - v[j]) / (times[j + 1] - times[j])[:, None]
+    out = slope * (frame_times - times[j])[:, None] + v[j]
+    out[frame_times == times[-1]] = v[-1]
+    out[frame_times > times[-1]] = math.log(config.log_floor)
+    return out.astype(np.float32)
 
 
 def group_windows(per_frame: np.ndarray, window: int, pad_value: float | None = None) -> np.ndarray:

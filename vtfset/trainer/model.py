@@ -74,31 +74,41 @@ class Talker(nn.Module):
 
     @torch.no_grad()
     def predict_many(self, mels: list[np.ndarray]) -> list[np.ndarray]:
-        """`predict` for several clips at once: their windows go through the networks as one batch
-        (a clip shorter than the longest reads silence past its end, and that part is dropped), so
-        evaluation pays one autoregressive pass for the batch instead of one per clip. Each clip's
-        result is its own pass's: no clip sees another's audio."""
+        """`predict` for several clips at once: their windows go through the networks as one batch,
+        so evaluation pays one autoregressive pass for the batch instead of one per clip. The window
+        model stops each clip at its own last window; the frame model (causal) runs every clip to
+        the longest one's end, the shorter reading silence past theirs, and drops that part. Each
+        clip's result is its own pass's: no clip sees another's audio."""
         if not mels:
             return []
         device = self.motion_mean.device
         w = self.config.window
-        lengths = [len(m) for m in mels]
-        count = max(1, math.ceil(max(lengths) / w))
+        # Longest first, so that the clips still running at any window are a prefix of the batch
+        # and a finished clip costs nothing more.
+        order = sorted(range(len(mels)), key=lambda b: -len(mels[b]))
+        lengths = [len(mels[b]) for b in order]
+        counts = [max(1, math.ceil(n / w)) for n in lengths]
+        count = counts[0]
         silence = (math.log(self.config.features.log_floor) - self.mel_mean) / self.mel_std
         audio = silence.expand(len(mels), count * w, -1).clone()  # B x count*w x n_mels
-        for b, mel in enumerate(mels):
-            audio[b, :len(mel)] = torch.as_tensor(mel, dtype=torch.float32, device=device)
+        for row, b in enumerate(order):
+            audio[row, :lengths[row]] = torch.as_tensor(mels[b], dtype=torch.float32, device=device)
         out = torch.zeros(len(mels), count * w, N_MOTION, device=device)
+        running = torch.tensor(counts, device=device)[:, None] > torch.arange(count, device=device)  # B x count
         for name, s in self.streams.items():
             vq, predictor = self.vqvaes[name], self.predictors[name]
             rest = self.rest_latents(name)  # w x code_dim
             if self.config.model == "window":
-                latents = [rest.expand(len(mels), -1, -1)]
+                windows = torch.zeros(len(mels), count, w, rest.shape[1], device=device)
+                latents = rest.expand(len(mels), -1, -1)
                 for k in range(count):
-                    latents.append(vq.quantizer.quantize(predictor(audio[:, k * w:(k + 1) * w], latents[-1])))
+                    active = int(running[:, k].sum())
+                    latents = vq.quantizer.quantize(predictor(audio[:active, k * w:(k + 1) * w], latents[:active]))
+                    windows[:active, k] = latents
                 # The decoder reads each window on its own: all windows decode as one batch at the end.
-                windows = torch.stack(latents[1:], 1).reshape(len(mels) * count, w, -1)
-                out[:, :, s] = vq.decode(windows).reshape(len(mels), count * w, -1)
+                decoded = torch.zeros(len(mels), count, w, s.stop - s.start, device=device)
+                decoded[running] = vq.decode(windows[running])
+                out[:, :, s] = decoded.reshape(len(mels), count * w, -1)
             else:
                 latents = torch.empty(len(mels), count * w, rest.shape[1], device=device)
                 context = predictor.context
@@ -109,4 +119,7 @@ class Talker(nn.Module):
                     predicted = predictor(audio[:, a:t + 1], previous)[:, -1]
                     latents[:, t] = vq.quantizer.quantize(predicted)
                 out[:, :, s] = vq.decode(latents.reshape(len(mels) * count, w, -1)).reshape(len(mels), count * w, -1)
-        return [out[b, :n].cpu().numpy() for b, n in enumerate(lengths)]
+        results = [None] * len(mels)
+        for row, b in enumerate(order):
+            results[b] = out[row, :lengths[row]].cpu().numpy()
+        return results

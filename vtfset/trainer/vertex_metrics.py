@@ -77,8 +77,11 @@ def dynamics(vertices: np.ndarray, template: np.ndarray, region: np.ndarray) -> 
 
 
 def upper_face_dynamics_deviation(predicted: np.ndarray, real: np.ndarray, template: np.ndarray,
-                                  upper_face: np.ndarray) -> float:
-    return float(np.abs(dynamics(predicted, template, upper_face) - dynamics(real, template, upper_face)).mean())
+                                  upper_face: np.ndarray, real_dynamics: np.ndarray | None = None) -> float:
+    """`real_dynamics`: dynamics(real, ...), when already known."""
+    if real_dynamics is None:
+        real_dynamics = dynamics(real, template, upper_face)
+    return float(np.abs(dynamics(predicted, template, upper_face) - real_dynamics).mean())
 
 
 def mouth_opening(vertices: np.ndarray, regions: FaceRegions) -> np.ndarray:
@@ -204,6 +207,16 @@ def flame_regions(head: HeadModel, masks: dict[str, np.ndarray], path: Path | st
     return FaceRegions(lips=lips, upper_face=region(FLAME_UPPER_FACE), upper_lip=upper_lip, lower_lip=lower_lip)
 
 
+@dataclass(frozen=True)
+class Reference:
+    """A real clip as every row is compared with it: its regions' vertices (frames x U x 3, mm),
+    their upper-face dynamics, its mouth opening per frame and its audio beats."""
+    vertices: np.ndarray
+    dynamics: np.ndarray
+    opening: np.ndarray
+    audio_beats: np.ndarray
+
+
 class VertexMetrics:
     """LVE, FDD and MOD (millimetres) and BA of predicted against real motion on one head."""
 
@@ -233,20 +246,30 @@ class VertexMetrics:
             out[a:b] = self._pose_subset(np.zeros((b - a, N_SHAPE)), exp[a:b], pose[a:b])
         return out * MM
 
+    def references(self, real: list[np.ndarray], mels: list[np.ndarray]) -> list[Reference]:
+        """What every row is compared with, once per real clip."""
+        out = []
+        for r, mel in zip(real, mels):
+            vertices = self.pose(r)
+            out.append(Reference(vertices, dynamics(vertices, self._template, self.posed_regions.upper_face),
+                                 mouth_opening(vertices, self.posed_regions), audio_beats(mel)))
+        return out
+
     def __call__(self, predicted: list[np.ndarray], real: list[np.ndarray], mels: list[np.ndarray],
-                 real_vertices: list[np.ndarray] | None = None) -> dict:
-        """`real_vertices`: `pose(r)` of each real clip, when several rows are compared with them."""
+                 references: list[Reference] | None = None) -> dict:
+        """`references`: `references(real, mels)`, when several rows are compared with the same clips."""
         lve, mod, fdd, ba = [], [], [], []
         regions, template = self.posed_regions, self._template
-        posed = real_vertices or [None] * len(real)
-        for p, r, mel, rv in zip(predicted, real, mels, posed):
+        references = references or self.references(real, mels)
+        for i, (p, r, ref) in enumerate(zip(predicted, real, references)):
             n = min(len(p), len(r))
             pv = self.pose(p[:n])
-            rv = self.pose(r[:n]) if rv is None else rv[:n]
-            lve.append(lip_vertex_error(pv, rv, regions.lips))
-            mod.append(np.abs(mouth_opening(pv, regions) - mouth_opening(rv, regions)))
-            fdd.append(upper_face_dynamics_deviation(pv, rv, template, regions.upper_face))
-            score = beat_alignment(head_beats(p[:n]), audio_beats(mel[:n]))
+            lve.append(lip_vertex_error(pv, ref.vertices[:n], regions.lips))
+            mod.append(np.abs(mouth_opening(pv, regions) - ref.opening[:n]))
+            whole = n == len(r)  # else the reference's figures of the whole clip are taken again over n frames
+            fdd.append(upper_face_dynamics_deviation(pv, ref.vertices[:n], template, regions.upper_face,
+                                                     ref.dynamics if whole else None))
+            score = beat_alignment(head_beats(p[:n]), ref.audio_beats if whole else audio_beats(mels[i][:n]))
             if score is not None:
                 ba.append(score)
         return {"lve_mm": float(np.mean(np.concatenate(lve))), "fdd_mm": float(np.mean(fdd)),

@@ -52,13 +52,17 @@ class MaskedSelfAttention(nn.Module):
         self.out = nn.Linear(d_model, d_model)
         self.dropout = nn.Dropout(dropout)
 
-    def forward(self, x: torch.Tensor, allowed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(self, x: torch.Tensor, allowed: torch.Tensor,
+                queries: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """`queries`: only the first that many positions are queries (all of x are keys)."""
         b, n, d = x.shape
         q, k, v = self.qkv(x).reshape(b, n, 3, self.heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        if queries is not None:
+            q, allowed = q[:, :, :queries], allowed[:queries]
         scores = q @ k.transpose(-1, -2) / math.sqrt(self.head_dim)
         scores = scores.masked_fill(~allowed, float("-inf"))  # + M
         weights = torch.softmax(scores.float(), dim=-1).to(v.dtype)
-        context = (self.dropout(weights) @ v).transpose(1, 2).reshape(b, n, d)
+        context = (self.dropout(weights) @ v).transpose(1, 2).reshape(b, q.shape[2], d)
         return self.out(context), weights
 
 
@@ -74,9 +78,11 @@ class Block(nn.Module):
                                           nn.Linear(config.ff_mult * d, d), nn.Dropout(config.dropout))
         self.dropout = nn.Dropout(config.dropout)
 
-    def forward(self, x: torch.Tensor, allowed: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        attended, weights = self.attention(self.norm1(x), allowed)
-        x = x + self.dropout(attended)
+    def forward(self, x: torch.Tensor, allowed: torch.Tensor,
+                queries: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """`queries`: compute the output at the first that many positions only."""
+        attended, weights = self.attention(self.norm1(x), allowed, queries)
+        x = (x if queries is None else x[:, :queries]) + self.dropout(attended)
         return x + self.feed_forward(self.norm2(x)), weights
 
 
@@ -113,8 +119,11 @@ class WindowTransformer(nn.Module):
         x = torch.cat([self.audio_in(audio_next) + self.audio_position,
                        self.motion_in(latents_now) + self.motion_position], 1)
         attention = []
-        for block in self.blocks:
-            x, weights = block(x, self.allowed)
+        for i, block in enumerate(self.blocks):
+            # Z^_{k+1} is read at the audio positions only, so the last layer computes no other
+            # output (an eighth less work), unless the attention maps are asked for whole.
+            last = i == len(self.blocks) - 1
+            x, weights = block(x, self.allowed, w if last and not return_attention else None)
             attention.append(weights)
         predicted = self.head(self.norm(x[:, :w]))  # read at the next window's (audio) positions
         return (predicted, attention) if return_attention else predicted
