@@ -17,7 +17,22 @@ SMALL_CORPUS = CorpusConfig(subjects=3, utterances=1, seconds=(1.5, 1.5), seed=1
 
 
 def test_every_kind_has_a_smoke_test_here():
-    assert set(KINDS) == {"media", "encoder", "accuracy", "render", "pipeline", "fit"}
+    assert set(KINDS) == {"media", "encoder", "accuracy", "render", "pipeline", "fit", "eval"}
+
+
+def test_eval_bench_times_the_whole_eval_and_batched_against_one_clip_at_a_time(tmp_path):
+    from vtfset.bench.eval import bench_eval, eval_text
+    from vtfset.trainer.synthetic import SyntheticConfig
+
+    corpus = SyntheticConfig(subjects=3, utterances=2, seconds=(1.5, 2.5), test_subjects=1, val_subjects=1)
+    result = bench_eval(tmp_path, corpus, repeats=1, device="cpu")
+    assert result["test_clips"] == 2 and result["train_clips"] == 2 and result["device"] == "cpu"
+    assert result["test_windows"] >= result["test_clips"] * 4  # clips of 1.5-2.5 s, windows of 12 frames
+    assert result["evaluate_s"] > result["reading_s"] > 0 and result["batched_speedup"] > 0
+    assert "one clip at a time" in eval_text(result) and "whole evaluate" in eval_text(result)
+    again = bench_eval(tmp_path, corpus, repeats=1, device="cpu")  # the inputs are kept, not made again
+    assert again["test_frames"] == result["test_frames"]
+    assert len(list(tmp_path.glob("eval-run-*/model.pt"))) == 1
 
 
 def test_pipeline_bench_reports_throughput_stages_and_memory(tmp_path, capsys):

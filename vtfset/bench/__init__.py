@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-KINDS = ("media", "encoder", "accuracy", "render", "pipeline", "fit")
+KINDS = ("media", "encoder", "accuracy", "render", "pipeline", "fit", "eval")
 
 
 def main(kind: str, as_json: bool, folder: Path, repeats: int, encoder: str = "standin",
@@ -19,7 +19,11 @@ def main(kind: str, as_json: bool, folder: Path, repeats: int, encoder: str = "s
 
     if kind != "render":  # the render bench works in a temporary folder of its own
         claim_folder(folder)
-    if kind == "fit":
+    if kind == "eval":
+        from .eval import bench_eval, eval_text
+
+        result, text = bench_eval(folder, repeats=repeats), eval_text
+    elif kind == "fit":
         from .fit import bench_fit, fit_text
 
         result, text = bench_fit(folder, corpus, repeats), fit_text

@@ -119,11 +119,13 @@ class WindowTransformer(nn.Module):
         x = torch.cat([self.audio_in(audio_next) + self.audio_position,
                        self.motion_in(latents_now) + self.motion_position], 1)
         attention = []
+        # Z^_{k+1} is read at the audio positions only, so in inference the last layer computes
+        # no other output (an eighth less work), unless the attention maps are asked for whole.
+        # Training keeps the whole layer: the same loss, but gradients that round otherwise would
+        # leave the recorded runs (docs/trainer.md) no longer reproducible bit for bit.
+        pruned = not self.training and not return_attention
         for i, block in enumerate(self.blocks):
-            # Z^_{k+1} is read at the audio positions only, so the last layer computes no other
-            # output (an eighth less work), unless the attention maps are asked for whole.
-            last = i == len(self.blocks) - 1
-            x, weights = block(x, self.allowed, w if last and not return_attention else None)
+            x, weights = block(x, self.allowed, w if pruned and i == len(self.blocks) - 1 else None)
             attention.append(weights)
         predicted = self.head(self.norm(x[:, :w]))  # read at the next window's (audio) positions
         return (predicted, attention) if return_attention else predicted
