@@ -130,7 +130,7 @@ def test_every_documented_command_is_one_the_cli_accepts(where, command, whole):
 def test_the_checker_catches_what_drifts():
     assert problems("vtfset run --pipline P --manifest M --workdir W") == ["vtfset run: no option --pipline"]
     assert problems("vtfset bench media|gpu") == ["vtfset bench: gpu not among " + str(
-        ["media", "encoder", "accuracy", "render", "pipeline", "fit"])]
+        ["media", "encoder", "accuracy", "render", "pipeline", "fit", "eval"])]
     assert problems("vtfset models frobnicate") != []
     assert problems("vtfset run --executor local|spark") != []
     assert problems("vtfset synth --out D --seconds 3") != []  # complete, and --seconds takes two
