@@ -72,6 +72,20 @@ def test_log_mel_is_aligned_to_frame_times_not_a_rounded_hop():
     assert np.allclose(log_mel_frames(audio[:rate], 40, config)[35:], np.log(config.log_floor))
 
 
+def test_log_mel_frames_interpolate_every_band_as_np_interp_does():
+    """The frames are the STFT grid's log-mel interpolated at the frame times, all bands at once:
+    the same values, bit for bit, as np.interp band by band (frames past the end read the floor)."""
+    from vtfset.trainer.features import log_mel
+
+    config = FeatureConfig()
+    audio = np.random.default_rng(3).normal(0, 0.1, int(config.sample_rate * 1.37)).astype(np.float32)
+    values, times = log_mel(audio, config)
+    frames = 45  # the audio ends at frame 41
+    expected = np.stack([np.interp(np.arange(frames) / config.fps, times, values[:, band],
+                                   right=np.log(config.log_floor)) for band in range(config.n_mels)], 1)
+    np.testing.assert_array_equal(log_mel_frames(audio, frames, config), expected.astype(np.float32))
+
+
 def test_mel_filterbank_covers_the_band_with_unit_area_filters():
     config = FeatureConfig()
     bank = mel_filterbank(config).numpy()

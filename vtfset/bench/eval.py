@@ -10,8 +10,8 @@ Figures, each the median of the repeats, all from the same run:
   the vertex metrics; the train split is read for the nearest-neighbour baseline): seconds and
   test clips/s;
 - the model's predictions of the test clips as eval makes them (up to EVAL_BATCH clips in one
-  autoregressive pass) and one clip at a time (as eval ran before it batched): clips/s, windows/s,
-  and the ratio of the two;
+  autoregressive pass) and one clip at a time (today's networks, run as eval ran before it
+  batched): clips/s, windows/s, and the ratio of the two;
 - reading the shards (both splits, to the trainer's clips with their log-mel features), a part
   of the whole.
 """
@@ -34,8 +34,7 @@ EPOCHS = 1  # per training phase: the bench times scoring, not learning
 def bench_eval(folder: Path, corpus: SyntheticConfig = EVAL_CORPUS, repeats: int = 3, config_name: str = "tiny",
                device: str | None = None) -> dict:
     """Measure; returns a JSON-able dict of the figures and what they were measured on."""
-    import numpy as np
-
+    from ..dataset.shards import read_index
     from ..trainer import checkpoint
     from ..trainer.data import load_clips
     from ..trainer.eval import EVAL_BATCH, evaluate
@@ -74,7 +73,7 @@ def bench_eval(folder: Path, corpus: SyntheticConfig = EVAL_CORPUS, repeats: int
             body()
             seconds[name].append(time.perf_counter() - t0)
     s = {name: statistics.median(values) for name, values in seconds.items()}
-    train_clips = len(load_clips(shards, "train", features))
+    train_clips = read_index(shards)["splits"]["train"]["samples"]
     return {
         "config": config_name, "device": str(dev), "repeats": repeats,
         "test_clips": len(test), "test_frames": int(sum(len(m) for m in mels)), "test_windows": windows,
@@ -86,7 +85,8 @@ def bench_eval(folder: Path, corpus: SyntheticConfig = EVAL_CORPUS, repeats: int
         "predictions_batched_windows_per_s": round(windows / s["batched"], 1),
         "predictions_one_at_a_time_s": round(s["one_at_a_time"], 3),
         "predictions_one_at_a_time_clips_per_s": round(len(test) / s["one_at_a_time"], 2),
-        "batched_speedup": round(float(np.median(np.array(seconds["one_at_a_time"]) / np.array(seconds["batched"]))), 2),
+        "batched_speedup": round(statistics.median(one / many for one, many in
+                                                   zip(seconds["one_at_a_time"], seconds["batched"])), 2),
     }
 
 
