@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -15,10 +17,9 @@ from vtfset.heads import (
     pixels_to_crop,
     project_orthographic,
 )
-from vtfset.heads.layout import JAW_ROTATION, N_EXPRESSION, N_JOINTS, N_POSE, N_POSE_FEATURES, N_SHAPE, Joint
+from vtfset.heads.layout import FLAME_PARENTS, JAW_ROTATION, N_EXPRESSION, N_JOINTS, N_POSE, N_POSE_FEATURES, N_SHAPE, Joint
 from vtfset.heads.lbs import rotation_matrices
 
-FLAME_PARENTS = (-1, 0, 1, 1, 1)
 N_VERTICES = 40
 # Vertex groups of the test head, each skinned to one joint alone.
 ROOT_ONLY = slice(0, 10)
@@ -229,3 +230,18 @@ def test_camera_maps_a_known_point_to_the_expected_pixel() -> None:
 def test_crop_corners_map_to_crop_edges() -> None:
     corners = np.array([[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0]])
     np.testing.assert_allclose(crop_to_pixels(corners, 224), [[0, 0], [224, 224], [112, 112]])
+
+
+@pytest.mark.parametrize("parents", [FLAME_PARENTS, (-1, 0, 0, 2, 1)], ids=["flame tree", "another tree"])
+@pytest.mark.parametrize("zero_shape", [False, True], ids=["shaped", "neutral"])
+def test_a_subset_of_the_vertices_is_posed_as_the_whole_mesh_poses_it(parents, zero_shape) -> None:
+    # Metrics pose a few hundred vertices of a mesh: through FLAME's two transforms (the rigid
+    # root's and the jaw's), or with another tree through the blended per-vertex transforms.
+    rng = np.random.default_rng(9)
+    head = dataclasses.replace(make_head(rng), parents=parents)
+    shape, exp, pose = random_parameters(rng, 5)
+    if zero_shape:
+        shape = np.zeros_like(shape)
+    picked = np.array([0, 12, 25, 31, 33, 39])
+    np.testing.assert_allclose(head.subset_poser(picked)(shape, exp, pose),
+                               reference_skinning(head, shape, exp, pose)[:, picked], atol=1e-12)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import multiprocessing
 from pathlib import Path
 
 import av
@@ -397,6 +398,28 @@ def test_animate_a_stereo_mp3_writes_a_playable_mp4_with_audio(run, tmp_path, mo
         rate = container.streams.audio[0].rate
     assert decoded == frames
     assert abs(samples / rate - seconds) < 0.1
+
+
+def test_eval_reads_the_training_split_in_a_second_process_to_the_same_report(run, samples, monkeypatch):
+    beside_it = evaluate(run, samples, split="test")
+    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])  # no fork: read here
+    here = evaluate(run, samples, split="test")
+    for report in (beside_it, here):
+        report["model"] = {k: v for k, v in report["model"].items() if k not in ("seconds", "realtime_factor",
+                                                                                "windows_per_s")}
+    assert beside_it == here
+
+
+def test_a_bad_training_clip_read_in_the_second_process_is_eval_s_one_line_error(run, samples):
+    bad = [dict(s, npz=dict(s["npz"])) for s in samples]
+    victim = next(s for s in bad if s["json"]["split"] == "train")
+    victim["npz"]["exp"] = victim["npz"]["exp"].copy()
+    victim["npz"]["exp"][3, 0] = np.nan
+    threads = torch.get_num_threads()
+    with pytest.raises(TrainerError, match=rf"^sample {victim['__key__']}: its motion has 1 non-finite value\(s\), "
+                                           "the first at frame 3"):
+        evaluate(run, bad, split="test")
+    assert torch.get_num_threads() == threads
 
 
 # ---- errors and config ----

@@ -28,6 +28,7 @@ class Joint(IntEnum):
 
 
 N_JOINTS = len(Joint)
+FLAME_PARENTS = (-1, 0, 1, 1, 1)  # root, neck (child of root), jaw and eyes (children of the neck)
 ROTATION_ENTRIES = 9
 # Pose correctives are driven by (R - I) of every joint but the root.
 N_POSE_FEATURES = ROTATION_ENTRIES * (N_JOINTS - 1)

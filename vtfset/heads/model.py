@@ -17,6 +17,7 @@ import numpy as np
 
 from vtfset.heads import lbs
 from vtfset.heads.layout import (
+    FLAME_PARENTS,
     GLOBAL_ROTATION,
     JAW_ROTATION,
     N_EXPRESSION,
@@ -208,7 +209,14 @@ class HeadModel:
         """A function (shape, exp, pose) -> N x len(indices) x 3 posing only those vertices, as
         `vertices` poses them (the joints still come from the whole shaped mesh, through the joint
         regressor folded into the blend basis once). Metrics that read a few hundred lip and brow
-        vertices then skip skinning the rest of the mesh."""
+        vertices then skip skinning the rest of the mesh.
+
+        With FLAME's tree (neck under the root, jaw and eyes under the neck) and its 6-value pose, the neck and eyes stay
+        at rest, so skinning has two transforms, not one blended 3 x 3 per vertex: the root's rigid
+        motion, which every joint but the jaw follows, and the jaw's (see vtfset.fit.rig). A vertex
+        is its rigid and its jaw weight's mix of the two: two N x 3 x 3 products instead of N x U
+        blended rotations (4x faster on the vertex metrics' 338 vertices). A zero shape, as the
+        metrics pose, skips the shape half of the blend basis."""
         idx = np.asarray(indices, dtype=np.int64)
         arrays = self._numpy_arrays
         k, v = arrays.blend_basis.shape[0], self.n_vertices
@@ -220,18 +228,38 @@ class HeadModel:
         sub_pose_basis = (None if arrays.pose_basis is None
                           else arrays.pose_basis.reshape(-1, v, 3)[:, idx].reshape(arrays.pose_basis.shape[0], -1))
         sub_weights = arrays.skinning_weights[idx]
+        flame_tree = tuple(self.parents) == FLAME_PARENTS
+        jaw_weight = sub_weights[:, Joint.JAW, None]
+        rigid_weight = sub_weights.sum(1, keepdims=True) - jaw_weight
 
         def pose_subset(shape: np.ndarray, exp: np.ndarray, pose: np.ndarray) -> np.ndarray:
             shape, exp, pose = (np.asarray(a, dtype=np.float64) for a in (shape, exp, pose))
             self._check_parameters(shape, exp, pose)
-            coefficients = np.concatenate([shape, exp], 1)
-            n = len(coefficients)
-            joints = rest_joints + (coefficients @ joint_basis).reshape(n, -1, 3)
-            shaped = sub_template + (coefficients @ sub_basis).reshape(n, len(idx), 3)
-            rotations, offsets, posed = lbs.blend_transforms(np, shaped, joints, _joint_rotvecs(np, pose), self.parents,
-                                                             sub_weights, sub_pose_basis)
-            # einsum: numpy's stacked 3 x 3 matmul over N x U vertices is about 3x slower.
-            return np.einsum("nvij,nvj->nvi", rotations, posed) + offsets
+            n = len(exp)
+            if shape.any():
+                coefficients, rows = np.concatenate([shape, exp], 1), slice(None)
+            else:
+                coefficients, rows = exp, slice(N_SHAPE, None)
+            joints = rest_joints + (coefficients @ joint_basis[rows]).reshape(n, -1, 3)
+            shaped = sub_template + (coefficients @ sub_basis[rows]).reshape(n, len(idx), 3)
+            rotvecs = _joint_rotvecs(np, pose)
+            if not flame_tree:
+                rotations, offsets, posed = lbs.blend_transforms(np, shaped, joints, rotvecs, self.parents,
+                                                                 sub_weights, sub_pose_basis)
+                return np.einsum("nvij,nvj->nvi", rotations, posed) + offsets
+            rotations = lbs.rotation_matrices(np, rotvecs)
+            if sub_pose_basis is not None:
+                features = (rotations[:, 1:] - np.eye(3)).reshape(n, -1)
+                shaped = shaped + (features @ sub_pose_basis).reshape(n, len(idx), 3)
+            root = rotations[:, Joint.ROOT]
+            jaw = root @ rotations[:, Joint.JAW]
+            root_joint, jaw_joint = joints[:, Joint.ROOT, :, None], joints[:, Joint.JAW, :, None]
+            # Offsets o = posed joint - G rest joint, as lbs.blend_transforms' (its posed jaw joint
+            # is root_joint + R (jaw_joint - root_joint), the neck being at rest).
+            root_offset = (root_joint - root @ root_joint)[..., 0]
+            jaw_offset = (root_joint + root @ (jaw_joint - root_joint) - jaw @ jaw_joint)[..., 0]
+            return (rigid_weight * (shaped @ root.transpose(0, 2, 1) + root_offset[:, None])
+                    + jaw_weight * (shaped @ jaw.transpose(0, 2, 1) + jaw_offset[:, None]))
 
         return pose_subset
 

@@ -9,10 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
-from vtfset.heads.layout import N_EXPRESSION, N_JOINTS, N_SHAPE, Joint
+from vtfset.heads.layout import FLAME_PARENTS, N_EXPRESSION, N_JOINTS, N_SHAPE, Joint
 from vtfset.heads.standin import EXPRESSION_NAMES, N_ALBEDO, STANDIN_ASSET, Part
 
-FLAME_PARENTS = (-1, 0, 1, 1, 1)  # root, neck (child of root), jaw and eyes (children of the neck)
 SHAPE_ASYMMETRIC_EVERY = 5  # one identity component in five is left asymmetric
 # The v1 head's expression ranges, before issue 17 raised them towards FLAME's (docs/models.md):
 # StandinConfig(**V1_EXPRESSION) regenerates the v1 head; the defaults are the shipped v2.

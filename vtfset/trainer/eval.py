@@ -14,6 +14,7 @@ the codebooks keep of it, a bound on what the transformer can reach through the 
 
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Iterable
 from pathlib import Path
@@ -22,6 +23,8 @@ import numpy as np
 import torch
 
 from vtfset.trainer import checkpoint
+from vtfset.trainer.background import beside
+from vtfset.trainer.config import TrainConfig
 from vtfset.trainer.data import GROUPS, Clip, Normaliser, load_clips
 from vtfset.trainer.features import audio_envelope, group_windows, log_mel_frames
 from vtfset.trainer.metrics import all_metrics, audio_jaw_correlation, diversity
@@ -76,18 +79,52 @@ class NearestNeighbour:
             if count:
                 keys.append(normaliser.mel(clip.mel[:count * window]).reshape(count, -1))
                 values.append(clip.motion[:count * window].reshape(count, window, -1))
-        self.keys = torch.from_numpy(np.concatenate(keys))
+        self.keys = np.concatenate(keys)  # numpy, not torch: built in a forked process and sent back
         self.values = np.concatenate(values)
         self.window, self.normaliser = window, normaliser
 
     def predict(self, mel_raw: np.ndarray) -> np.ndarray:
         n = len(mel_raw)
         query = torch.from_numpy(group_windows(self.normaliser.mel(mel_raw), self.window).reshape(-1, self.keys.shape[1]))
-        nearest = torch.cdist(query, self.keys).argmin(1).numpy()
+        nearest = torch.cdist(query, torch.from_numpy(self.keys)).argmin(1).numpy()
         return self.values[nearest].reshape(-1, self.values.shape[-1])[:n]
 
 
 EVAL_BATCH = 64  # clips predicted together: one autoregressive pass for all (memory grows with it)
+
+
+class Scorer:
+    """Every metric of a row of motion (one array per clip) against a split's real motion: the
+    coefficient metrics and, where the head's regions are known, the vertex metrics."""
+
+    def __init__(self, clips: list[Clip], config: TrainConfig, normaliser: Normaliser,
+                 pack: str | Path | None, regions: str | Path | None) -> None:
+        self.vertex_metrics, self.vertex_note = _vertex_setup(clips, pack, regions)  # its files checked first
+        self.real, self.mels = [c.motion for c in clips], [c.mel for c in clips]
+        self.envelopes = [audio_envelope(c.audio, c.frames, config.features) for c in clips]
+        self.fps = config.features.fps
+        self.scale = normaliser.motion_scale.astype(np.float64)  # the training set's group scales: one yardstick
+        self.references = (self.vertex_metrics.references(self.real, self.mels)  # posed once for all rows
+                           if self.vertex_metrics is not None else None)
+
+    def __call__(self, motion: list[np.ndarray]) -> dict:
+        row = all_metrics(motion, self.real, self.envelopes, self.fps, self.scale)
+        if self.vertex_metrics is not None:
+            row.update(self.vertex_metrics(motion, self.real, self.mels, self.references))
+        return row
+
+    def real_row(self) -> dict:
+        row = {"diversity": diversity(self.real, self.scale)}
+        row["audio_jaw_r"], row["audio_jaw_lag_s"] = audio_jaw_correlation(self.real, self.envelopes, self.fps)
+        if self.vertex_metrics is not None:
+            row["ba"] = self.vertex_metrics.real_beat_alignment(self.real, self.mels)
+        return row
+
+
+def nearest_neighbour_index(samples: str | Path | list[dict], config: TrainConfig,
+                            normaliser: Normaliser) -> NearestNeighbour:
+    """The nearest-neighbour baseline's index of the training split."""
+    return NearestNeighbour(load_clips(samples, "train", config.features), normaliser, config.window)
 
 
 def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], split: str = "test",
@@ -102,51 +139,35 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
     dev = pick_device(device)
     model = checkpoint.load_model(Path(run)).to(dev)
     config = model.config
-    samples = samples_or_shards if isinstance(samples_or_shards, (str, Path)) else list(samples_or_shards)
-    clips = load_clips(samples, split, config.features)
-    vertex_metrics, vertex_note = _vertex_setup(clips, pack, regions)  # its files checked before the work
-    real = [c.motion for c in clips]
-    envelopes = [audio_envelope(c.audio, c.frames, config.features) for c in clips]
-    fps = config.features.fps
-    report: dict = {"split": split, "clips": len(clips), "frames": int(sum(c.frames for c in clips)),
-                    "subjects": sorted({c.subject for c in clips}), "config": config.name}
-
     normaliser = model.normaliser
-    scale = normaliser.motion_scale.astype(np.float64)  # the training set's group scales: one yardstick for all
-    started = time.perf_counter()
-    predicted = []
-    for a in range(0, len(clips), EVAL_BATCH):
-        batch = clips[a:a + EVAL_BATCH]
-        predicted += [normaliser.unmotion(p) for p in model.predict_many([normaliser.mel(c.mel) for c in batch])]
-    seconds = time.perf_counter() - started
-    windows = sum(-(-c.frames // config.window) for c in clips)
-    report["model"] = all_metrics(predicted, real, envelopes, fps, scale)
-    report["model"]["seconds"] = seconds
-    report["model"]["realtime_factor"] = report["frames"] / fps / max(seconds, 1e-9)
-    report["model"]["windows_per_s"] = windows / max(seconds, 1e-9)
-    report["device"] = str(dev)
-    if baselines:
-        mean = [np.broadcast_to(normaliser.motion_mean, c.motion.shape).copy() for c in clips]
-        report["mean_motion"] = all_metrics(mean, real, envelopes, fps, scale)
-        train = load_clips(samples, "train", config.features)
-        retrieval = NearestNeighbour(train, normaliser, config.window)
-        retrieved = [retrieval.predict(c.mel) for c in clips]
-        report["nearest_neighbour"] = all_metrics(retrieved, real, envelopes, fps, scale)
-    reconstructed = [r for a in range(0, len(clips), EVAL_BATCH)  # batched as the predictions, to bound memory
-                     for r in reconstruct_clips(model, [c.motion for c in clips[a:a + EVAL_BATCH]])]
-    report["vqvae_reconstruction"] = all_metrics(reconstructed, real, envelopes, fps, scale)
-    report["real"] = {"diversity": diversity(real, scale)}
-    report["real"]["audio_jaw_r"], report["real"]["audio_jaw_lag_s"] = audio_jaw_correlation(real, envelopes, fps)
-    rows = {"model": predicted, "mean_motion": mean if baselines else None,
-            "nearest_neighbour": retrieved if baselines else None, "vqvae_reconstruction": reconstructed}
-    if vertex_metrics is not None:
-        mels = [c.mel for c in clips]
-        references = vertex_metrics.references(real, mels)  # posed once, compared with every row
-        for name, motion in rows.items():
-            if motion is not None:
-                report[name].update(vertex_metrics(motion, real, mels, references))
-        report["real"]["ba"] = vertex_metrics.real_beat_alignment(real, mels)
-    report["vertex_metrics"] = vertex_note
+    samples = samples_or_shards if isinstance(samples_or_shards, (str, Path)) else list(samples_or_shards)
+    # The training split, which only the nearest-neighbour baseline reads, is read in a second
+    # process while this one scores the model (docs/trainer.md, "Speed").
+    with (beside(nearest_neighbour_index, samples, config, normaliser) if baselines
+          else contextlib.nullcontext()) as nearest_neighbour:
+        clips = load_clips(samples, split, config.features)
+        score = Scorer(clips, config, normaliser, pack, regions)
+        report: dict = {"split": split, "clips": len(clips), "frames": int(sum(c.frames for c in clips)),
+                        "subjects": sorted({c.subject for c in clips}), "config": config.name,
+                        "device": str(dev), "vertex_metrics": score.vertex_note}
+        started = time.perf_counter()
+        predicted = []
+        for a in range(0, len(clips), EVAL_BATCH):
+            predicted += [normaliser.unmotion(p) for p in
+                          model.predict_many([normaliser.mel(m) for m in score.mels[a:a + EVAL_BATCH]])]
+        seconds = time.perf_counter() - started
+        windows = sum(-(-c.frames // config.window) for c in clips)
+        report["model"] = score(predicted)
+        report["model"]["seconds"] = seconds
+        report["model"]["realtime_factor"] = report["frames"] / config.features.fps / max(seconds, 1e-9)
+        report["model"]["windows_per_s"] = windows / max(seconds, 1e-9)
+        report["vqvae_reconstruction"] = score([r for a in range(0, len(clips), EVAL_BATCH)  # batched, to bound memory
+                                                for r in reconstruct_clips(model, score.real[a:a + EVAL_BATCH])])
+        report["real"] = score.real_row()
+        if baselines:
+            report["mean_motion"] = score([np.broadcast_to(normaliser.motion_mean, r.shape).copy() for r in score.real])
+            retrieval = nearest_neighbour()  # last of all, to give its process the most time
+            report["nearest_neighbour"] = score([retrieval.predict(m) for m in score.mels])
     return report
 
 
