@@ -233,8 +233,9 @@ def test_crop_corners_map_to_crop_edges() -> None:
 
 
 @pytest.mark.parametrize("parents", [FLAME_PARENTS, (-1, 0, 0, 2, 1)], ids=["flame tree", "another tree"])
-@pytest.mark.parametrize("zero_shape", [False, True], ids=["shaped", "neutral"])
-def test_a_subset_of_the_vertices_is_posed_as_the_whole_mesh_poses_it(parents, zero_shape) -> None:
+@pytest.mark.parametrize(("zero_shape", "still_head"), [(False, False), (True, False), (True, True)],
+                         ids=["shaped", "neutral", "neutral, no head rotation"])
+def test_a_subset_of_the_vertices_is_posed_as_the_whole_mesh_poses_it(parents, zero_shape, still_head) -> None:
     # Metrics pose a few hundred vertices of a mesh: through FLAME's two transforms (the rigid
     # root's and the jaw's), or with another tree through the blended per-vertex transforms.
     rng = np.random.default_rng(9)
@@ -242,6 +243,8 @@ def test_a_subset_of_the_vertices_is_posed_as_the_whole_mesh_poses_it(parents, z
     shape, exp, pose = random_parameters(rng, 5)
     if zero_shape:
         shape = np.zeros_like(shape)
+    if still_head:  # as the vertex metrics pose: the jaw alone turns
+        pose[:, :3] = 0
     picked = np.array([0, 12, 25, 31, 33, 39])
     np.testing.assert_allclose(head.subset_poser(picked)(shape, exp, pose),
                                reference_skinning(head, shape, exp, pose)[:, picked], atol=1e-12)

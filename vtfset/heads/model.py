@@ -258,8 +258,11 @@ class HeadModel:
             # is root_joint + R (jaw_joint - root_joint), the neck being at rest).
             root_offset = (root_joint - root @ root_joint)[..., 0]
             jaw_offset = (root_joint + root @ (jaw_joint - root_joint) - jaw @ jaw_joint)[..., 0]
-            return (rigid_weight * (shaped @ root.transpose(0, 2, 1) + root_offset[:, None])
-                    + jaw_weight * (shaped @ jaw.transpose(0, 2, 1) + jaw_offset[:, None]))
+            # No head rotation in any frame (the metrics pose none): the root's transform is exactly
+            # the identity, so the rigid part is the vertices themselves, to the bit.
+            rigid = (shaped @ root.transpose(0, 2, 1) + root_offset[:, None] if pose[:, GLOBAL_ROTATION].any()
+                     else shaped)
+            return rigid_weight * rigid + jaw_weight * (shaped @ jaw.transpose(0, 2, 1) + jaw_offset[:, None])
 
         return pose_subset
 
