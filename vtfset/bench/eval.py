@@ -12,8 +12,9 @@ Figures, each the median of the repeats, all from the same run:
 - the model's predictions of the test clips as eval makes them (up to EVAL_BATCH clips in one
   autoregressive pass) and one clip at a time (today's networks, run as eval ran before it
   batched): clips/s, windows/s, and the ratio of the two;
-- reading the shards (both splits, to the trainer's clips with their log-mel features), a part
-  of the whole.
+- reading the shards (both splits one after the other, to the trainer's clips with their log-mel
+  features). In the whole `evaluate` the train split is read in a second process beside the rest,
+  so the two add up to more than the whole on a machine with a core to spare.
 """
 
 from __future__ import annotations
@@ -116,7 +117,7 @@ def eval_text(result: dict) -> str:
             f"({result['test_frames']} frames, {result['test_windows']} windows), {result['train_clips']} train clips "
             f"for the nearest-neighbour baseline\n"
             f"  whole evaluate: {result['evaluate_s']} s ({result['evaluate_clips_per_s']} clips/s); reading both "
-            f"splits, a part of it: {result['reading_s']} s\n"
+            f"splits one after the other: {result['reading_s']} s\n"
             f"  predictions, {result['eval_batch']} clips per pass: {result['predictions_batched_s']} s "
             f"({result['predictions_batched_clips_per_s']} clips/s, {result['predictions_batched_windows_per_s']} "
             f"windows/s)\n"
