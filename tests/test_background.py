@@ -2,24 +2,38 @@
 
 from __future__ import annotations
 
-import multiprocessing
 import os
+import sys
 import time
 
 import numpy as np
 import pytest
 import torch
+from threadpoolctl import threadpool_info
 
 from vtfset.trainer.background import beside
 from vtfset.trainer.errors import TrainerError
 
 
-def pid_and_sum(values: np.ndarray) -> tuple[int, float]:
-    return os.getpid(), float(torch.as_tensor(values).sum())  # a torch operation in the child
+def pid_threads_and_sum(values: np.ndarray) -> tuple[int, int, float]:
+    return os.getpid(), torch.get_num_threads(), float(torch.as_tensor(values).sum())  # torch in the child
 
 
 def refuse(key: str) -> None:
     raise TrainerError(f"sample {key}: its motion has 1 non-finite value(s), the first at frame 3")
+
+
+class TwoPartError(Exception):
+    def __init__(self, path: str, why: str):
+        super().__init__(f"{path}: {why}")
+
+
+def refuse_in_two_parts() -> None:
+    raise TwoPartError("a.tar", "truncated")  # pickles, but its __init__ cannot be called with its args
+
+
+def die() -> None:
+    os._exit(5)
 
 
 def write_later(path: str) -> None:
@@ -28,13 +42,18 @@ def write_later(path: str) -> None:
         f.write("done")
 
 
-def test_the_result_comes_from_a_second_process_and_the_threads_come_back():
+def blas_threads() -> list[int]:
+    return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+
+def test_the_result_comes_from_a_second_process_which_gets_a_core_of_its_own():
     torch.ones(256, 256) @ torch.ones(256, 256)  # the parent's thread pool has run before the fork
-    threads = torch.get_num_threads()
-    with beside(pid_and_sum, np.arange(10.0)) as result:
-        pid, total = result()
-    assert total == 45.0 and pid != os.getpid()
-    assert torch.get_num_threads() == threads
+    threads, blas = torch.get_num_threads(), blas_threads()
+    with beside(pid_threads_and_sum, np.arange(10.0)) as result:
+        assert torch.get_num_threads() == max(1, threads - 1)
+        pid, child_threads, total = result()
+    assert total == 45.0 and pid != os.getpid() and child_threads == 1
+    assert torch.get_num_threads() == threads and blas_threads() == blas
 
 
 def test_the_childs_exception_is_raised_here_with_its_type_and_message():
@@ -43,16 +62,30 @@ def test_the_childs_exception_is_raised_here_with_its_type_and_message():
             result()
 
 
+def test_an_exception_that_does_not_survive_pickling_still_says_what_it_was():
+    with beside(refuse_in_two_parts) as result:
+        with pytest.raises(RuntimeError, match=r"refuse_in_two_parts: TwoPartError: a.tar: truncated"):
+            result()
+
+
+def test_a_child_that_dies_is_an_error_with_its_exit_code():
+    with beside(die) as result:
+        with pytest.raises(RuntimeError, match=r"die ended without a result \(exit code 5\)"):
+            result()
+
+
 def test_leaving_before_the_result_stops_the_child(tmp_path):
     marker = tmp_path / "written"
+    threads = torch.get_num_threads()
     with pytest.raises(RuntimeError, match="the caller's own error"):
         with beside(write_later, str(marker)):
             raise RuntimeError("the caller's own error")
+    assert torch.get_num_threads() == threads
     time.sleep(3)
     assert not marker.exists()
 
 
-def test_without_fork_the_call_runs_when_asked(monkeypatch):
-    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])
-    with beside(pid_and_sum, np.arange(4.0)) as result:
-        assert result() == (os.getpid(), 6.0)
+def test_off_linux_the_call_runs_here_when_asked(monkeypatch):
+    monkeypatch.setattr(sys, "platform", "darwin")
+    with beside(pid_threads_and_sum, np.arange(4.0)) as result:
+        assert result() == (os.getpid(), torch.get_num_threads(), 6.0)

@@ -6,7 +6,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import multiprocessing
+import sys
 from pathlib import Path
 
 import av
@@ -402,12 +402,19 @@ def test_animate_a_stereo_mp3_writes_a_playable_mp4_with_audio(run, tmp_path, mo
 
 def test_eval_reads_the_training_split_in_a_second_process_to_the_same_report(run, samples, monkeypatch):
     beside_it = evaluate(run, samples, split="test")
-    monkeypatch.setattr(multiprocessing, "get_all_start_methods", lambda: ["spawn"])  # no fork: read here
+    monkeypatch.setattr(sys, "platform", "darwin")  # no fork: the split is read in this process
     here = evaluate(run, samples, split="test")
-    for report in (beside_it, here):
-        report["model"] = {k: v for k, v in report["model"].items() if k not in ("seconds", "realtime_factor",
-                                                                                "windows_per_s")}
-    assert beside_it == here
+    timings = ("seconds", "realtime_factor", "windows_per_s")
+    assert beside_it.keys() == here.keys()
+    for name, row in here.items():
+        if not isinstance(row, dict):
+            assert beside_it[name] == row, name
+            continue
+        assert {k for k in beside_it[name] if k not in timings} == {k for k in row if k not in timings}, name
+        for key, value in row.items():  # the threads differ: matrix products may round differently
+            if key not in timings:
+                assert beside_it[name][key] == (value if value is None else pytest.approx(value, rel=1e-5, abs=1e-9)), \
+                    (name, key)
 
 
 def test_a_bad_training_clip_read_in_the_second_process_is_eval_s_one_line_error(run, samples):

@@ -10,11 +10,14 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import pickle
+import signal
+import sys
 from collections.abc import Callable, Iterator
 from typing import TypeVar
 
 import torch
-from threadpoolctl import threadpool_limits
+from threadpoolctl import threadpool_info, threadpool_limits
 
 T = TypeVar("T")
 
@@ -22,25 +25,30 @@ T = TypeVar("T")
 @contextlib.contextmanager
 def beside(function: Callable[..., T], *args) -> Iterator[Callable[[], T]]:
     """Start function(*args) in a second process; gives a function that waits for its result and
-    returns it, or raises the exception it raised. Where processes cannot fork, or in a daemon
-    process (a pool's worker, which may not start one), the call runs when its result is asked for.
+    returns it, or raises the exception it raised (as a RuntimeError naming its type when it does
+    not survive pickling). Off Linux, or in a daemon process (a pool's worker, which may not start
+    one), the call runs in this process when its result is asked for.
 
-    While the child runs, this process leaves it one core: torch and the BLAS run one thread
-    fewer (at least one), the child one thread. On 2 cores two threads each on both sides fought
-    over the cores, and the parent's predictions took twice as long.
+    While the block runs, this process leaves the child one core: torch and the BLAS run one
+    thread fewer than they had (at least one), the child one thread. On 2 cores, two threads each
+    on both sides fought over the cores, and the parent's predictions took twice as long.
 
     Forked, not spawned (a spawned child would first import torch, the time it is meant to save)
     and not through a process pool, which would pickle the arguments (in-memory samples) to send
-    them. The child sets its thread pools to one thread before any work, as torch's DataLoader
-    workers do: the parent's OpenMP threads are not in the fork. Leaving the block before the
-    result was asked for (an error) stops the child."""
-    if "fork" not in multiprocessing.get_all_start_methods() or multiprocessing.current_process().daemon:
+    them. Fork only on Linux: macOS's system libraries are not safe across a fork. The child sets
+    its thread pools to one thread before any work, as torch's DataLoader workers do (the parent's
+    OpenMP threads are not in the fork), and must not use CUDA, which cannot be re-initialised in
+    a forked process. Leaving the block before the result arrived (an error, an interrupt) kills
+    the child; an interrupt is the parent's to handle, so the child ignores SIGINT."""
+    if not sys.platform.startswith("linux") or multiprocessing.current_process().daemon:
         yield lambda: function(*args)
         return
+    name = getattr(function, "__qualname__", repr(function))
     context = multiprocessing.get_context("fork")
     receive, send = context.Pipe(duplex=False)
 
     def child() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
         torch.set_num_threads(1)
         threadpool_limits(1)
         try:
@@ -48,34 +56,40 @@ def beside(function: Callable[..., T], *args) -> Iterator[Callable[[], T]]:
         except Exception as e:  # noqa: BLE001 - every failure goes back to the parent, to be raised there
             outcome = (False, e)
         try:
-            send.send(outcome)
-        except Exception as e:  # noqa: BLE001 - a result or an exception that does not pickle
-            send.send((False, RuntimeError(f"{function.__name__}: its outcome could not be sent back ({e})")))
+            message = pickle.dumps(outcome)
+            pickle.loads(message)  # an exception whose __init__ takes other arguments fails only here
+        except Exception as e:  # noqa: BLE001 - a result or an exception that does not survive pickling
+            what = f"{type(outcome[1]).__name__}: {outcome[1]}" if not outcome[0] else "its result"
+            message = pickle.dumps((False, RuntimeError(f"{name}: {what} (could not be sent back: {e})")))
+        send.send_bytes(message)
 
     threads = torch.get_num_threads()
-    process = context.Process(target=child, daemon=True)
-    process.start()
-    send.close()
-    with threadpool_limits(max(1, threads - 1), user_api="blas"):
-        torch.set_num_threads(max(1, threads - 1))
+    blas = max((lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"), default=1)
+    process = None
+    try:
+        process = context.Process(target=child, daemon=True)
+        process.start()
+        send.close()
+        with threadpool_limits(max(1, blas - 1), user_api="blas"):
+            torch.set_num_threads(max(1, threads - 1))
 
-        def result() -> T:
-            try:
-                ok, value = receive.recv()
-            except EOFError:
-                raise RuntimeError(f"the process running {function.__name__} ended without a result "
-                                   f"(exit code {process.exitcode})") from None
-            finally:
+            def result() -> T:
+                try:
+                    ok, value = pickle.loads(receive.recv_bytes())
+                except EOFError:
+                    process.join()
+                    raise RuntimeError(f"the process running {name} ended without a result "
+                                       f"(exit code {process.exitcode})") from None
                 process.join()
-            if not ok:
-                raise value
-            return value
+                if not ok:
+                    raise value
+                return value
 
-        try:
             yield result
-        finally:
-            torch.set_num_threads(threads)
-            if process.is_alive():
-                process.kill()
-                process.join()
-            receive.close()
+    finally:
+        torch.set_num_threads(threads)
+        if process is not None and process.is_alive():
+            process.kill()
+            process.join()
+        receive.close()
+        send.close()
