@@ -51,7 +51,9 @@ def test_the_result_comes_from_a_second_process_which_gets_a_core_of_its_own():
     threads, blas = torch.get_num_threads(), blas_threads()
     with beside(pid_threads_and_sum, np.arange(10.0)) as result:
         assert torch.get_num_threads() == max(1, threads - 1)
+        assert blas_threads() == [max(1, n - 1) for n in blas]
         pid, child_threads, total = result()
+        assert torch.get_num_threads() == threads and blas_threads() == blas  # the child is done
     assert total == 45.0 and pid != os.getpid() and child_threads == 1
     assert torch.get_num_threads() == threads and blas_threads() == blas
 

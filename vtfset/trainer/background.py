@@ -29,8 +29,8 @@ def beside(function: Callable[..., T], *args) -> Iterator[Callable[[], T]]:
     not survive pickling). Off Linux, or in a daemon process (a pool's worker, which may not start
     one), the call runs in this process when its result is asked for.
 
-    While the block runs, this process leaves the child one core: torch and the BLAS run one
-    thread fewer than they had (at least one), the child one thread. On 2 cores, two threads each
+    Until the child has given its result, this process leaves it one core: torch and the BLAS
+    run one thread fewer than they had (at least one), the child one thread. On 2 cores, two threads each
     on both sides fought over the cores, and the parent's predictions took twice as long.
 
     Forked, not spawned (a spawned child would first import torch, the time it is meant to save)
@@ -64,23 +64,26 @@ def beside(function: Callable[..., T], *args) -> Iterator[Callable[[], T]]:
         send.send_bytes(message)
 
     threads = torch.get_num_threads()
-    blas = max((lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"), default=1)
+    fewer = {lib["prefix"]: max(1, lib["num_threads"] - 1) for lib in threadpool_info() if lib["user_api"] == "blas"}
     process = None
     try:
         process = context.Process(target=child, daemon=True)
         process.start()
         send.close()
-        with threadpool_limits(max(1, blas - 1), user_api="blas"):
+        with threadpool_limits(fewer) as limits:
             torch.set_num_threads(max(1, threads - 1))
 
             def result() -> T:
                 try:
                     ok, value = pickle.loads(receive.recv_bytes())
                 except EOFError:
-                    process.join()
+                    ok, value = None, None
+                process.join()  # it has sent its outcome, or ended without one
+                limits.restore_original_limits()  # its core is free again
+                torch.set_num_threads(threads)
+                if ok is None:
                     raise RuntimeError(f"the process running {name} ended without a result "
-                                       f"(exit code {process.exitcode})") from None
-                process.join()
+                                       f"(exit code {process.exitcode})")
                 if not ok:
                     raise value
                 return value
