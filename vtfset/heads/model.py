@@ -215,7 +215,7 @@ class HeadModel:
         at rest, so skinning has two transforms, not one blended 3 x 3 per vertex: the root's rigid
         motion, which every joint but the jaw follows, and the jaw's (see vtfset.fit.rig). A vertex
         is its rigid and its jaw weight's mix of the two: two N x 3 x 3 products instead of N x U
-        blended rotations (4x faster on the vertex metrics' 338 vertices). A zero shape, as the
+        blended rotations (2-3x faster on the vertex metrics' 338 vertices). A zero shape, as the
         metrics pose, skips the shape half of the blend basis."""
         idx = np.asarray(indices, dtype=np.int64)
         arrays = self._numpy_arrays
