@@ -17,7 +17,8 @@ from vtfset.heads import (
     pixels_to_crop,
     project_orthographic,
 )
-from vtfset.heads.layout import FLAME_PARENTS, JAW_ROTATION, N_EXPRESSION, N_JOINTS, N_POSE, N_POSE_FEATURES, N_SHAPE, Joint
+from vtfset.heads.layout import (FLAME_PARENTS, JAW_ROTATION, N_EXPRESSION, N_JOINTS, N_POSE, N_POSE_FEATURES, N_SHAPE,
+                                  Joint)
 from vtfset.heads.lbs import rotation_matrices
 
 N_VERTICES = 40

@@ -213,10 +213,10 @@ class HeadModel:
 
         With FLAME's tree (neck under the root, jaw and eyes under the neck) and its 6-value pose,
         the neck and eyes stay at rest, so skinning has two transforms, not one blended 3 x 3 per
-        vertex: the root's rigid motion, which every joint but the jaw follows, and the jaw's (see vtfset.fit.rig). A vertex
-        is its rigid and its jaw weight's mix of the two: two N x 3 x 3 products instead of N x U
-        blended rotations (2-3x faster on the vertex metrics' 338 vertices). A zero shape, as the
-        metrics pose, skips the shape half of the blend basis."""
+        vertex: the root's rigid motion, which every joint but the jaw follows, and the jaw's (see
+        vtfset.fit.rig). A vertex is its rigid and its jaw weight's mix of the two: two N x 3 x 3
+        products instead of N x U blended rotations (2-3x faster on the vertex metrics' 338
+        vertices). A zero shape, as the metrics pose, skips the shape half of the blend basis."""
         idx = np.asarray(indices, dtype=np.int64)
         arrays = self._numpy_arrays
         k, v = arrays.blend_basis.shape[0], self.n_vertices

@@ -1,9 +1,9 @@
 """One call run in a second process while this one goes on: `vtfset eval` reads the training
 split for its nearest-neighbour baseline beside the model's predictions.
 
-    with beside(read_index, "shards/") as index:
+    with beside(load_clips, "shards/", "train", features) as train_clips:
         ...                      # this process's own work
-        nearest = index()        # waits for the child's result, or raises its exception
+        clips = train_clips()    # waits for the child's result, or raises its exception
 """
 
 from __future__ import annotations
@@ -30,8 +30,9 @@ def beside(function: Callable[..., T], *args) -> Iterator[Callable[[], T]]:
     one), the call runs in this process when its result is asked for.
 
     Until the child has given its result, this process leaves it one core: torch and the BLAS
-    run one thread fewer than they had (at least one), the child one thread. On 2 cores, two threads each
-    on both sides fought over the cores, and the parent's predictions took twice as long.
+    run one thread fewer than they had (at least one), the child one thread. On 2 cores, two
+    threads each on both sides fought over the cores, and the parent's predictions took twice as
+    long.
 
     Forked, not spawned (a spawned child would first import torch, the time it is meant to save)
     and not through a process pool, which would pickle the arguments (in-memory samples) to send
@@ -57,7 +58,8 @@ def beside(function: Callable[..., T], *args) -> Iterator[Callable[[], T]]:
             outcome = (False, e)
         try:
             message = pickle.dumps(outcome)
-            pickle.loads(message)  # an exception whose __init__ takes other arguments fails only here
+            if not outcome[0]:  # an exception whose __init__ takes other arguments fails only in loads
+                pickle.loads(message)
         except Exception as e:  # noqa: BLE001 - a result or an exception that does not survive pickling
             what = f"{type(outcome[1]).__name__}: {outcome[1]}" if not outcome[0] else "its result"
             message = pickle.dumps((False, RuntimeError(f"{name}: {what} (could not be sent back: {e})")))
