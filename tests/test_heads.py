@@ -64,7 +64,7 @@ def reference_skinning(head: HeadModel, shape: np.ndarray, exp: np.ndarray, pose
         rotvecs[Joint.ROOT], rotvecs[Joint.JAW] = p[:3], p[3:]
         rotations = Rotation.from_rotvec(rotvecs).as_matrix()
         features = np.concatenate([(r - np.eye(3)).ravel() for r in rotations[1:]])
-        posed = shaped + head.pose_correctives @ features
+        posed = shaped + head.pose_correctives @ features if head.pose_correctives is not None else shaped
         world = []
         for j, parent in enumerate(head.parents):
             local = np.eye(4)
@@ -236,11 +236,14 @@ def test_crop_corners_map_to_crop_edges() -> None:
 @pytest.mark.parametrize("parents", [FLAME_PARENTS, (-1, 0, 0, 2, 1)], ids=["flame tree", "another tree"])
 @pytest.mark.parametrize(("zero_shape", "still_head"), [(False, False), (True, False), (True, True)],
                          ids=["shaped", "neutral", "neutral, no head rotation"])
-def test_a_subset_of_the_vertices_is_posed_as_the_whole_mesh_poses_it(parents, zero_shape, still_head) -> None:
+@pytest.mark.parametrize("correctives", [True, False], ids=["pose correctives", "none (the stand-in)"])
+def test_a_subset_of_the_vertices_is_posed_as_the_whole_mesh_poses_it(parents, zero_shape, still_head,
+                                                                       correctives) -> None:
     # Metrics pose a few hundred vertices of a mesh: through FLAME's two transforms (the rigid
-    # root's and the jaw's), or with another tree through the blended per-vertex transforms.
+    # root's and the jaw's), or with another tree through the blended per-vertex transforms. The
+    # picked vertices include some the jaw does not move and some it moves in part.
     rng = np.random.default_rng(9)
-    head = dataclasses.replace(make_head(rng), parents=parents)
+    head = dataclasses.replace(make_head(rng, correctives=correctives), parents=parents)
     shape, exp, pose = random_parameters(rng, 5)
     if zero_shape:
         shape = np.zeros_like(shape)

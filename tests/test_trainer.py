@@ -87,6 +87,30 @@ def test_log_mel_frames_interpolate_every_band_as_np_interp_does():
     np.testing.assert_array_equal(log_mel_frames(audio, frames, config), expected.astype(np.float32))
 
 
+def test_audio_envelope_is_the_rms_over_each_frames_span():
+    """Per frame the RMS of the samples in [t - 0.5/fps, t + 0.5/fps), the spans cut by rounding;
+    frames past the end of the audio read 0, and a frame whose span is cut short by the end uses
+    what is left. Checked against the span-by-span mean of the squares (to the last bit or two)."""
+    from vtfset.trainer.features import audio_envelope
+
+    config = FeatureConfig()
+    rng = np.random.default_rng(5)
+    audio = (rng.normal(0, 0.1, 16000 + 250) * np.linspace(0, 2, 16250)).astype(np.float32)
+    audio[4000:6000] = 0  # silence: its frames read exactly 0
+    frames = 34  # the audio ends inside frame 30's span
+    expected = np.zeros(frames)
+    for i in range(frames):
+        a = max(0, round((i / config.fps - 0.5 / config.fps) * config.sample_rate))
+        b = min(len(audio), round((i / config.fps + 0.5 / config.fps) * config.sample_rate))
+        if b > a:
+            expected[i] = np.sqrt(np.mean(audio[a:b].astype(np.float64) ** 2))
+    envelope = audio_envelope(audio, frames, config)
+    np.testing.assert_allclose(envelope, expected, rtol=1e-15, atol=0)
+    assert envelope[31:].tolist() == [0.0] * 3 and envelope[30] > 0
+    assert envelope[8:10].tolist() == [0.0, 0.0]  # 0.267-0.333 s lies in the silence
+    assert audio_envelope(np.zeros(0, np.float32), 4, config).tolist() == [0.0] * 4
+
+
 def test_mel_filterbank_covers_the_band_with_unit_area_filters():
     config = FeatureConfig()
     bank = mel_filterbank(config).numpy()

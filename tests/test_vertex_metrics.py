@@ -11,6 +11,12 @@ import pytest
 from vtfset.trainer import vertex_metrics as vm
 
 
+def test_lengths_are_numpys_norms_to_the_bit():
+    xyz = np.random.default_rng(2).normal(0, 5, (7, 11, 3))
+    np.testing.assert_array_equal(vm.lengths(xyz), np.linalg.norm(xyz, axis=-1))
+    assert vm.lengths(np.array([3.0, 4.0, 12.0])) == 13.0
+
+
 def test_lip_vertex_error_is_the_largest_lip_distance_per_frame():
     real = np.zeros((2, 4, 3))
     predicted = real.copy()

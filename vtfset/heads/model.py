@@ -231,6 +231,7 @@ class HeadModel:
         flame_tree = tuple(self.parents) == FLAME_PARENTS
         jaw_weight = sub_weights[:, Joint.JAW, None]
         rigid_weight = sub_weights.sum(1, keepdims=True) - jaw_weight
+        jawed = np.flatnonzero(jaw_weight[:, 0])
 
         def pose_subset(shape: np.ndarray, exp: np.ndarray, pose: np.ndarray) -> np.ndarray:
             shape, exp, pose = (np.asarray(a, dtype=np.float64) for a in (shape, exp, pose))
@@ -247,12 +248,14 @@ class HeadModel:
                 rotations, offsets, posed = lbs.blend_transforms(np, shaped, joints, rotvecs, self.parents,
                                                                  sub_weights, sub_pose_basis)
                 return np.einsum("nvij,nvj->nvi", rotations, posed) + offsets
-            rotations = lbs.rotation_matrices(np, rotvecs)
-            if sub_pose_basis is not None:
+            if sub_pose_basis is not None:  # the correctives read every joint but the root
+                rotations = lbs.rotation_matrices(np, rotvecs)
                 features = (rotations[:, 1:] - np.eye(3)).reshape(n, -1)
                 shaped = shaped + (features @ sub_pose_basis).reshape(n, len(idx), 3)
-            root = rotations[:, Joint.ROOT]
-            jaw = root @ rotations[:, Joint.JAW]
+                root, jaw_local = rotations[:, Joint.ROOT], rotations[:, Joint.JAW]
+            else:  # the two joints that move, each rotation the same as among all five
+                root, jaw_local = lbs.rotation_matrices(np, rotvecs[:, [Joint.ROOT, Joint.JAW]]).transpose(1, 0, 2, 3)
+            jaw = root @ jaw_local
             root_joint, jaw_joint = joints[:, Joint.ROOT, :, None], joints[:, Joint.JAW, :, None]
             # Offsets o = posed joint - G rest joint, as lbs.blend_transforms' (its posed jaw joint
             # is root_joint + R (jaw_joint - root_joint), the neck being at rest).
@@ -262,7 +265,11 @@ class HeadModel:
             # the identity, so the rigid part is the vertices themselves, to the bit.
             rigid = (shaped @ root.transpose(0, 2, 1) + root_offset[:, None] if pose[:, GLOBAL_ROTATION].any()
                      else shaped)
-            return rigid_weight * rigid + jaw_weight * (shaped @ jaw.transpose(0, 2, 1) + jaw_offset[:, None])
+            # Only the vertices the jaw moves get its transform: the others' share of it is zero,
+            # and adding it would add exactly 0.
+            out = rigid_weight * rigid
+            out[:, jawed] += jaw_weight[jawed] * (shaped[:, jawed] @ jaw.transpose(0, 2, 1) + jaw_offset[:, None])
+            return out
 
         return pose_subset
 

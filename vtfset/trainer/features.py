@@ -80,11 +80,16 @@ def group_windows(per_frame: np.ndarray, window: int, pad_value: float | None = 
 def audio_envelope(audio: np.ndarray, n_frames: int, config: FeatureConfig = FeatureConfig()) -> np.ndarray:
     """N: the RMS level of the audio over each frame's span [t_i - 0.5/fps, t_i + 0.5/fps)."""
     audio = np.asarray(audio, dtype=np.float64).reshape(-1)
-    out = np.zeros(n_frames)
+    centres = np.arange(n_frames) / config.fps
     half = 0.5 / config.fps
-    for i in range(n_frames):
-        a = max(0, round((i / config.fps - half) * config.sample_rate))
-        b = min(len(audio), round((i / config.fps + half) * config.sample_rate))
-        if b > a:
-            out[i] = math.sqrt(float(np.mean(audio[a:b] ** 2)))
+    # Python's round (half to even), as the spans were always cut; np.rint rounds the same way.
+    a = np.clip(np.rint((centres - half) * config.sample_rate), 0, None).astype(np.int64)
+    b = np.minimum(len(audio), np.rint((centres + half) * config.sample_rate)).astype(np.int64)
+    # Each span's sum of squares by one reduceat over the span starts and ends (the even
+    # entries; the odd ones are the gaps between spans), the same sums np.mean takes span by span.
+    squares = np.concatenate([audio ** 2, [0.0]])  # an end at len(audio) is a valid index
+    some = b > a
+    sums = np.add.reduceat(squares, np.stack([a[some], b[some]], 1).reshape(-1))[::2]
+    out = np.zeros(n_frames)
+    out[some] = np.sqrt(sums / (b[some] - a[some]))
     return out

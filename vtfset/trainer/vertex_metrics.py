@@ -66,14 +66,20 @@ class FaceRegions:
     lower_lip: np.ndarray
 
 
+def lengths(xyz: np.ndarray) -> np.ndarray:
+    """|| . || over the last axis of 3, as np.linalg.norm(axis=-1) computes it to the bit (the
+    squares summed in the same order), several times faster: the metrics take millions."""
+    return np.sqrt(xyz[..., 0] ** 2 + xyz[..., 1] ** 2 + xyz[..., 2] ** 2)
+
+
 def lip_vertex_error(predicted: np.ndarray, real: np.ndarray, lips: np.ndarray) -> np.ndarray:
     """Per frame: the largest distance over the lip vertices (frames)."""
-    return np.linalg.norm(predicted[:, lips] - real[:, lips], axis=-1).max(axis=1)
+    return lengths(predicted[:, lips] - real[:, lips]).max(axis=1)
 
 
 def dynamics(vertices: np.ndarray, template: np.ndarray, region: np.ndarray) -> np.ndarray:
     """Per region vertex: the standard deviation over time of its distance from the template."""
-    return np.linalg.norm(vertices[:, region] - template[region], axis=-1).std(axis=0)
+    return lengths(vertices[:, region] - template[region]).std(axis=0)
 
 
 def upper_face_dynamics_deviation(predicted: np.ndarray, real: np.ndarray, template: np.ndarray,
@@ -85,7 +91,7 @@ def upper_face_dynamics_deviation(predicted: np.ndarray, real: np.ndarray, templ
 
 
 def mouth_opening(vertices: np.ndarray, regions: FaceRegions) -> np.ndarray:
-    return np.linalg.norm(vertices[:, regions.upper_lip].mean(1) - vertices[:, regions.lower_lip].mean(1), axis=-1)
+    return lengths(vertices[:, regions.upper_lip].mean(1) - vertices[:, regions.lower_lip].mean(1))
 
 
 def local_minima(x: np.ndarray) -> np.ndarray:
