@@ -237,11 +237,14 @@ def test_crop_corners_map_to_crop_edges() -> None:
 @pytest.mark.parametrize(("zero_shape", "still_head"), [(False, False), (True, False), (True, True)],
                          ids=["shaped", "neutral", "neutral, no head rotation"])
 @pytest.mark.parametrize("correctives", [True, False], ids=["pose correctives", "none (the stand-in)"])
+@pytest.mark.parametrize("picked", [[0, 12, 25, 31, 33, 39], [12, 31, 33, 39, 0, 25]],
+                         ids=["the jaw's among the others", "the jaw's first"])
 def test_a_subset_of_the_vertices_is_posed_as_the_whole_mesh_poses_it(parents, zero_shape, still_head,
-                                                                       correctives) -> None:
+                                                                       correctives, picked) -> None:
     # Metrics pose a few hundred vertices of a mesh: through FLAME's two transforms (the rigid
     # root's and the jaw's), or with another tree through the blended per-vertex transforms. The
-    # picked vertices include some the jaw does not move and some it moves in part.
+    # picked vertices include some the jaw does not move, one it moves wholly (12) and some it
+    # moves in part; the vertex metrics put the jaw's first, which the poser reads as one slice.
     rng = np.random.default_rng(9)
     head = dataclasses.replace(make_head(rng, correctives=correctives), parents=parents)
     shape, exp, pose = random_parameters(rng, 5)
@@ -249,6 +252,6 @@ def test_a_subset_of_the_vertices_is_posed_as_the_whole_mesh_poses_it(parents, z
         shape = np.zeros_like(shape)
     if still_head:  # as the vertex metrics pose: the jaw alone turns
         pose[:, :3] = 0
-    picked = np.array([0, 12, 25, 31, 33, 39])
+    picked = np.array(picked)
     np.testing.assert_allclose(head.subset_poser(picked)(shape, exp, pose),
                                reference_skinning(head, shape, exp, pose)[:, picked], atol=1e-12)

@@ -426,7 +426,7 @@ def test_animate_a_stereo_mp3_writes_a_playable_mp4_with_audio(run, tmp_path, mo
 
 def test_eval_reads_the_training_split_in_a_second_process_to_the_same_report(run, samples, monkeypatch):
     beside_it = evaluate(run, samples, split="test")
-    monkeypatch.setattr(sys, "platform", "darwin")  # no fork: the split is read in this process
+    monkeypatch.setattr(sys, "platform", "darwin")  # no fork: the split is read and every row scored here
     here = evaluate(run, samples, split="test")
     timings = ("seconds", "realtime_factor", "windows_per_s")
     assert beside_it.keys() == here.keys()
@@ -439,6 +439,18 @@ def test_eval_reads_the_training_split_in_a_second_process_to_the_same_report(ru
             if key not in timings:
                 assert beside_it[name][key] == (value if value is None else pytest.approx(value, rel=1e-5, abs=1e-9)), \
                     (name, key)
+
+
+def test_the_second_process_reads_the_run_s_statistics_without_its_model(run, tmp_path):
+    # What the process reading the training split loads of the run: the normaliser alone.
+    read, built = checkpoint.load_normaliser(run), checkpoint.load_model(run).normaliser
+    for name in ("motion_mean", "motion_scale", "mel_mean", "mel_std"):
+        np.testing.assert_array_equal(getattr(read, name), getattr(built, name))
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    torch.save({"model": {}}, bare / "model.pt")
+    with pytest.raises(TrainerError, match=r"model\.pt: weights lack the normalisation statistics"):
+        checkpoint.load_normaliser(bare)
 
 
 def test_a_bad_training_clip_read_in_the_second_process_is_eval_s_one_line_error(run, samples):

@@ -231,7 +231,8 @@ class HeadModel:
         flame_tree = tuple(self.parents) == FLAME_PARENTS
         jaw_weight = sub_weights[:, Joint.JAW, None]
         rigid_weight = sub_weights.sum(1, keepdims=True) - jaw_weight
-        jawed = np.flatnonzero(jaw_weight[:, 0])
+        jawed = _as_slice_if_a_run(np.flatnonzero(jaw_weight[:, 0]))
+        partly_rigid = _as_slice_if_a_run(np.flatnonzero(rigid_weight[:, 0] != 1))
 
         def pose_subset(shape: np.ndarray, exp: np.ndarray, pose: np.ndarray) -> np.ndarray:
             shape, exp, pose = (np.asarray(a, dtype=np.float64) for a in (shape, exp, pose))
@@ -248,27 +249,36 @@ class HeadModel:
                 rotations, offsets, posed = lbs.blend_transforms(np, shaped, joints, rotvecs, self.parents,
                                                                  sub_weights, sub_pose_basis)
                 return np.einsum("nvij,nvj->nvi", rotations, posed) + offsets
+            # No head rotation in any frame (the metrics pose none): the root's rotation is exactly
+            # the identity (Rodrigues' formula at zero), and so is everything it multiplies, to
+            # the bit; it is not computed, and the rigid part is the vertices themselves.
+            turned = bool(pose[:, GLOBAL_ROTATION].any())
             if sub_pose_basis is not None:  # the correctives read every joint but the root
                 rotations = lbs.rotation_matrices(np, rotvecs)
                 features = (rotations[:, 1:] - np.eye(3)).reshape(n, -1)
                 shaped = shaped + (features @ sub_pose_basis).reshape(n, len(idx), 3)
                 root, jaw_local = rotations[:, Joint.ROOT], rotations[:, Joint.JAW]
-            else:  # the two joints that move, each rotation the same as among all five
+            elif turned:  # the two joints that move, each rotation the same as among all five
                 root, jaw_local = lbs.rotation_matrices(np, rotvecs[:, [Joint.ROOT, Joint.JAW]]).transpose(1, 0, 2, 3)
-            jaw = root @ jaw_local
+            else:
+                root, jaw_local = None, lbs.rotation_matrices(np, rotvecs[:, Joint.JAW])
             root_joint, jaw_joint = joints[:, Joint.ROOT, :, None], joints[:, Joint.JAW, :, None]
             # Offsets o = posed joint - G rest joint, as lbs.blend_transforms' (its posed jaw joint
             # is root_joint + R (jaw_joint - root_joint), the neck being at rest).
-            root_offset = (root_joint - root @ root_joint)[..., 0]
-            jaw_offset = (root_joint + root @ (jaw_joint - root_joint) - jaw @ jaw_joint)[..., 0]
-            # No head rotation in any frame (the metrics pose none): the root's transform is exactly
-            # the identity, so the rigid part is the vertices themselves, to the bit.
-            rigid = (shaped @ root.transpose(0, 2, 1) + root_offset[:, None] if pose[:, GLOBAL_ROTATION].any()
-                     else shaped)
-            # Only the vertices the jaw moves get its transform: the others' share of it is zero,
-            # and adding it would add exactly 0.
-            out = rigid_weight * rigid
-            out[:, jawed] += jaw_weight[jawed] * (shaped[:, jawed] @ jaw.transpose(0, 2, 1) + jaw_offset[:, None])
+            if turned:
+                jaw = root @ jaw_local
+                root_offset = (root_joint - root @ root_joint)[..., 0]
+                jaw_offset = (root_joint + root @ (jaw_joint - root_joint) - jaw @ jaw_joint)[..., 0]
+            else:
+                jaw = jaw_local
+                jaw_offset = (root_joint + (jaw_joint - root_joint) - jaw @ jaw_joint)[..., 0]
+            # Only the vertices the jaw moves get its transform, and only those not wholly rigid
+            # are weighted: for the others the jaw's share would add exactly 0 and a weight of 1
+            # change nothing.
+            jaw_part = jaw_weight[jawed] * (shaped[:, jawed] @ jaw.transpose(0, 2, 1) + jaw_offset[:, None])
+            out = shaped @ root.transpose(0, 2, 1) + root_offset[:, None] if turned else shaped
+            out[:, partly_rigid] *= rigid_weight[partly_rigid]
+            out[:, jawed] += jaw_part
             return out
 
         return pose_subset
@@ -302,6 +312,14 @@ class HeadModel:
                     f"{label} must be N x {width}, with the same N for shape, exp and pose; "
                     f"got {tuple(array.shape)}"
                 )
+
+
+def _as_slice_if_a_run(indices: np.ndarray) -> np.ndarray | slice:
+    """Consecutive indices as a slice, which numpy reads and writes in place (a view) instead of
+    gathering a copy and scattering it back: the same values, cheaper."""
+    if len(indices) and indices[-1] - indices[0] + 1 == len(indices):
+        return slice(int(indices[0]), int(indices[-1]) + 1)
+    return indices
 
 
 def _joint_rotvecs(xp: Any, pose: Any) -> Any:

@@ -19,6 +19,7 @@ from typing import Any
 import torch
 
 from vtfset.trainer.config import TrainConfig, from_dict
+from vtfset.trainer.data import Normaliser
 from vtfset.trainer.errors import TrainerError
 
 STAGES = ("vqvae", "transformer")
@@ -107,10 +108,7 @@ def load_model(run: Path):
 
     run = Path(run)
     config = read_run_config(run)
-    state = load(run / "model.pt")
-    if not isinstance(state, dict) or not isinstance(state.get("model"), dict):
-        raise TrainerError(f"{run / 'model.pt'}: not a trainer weights file (expected a dict with 'model', "
-                           f"found {type(state).__name__})")
+    state = _weights(run)
     model = Talker(config)
     try:
         model.load_state_dict(state["model"])
@@ -118,3 +116,22 @@ def load_model(run: Path):
         reason = str(e).splitlines()[0]
         raise TrainerError(f"{run / 'model.pt'}: weights do not fit the run's config ({reason})") from None
     return model.eval()
+
+
+def load_normaliser(run: Path) -> Normaliser:
+    """The training-set statistics of a run's model (RUN/model.pt, where they are buffers),
+    without building the model: what a process that only reads data needs."""
+    run = Path(run)
+    state = _weights(run)["model"]
+    try:
+        return Normaliser.from_state_dict(state)
+    except (KeyError, AttributeError, TypeError) as e:
+        raise TrainerError(f"{run / 'model.pt'}: weights lack the normalisation statistics ({e})") from None
+
+
+def _weights(run: Path) -> dict[str, Any]:
+    state = load(run / "model.pt")
+    if not isinstance(state, dict) or not isinstance(state.get("model"), dict):
+        raise TrainerError(f"{run / 'model.pt'}: not a trainer weights file (expected a dict with 'model', "
+                           f"found {type(state).__name__})")
+    return state

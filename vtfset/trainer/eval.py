@@ -121,9 +121,10 @@ class Scorer:
         return row
 
 
-def nearest_neighbour_index(samples: str | Path | list[dict], config: TrainConfig,
-                            normaliser: Normaliser) -> NearestNeighbour:
-    """The nearest-neighbour baseline's index of the training split."""
+def nearest_neighbour_index(samples: str | Path | list[dict], run: str | Path) -> NearestNeighbour:
+    """The nearest-neighbour baseline's index of the training split, for a run's model."""
+    config = checkpoint.read_run_config(Path(run))
+    normaliser = checkpoint.load_normaliser(Path(run))
     return NearestNeighbour(load_clips(samples, "train", config.features), normaliser, config.window)
 
 
@@ -137,14 +138,15 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
     from vtfset.trainer.training import pick_device
 
     dev = pick_device(device)
-    model = checkpoint.load_model(Path(run)).to(dev)
-    config = model.config
-    normaliser = model.normaliser
+    checkpoint.read_run_config(Path(run))  # a folder that is not a run fails here, before any process starts
     samples = samples_or_shards if isinstance(samples_or_shards, (str, Path)) else list(samples_or_shards)
     # The training split, which only the nearest-neighbour baseline reads, is read in a second
-    # process while this one scores the model (docs/trainer.md, "Speed").
-    with (beside(nearest_neighbour_index, samples, config, normaliser) if baselines
+    # process while this one loads the model and scores it (docs/trainer.md, "Speed").
+    with (beside(nearest_neighbour_index, samples, run) if baselines
           else contextlib.nullcontext()) as nearest_neighbour:
+        model = checkpoint.load_model(Path(run)).to(dev)
+        config = model.config
+        normaliser = model.normaliser
         clips = load_clips(samples, split, config.features)
         score = Scorer(clips, config, normaliser, pack, regions)
         report: dict = {"split": split, "clips": len(clips), "frames": int(sum(c.frames for c in clips)),
@@ -157,18 +159,27 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
                           model.predict_many([normaliser.mel(m) for m in score.mels[a:a + EVAL_BATCH]])]
         seconds = time.perf_counter() - started
         windows = sum(-(-c.frames // config.window) for c in clips)
-        report["model"] = score(predicted)
+        reconstructed = [r for a in range(0, len(clips), EVAL_BATCH)  # batched, to bound memory
+                         for r in reconstruct_clips(model, score.real[a:a + EVAL_BATCH])]
+        # The model's and the VQ-VAE diagnostic's rows are scored in another process while this one
+        # scores the baselines (docs/trainer.md, "Speed").
+        with beside(_score_rows, score, {"model": predicted, "vqvae_reconstruction": reconstructed}) as scored_rows:
+            report["model"], report["vqvae_reconstruction"] = {}, {}  # the rows in the report's order
+            report["real"] = score.real_row()
+            if baselines:
+                report["mean_motion"] = score([np.broadcast_to(normaliser.motion_mean, r.shape).copy()
+                                               for r in score.real])
+                retrieval = nearest_neighbour()  # last of all, to give its process the most time
+                report["nearest_neighbour"] = score([retrieval.predict(m) for m in score.mels])
+            report.update(scored_rows())
         report["model"]["seconds"] = seconds
         report["model"]["realtime_factor"] = report["frames"] / config.features.fps / max(seconds, 1e-9)
         report["model"]["windows_per_s"] = windows / max(seconds, 1e-9)
-        report["vqvae_reconstruction"] = score([r for a in range(0, len(clips), EVAL_BATCH)  # batched, to bound memory
-                                                for r in reconstruct_clips(model, score.real[a:a + EVAL_BATCH])])
-        report["real"] = score.real_row()
-        if baselines:
-            report["mean_motion"] = score([np.broadcast_to(normaliser.motion_mean, r.shape).copy() for r in score.real])
-            retrieval = nearest_neighbour()  # last of all, to give its process the most time
-            report["nearest_neighbour"] = score([retrieval.predict(m) for m in score.mels])
     return report
+
+
+def _score_rows(score: Scorer, rows: dict[str, list[np.ndarray]]) -> dict[str, dict]:
+    return {name: score(motion) for name, motion in rows.items()}
 
 
 def _vertex_setup(clips: list[Clip], pack: str | Path | None, regions: str | Path | None):

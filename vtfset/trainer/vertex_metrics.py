@@ -36,7 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
-from vtfset.heads.layout import GLOBAL_ROTATION, JAW_ROTATION, N_EXPRESSION, N_POSE, N_SHAPE
+from vtfset.heads.layout import GLOBAL_ROTATION, JAW_ROTATION, N_EXPRESSION, N_POSE, N_SHAPE, Joint
 from vtfset.heads.model import HeadModel
 from vtfset.trainer.data import GROUPS
 
@@ -231,6 +231,8 @@ class VertexMetrics:
         # Only the regions' vertices are posed (a few hundred of the mesh's thousands): `pose`
         # returns those, and `posed_regions` indexes them.
         used = np.unique(np.concatenate([regions.lips, regions.upper_face, regions.upper_lip, regions.lower_lip]))
+        # The vertices the jaw moves first: the poser then reads and weights them as one slice.
+        used = used[np.argsort(np.asarray(head.skinning_weights)[used, Joint.JAW] == 0, kind="stable")]
         local = {int(v): i for i, v in enumerate(used.tolist())}
         self.posed_regions = FaceRegions(*(np.array([local[int(v)] for v in getattr(regions, f.name)], dtype=np.int64)
                                            for f in fields(FaceRegions)))
@@ -250,7 +252,7 @@ class VertexMetrics:
         for a in range(0, n, VERTEX_CHUNK):
             b = min(n, a + VERTEX_CHUNK)
             out[a:b] = self._pose_subset(np.zeros((b - a, N_SHAPE)), exp[a:b], pose[a:b])
-        return out * MM
+        return np.multiply(out, MM, out=out)
 
     def references(self, real: list[np.ndarray], mels: list[np.ndarray]) -> list[Reference]:
         """What every row is compared with, once per real clip."""
