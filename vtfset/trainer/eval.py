@@ -121,11 +121,12 @@ class Scorer:
         return row
 
 
-def nearest_neighbour_index(samples: str | Path | list[dict], run: str | Path) -> NearestNeighbour:
-    """The nearest-neighbour baseline's index of the training split, for a run's model."""
-    config = checkpoint.read_run_config(Path(run))
-    normaliser = checkpoint.load_normaliser(Path(run))
-    return NearestNeighbour(load_clips(samples, "train", config.features), normaliser, config.window)
+def nearest_neighbour_index(samples: str | Path | list[dict], config: TrainConfig,
+                            run: str | Path) -> NearestNeighbour:
+    """The nearest-neighbour baseline's index of the training split, for the model of a run of
+    that config (its normalisation statistics are read from the run)."""
+    return NearestNeighbour(load_clips(samples, "train", config.features), checkpoint.load_normaliser(Path(run)),
+                            config.window)
 
 
 def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], split: str = "test",
@@ -138,11 +139,12 @@ def evaluate(run: str | Path, samples_or_shards: str | Path | Iterable[dict], sp
     from vtfset.trainer.training import pick_device
 
     dev = pick_device(device)
-    checkpoint.read_run_config(Path(run))  # a folder that is not a run fails here, before any process starts
+    # A folder that is not a run fails here, before any process starts.
+    run_config = checkpoint.read_run_config(Path(run))
     samples = samples_or_shards if isinstance(samples_or_shards, (str, Path)) else list(samples_or_shards)
     # The training split, which only the nearest-neighbour baseline reads, is read in a second
     # process while this one loads the model and scores it (docs/trainer.md, "Speed").
-    with (beside(nearest_neighbour_index, samples, run) if baselines
+    with (beside(nearest_neighbour_index, samples, run_config, run) if baselines
           else contextlib.nullcontext()) as nearest_neighbour:
         model = checkpoint.load_model(Path(run)).to(dev)
         config = model.config
