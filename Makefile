@@ -6,7 +6,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.vtfset-installed
 
-.PHONY: demo test quick setup system-libs clean
+.PHONY: demo test quick test-isa setup system-libs clean
 
 demo: setup
 	$(BIN)/vtfset demo --workdir vtfset-demo
@@ -17,6 +17,12 @@ test: setup
 # The tests not marked slow (the whole-pipeline, browser, cluster, training and many-frame render runs): under two minutes.
 quick: setup
 	$(BIN)/python -m pytest -q -m "not slow"
+
+# The whole suite again with the numeric libraries held to the instruction set below this CPU's
+# best (AVX2 on an AVX-512 machine, SSE4.2 on an AVX2 one; ISA=avx2 names one): the figures and
+# flags must hold on CPUs other than the one they were made on (vtfset/bench/isa.py, docs/architecture.md).
+test-isa: setup
+	held=$$($(BIN)/python -m vtfset.bench.isa env $(ISA)) && env $$held $(BIN)/python -m pytest -q --durations=20
 
 setup: system-libs $(STAMP)
 

@@ -34,3 +34,20 @@ def cropped(tmp_path_factory):
     assert main(["run", "--pipeline", str(root / "recipe.toml"), "--manifest", str(root / "manifest.csv"),
                  "--workdir", str(root / "work"), "--until", "smooth"]) == 0
     return root
+
+
+@pytest.fixture(scope="session")
+def demo_run(tmp_path_factory):
+    """`vtfset demo` run once per test run, as the README's first command: its exit code, what it
+    printed and its workspace. Tests only read it (a test that changes a workspace copies it)."""
+    import contextlib
+    import io
+    from types import SimpleNamespace
+
+    from vtfset.cli import main
+
+    work = tmp_path_factory.mktemp("demo") / "vtfset-demo"
+    printed = io.StringIO()
+    with contextlib.redirect_stdout(printed):
+        code = main(["demo", "--workdir", str(work)])
+    return SimpleNamespace(code=code, out=printed.getvalue(), work=work)

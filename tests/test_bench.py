@@ -42,7 +42,11 @@ def test_pipeline_bench_reports_throughput_stages_and_memory(tmp_path, capsys):
     assert result["source_frames"] == 180 and result["end_to_end_fps"] > 0 and result["clips"] == 3
     assert {"probe", "track", "crop", "encode", "fit", "smooth", "shard"} <= set(result["stage_wall_s"])
     assert 0 < result["encoder_busy_share"] <= 1 and result["peak_memory_mb"]["runner"] > 0
-    assert "end to end: 180 source frames" in pipeline_text(result)
+    # Each stage's own rate (its frames over its busy seconds): the tracker sees every source frame
+    # in less than the whole run, so it runs faster than the run does end to end.
+    rates = result["stage_frames_per_s"]
+    assert {"track", "crop", "encode"} <= set(rates) and rates["track"]["busy"] >= result["end_to_end_fps"]
+    assert "end to end: 180 source frames" in pipeline_text(result) and "stage rates" in pipeline_text(result)
 
 
 def test_media_bench_reports_rates_parts_and_the_memory_ratio(tmp_path):

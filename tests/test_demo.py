@@ -1,5 +1,7 @@
 """`vtfset demo`, the README's first command, end to end: corpus, every stage, the trainer, its
-evaluation and an animation, in a fresh folder."""
+evaluation and an animation, in a fresh folder; and its clean clips far from every flag's threshold,
+so that the demo says "QA flags: none" on any CPU (figures differ in their last digits between
+instruction sets, docs/architecture.md)."""
 
 import re
 
@@ -7,14 +9,33 @@ import av
 import pytest
 
 from vtfset.cli import main
+from vtfset.qa.calibrate import THRESHOLDS, _current
+from vtfset.recipes import load_recipe
+from vtfset.stages import finished
 
 pytestmark = pytest.mark.slow
 
+# A clean demo clip's figure is at most this share of its threshold (its threshold at most this share
+# of it, for a figure where lower is worse): far enough that no CPU's rounding moves it across
+# (issue 39; rerun on another instruction set, figures moved by under 3%: tests/test_isa.py).
+MARGIN = 0.7
+# Three figures the stand-in head cannot keep that far, with the margin they do keep and why (the
+# human stand-in head of issue 41 and the learned sync model of issue 42 are meant to lift them):
+NARROWER = {
+    # Crete's blur reads 0.35-0.6 on sharp real faces; the stand-in's smooth, untextured skin reads
+    # 0.47-0.56, and the threshold cannot rise: a blur of 3% of the face reads 0.70.
+    "blur": 0.9,
+    # Face Mesh reads the mannequin's features unsteadily (docs/fit.md): the fit's shake on the demo,
+    # 0.0028-0.0052, is 2-4x its true motion's.
+    "jitter": 0.85,
+    # The synthetic sync model's in-sync peaks reach down to 0.54, another clip's audio up to 0.36.
+    "sync_correlation": 0.85,
+}
 
-def test_the_demo_runs_every_step_and_says_where_everything_is(tmp_path, capsys):
-    work = tmp_path / "vtfset-demo"
-    assert main(["demo", "--workdir", str(work)]) == 0
-    out = capsys.readouterr().out
+
+def test_the_demo_runs_every_step_and_says_where_everything_is(demo_run, tmp_path):
+    out, work = demo_run.out, demo_run.work
+    assert demo_run.code == 0, out
     assert "QA flags: none" in out and "| train |" in out
     assert "training the tiny VividTalker model" in out and "lve_mm" in out
     animated = sorted((work / "train").glob("animate-*.mp4"))
@@ -25,4 +46,37 @@ def test_the_demo_runs_every_step_and_says_where_everything_is(tmp_path, capsys)
     with av.open(str(animated[0])) as video:
         assert video.streams.video and video.streams.audio
     assert main(["shards", "validate", str(work)]) == 0
+    (tmp_path / "notes.txt").write_text("a user's own file")
     assert main(["demo", "--workdir", str(tmp_path)]) == 2  # a folder that is not its own is refused
+
+
+def closeness(value: float, threshold: float, worse: str, metric: str) -> float:
+    """How far towards its threshold a figure is: 1 at the threshold, 0 at the best value. A score in
+    [0, 1] where lower is worse is judged by its shortfall from 1, as QA does (qa/metrics.py)."""
+    if metric == "detection_score":
+        return (1 - value) / (1 - threshold)
+    if worse == "above":
+        return value / threshold
+    return threshold / value if value > 0 else float("inf")
+
+
+def test_every_demo_clip_is_far_from_every_flags_threshold(demo_run):
+    config = load_recipe("demo")
+    rendered = finished(demo_run.work, "render")
+    assert len(rendered) == 6
+    judged = set()
+    for clip, record in rendered.items():
+        for t in THRESHOLDS:
+            value = record.result["metrics"].get(t.metric)
+            if value is None:  # not judged on this clip (docs/qa-guide.md says when)
+                continue
+            value = abs(value) if t.absolute else value
+            near = closeness(value, _current(config, t.key) * t.scale, t.worse, t.metric)
+            margin = NARROWER.get(t.metric, MARGIN)
+            assert near <= margin, f"{clip}: {t.metric} {value} is {near:.2f} of the way to {t.key}"
+            judged.add(t.metric)
+    # The figures the demo's faces must keep clear of are all measured.
+    assert {"landmark_error", "jitter", "face_size_px", "blur", "sync_correlation", "fit_residual_px"} <= judged
+    for subject in finished(demo_run.work, "identity").values():
+        for clip, figures in subject.result["clips"].items():
+            assert figures["distance"] <= MARGIN * config.identity.flag_distance, (clip, figures)

@@ -208,7 +208,10 @@ def test_status_reports_the_encode_stage(cropped, capsys):
     crop = stages["crop"]["last_run"]
     frames = sum(r.result["frames"] for r in finished(cropped / "work", "crop").values())
     assert crop["items"] == stages["crop"]["done"] and crop["failed"] == 0 and crop["frames"] == frames
-    assert crop["wall_s"] > 0 and crop["frames_per_s"] == pytest.approx(frames / crop["wall_s"], rel=0.01)
+    assert crop["wall_s"] >= crop["busy_s"] > 0 and crop["item_seconds"] >= crop["busy_s"]
+    assert crop["frames_per_s"] == pytest.approx(frames / crop["busy_s"], rel=0.01)
+    assert crop["frames_per_worker_s"] == pytest.approx(frames / crop["item_seconds"], rel=0.01)
+    assert crop["run_wall_s"] >= crop["wall_s"]
     assert 0 < crop["busy_share"] <= 1 and crop["item_s"]["max"] >= crop["item_s"]["median"] > 0
     assert stages["encode"]["last_run"]["run"] == crop["run"]
 

@@ -68,6 +68,26 @@ def test_the_metrics_find_the_head_on_the_face_and_lose_it_when_the_camera_is_of
     assert "landmark_error" in raised and suspicion > 1
 
 
+def test_a_fit_that_shakes_is_flagged_far_past_the_jitter_threshold_and_a_steady_one_is_far_below(clip, model):
+    """The defect the jitter flag is for: the fitted head trembling on a still face. Its threshold
+    sits 1.5x above the good real clips' largest jitter; a clean clip reads at most 0.7x of it
+    (here far less) and a head shaken by a sixth of a degree and a fifth of a pixel a frame at
+    least 1.4x (issue 39: no outcome within a few percent of a threshold)."""
+    arrays = load_clip(clip)
+    threshold = FlagThresholds().jitter
+    steady = clip_metrics(arrays, model.head, SIZE, FlagThresholds())["clip"]
+    assert steady["jitter"] <= 0.7 * threshold, steady["jitter"]
+    rng = np.random.default_rng(0)
+    n = len(arrays.smoothed["pose"])
+    pose, cam = arrays.smoothed["pose"].copy(), arrays.smoothed["cam"].copy()
+    pose[:, :3] += rng.normal(0, np.radians(0.15), (n, 3))
+    cam[:, 1:] += rng.normal(0, 0.0008, (n, 2))  # about a fifth of a 512-crop pixel
+    shaking = replace(arrays, smoothed={**arrays.smoothed, "pose": pose, "cam": cam})
+    shaken = clip_metrics(shaking, model.head, SIZE, FlagThresholds())["clip"]
+    assert shaken["jitter"] >= 1.4 * threshold, shaken["jitter"]
+    assert "jitter" in flags(shaken, FlagThresholds())[0]
+
+
 def test_the_overlay_lands_on_the_rendered_head(clip, model):
     """With alpha 1 the overlay re-renders the fixture's own head over it: the pixels agree."""
     arrays = load_clip(clip)

@@ -287,3 +287,22 @@ def test_the_overall_line_estimates_streamed_items_and_the_time_left():
     assert progress.overall()["eta_s"] == 0
     lines = [line for line in out.getvalue().splitlines() if line.startswith("[overall]")]
     assert lines[-1].startswith("[overall] 5/5 items, 300/300 frames") and lines[-1].endswith("eta 0s")
+
+
+def test_a_stage_rate_is_its_frames_over_its_own_busy_seconds_not_the_runs():
+    """Two stages streaming through one 10 s run: each spans the run, but the quick one was busy for
+    2 s of it and the slow one for 8, so their rates differ by the work, not by the run."""
+    from vtfset.runner.execute import Outcome
+    from vtfset.runner.stats import stage_stats
+
+    def items(stage, spans, frames):
+        return [Outcome(stage, f"c{i}", True, b - a, started=a, frames=frames) for i, (a, b) in enumerate(spans)]
+
+    quick = stage_stats("r", items("quick", [(0.0, 1.0), (9.0, 10.0)], 30), 0.0, 10.0)
+    slow = stage_stats("r", items("slow", [(0.5, 4.5), (4.5, 8.5)], 30), 0.0, 10.0)
+    assert quick["wall_s"] == 10.0 and quick["busy_s"] == 2.0 and quick["frames_per_s"] == 30.0
+    assert slow["busy_s"] == 8.0 and slow["frames_per_s"] == 7.5 and slow["run_wall_s"] == 10.0
+    # Two items at once: the stage's rate counts both workers, the per-worker rate one.
+    pair = stage_stats("r", items("pair", [(0.0, 2.0), (0.0, 2.0)], 30), 0.0, 4.0)
+    assert pair["frames_per_s"] == 30.0 and pair["frames_per_worker_s"] == 15.0 and pair["workers_mean"] == 2.0
+    assert pair["busy_share"] == 0.5

@@ -33,9 +33,10 @@ def machine() -> str:
     except OSError:
         pass
     from ..encoder.precision import int8_features
+    from .isa import describe
 
     int8 = ", ".join(int8_features()) or "no VNNI/AMX"
-    return f"{cpu} ({int8}), {cores()} cores, Python {platform.python_version()}"
+    return f"{cpu} ({describe()}; {int8}), {cores()} cores, Python {platform.python_version()}"
 
 
 _STARTED: list[float] = []

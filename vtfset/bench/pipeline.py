@@ -5,8 +5,8 @@ subject per video so the split has subjects to share out) goes through every sta
 on the local executor with one worker per core. In the same run the bare parts are timed alone:
 the encoder session at its best batch, decoding a 720p video, and RetinaFace at the recipe's
 detection size (per source frame, as the detector runs on every `detect_stride`-th one). Reported:
-source frames/s end to end and the real-time factor, each stage's wall seconds (from the events
-log), CPU utilisation, peak memory, the efficiency (end-to-end frames/s over the bare encoder's), and
+source frames/s end to end and the real-time factor, each stage's wall seconds and its own rate
+(frames over its busy seconds, and per worker: W/<stage>/_stats.json), CPU utilisation, peak memory, the efficiency (end-to-end frames/s over the bare encoder's), and
 the hours 3D-VTFSET's 20.8 h of video would take here.
 """
 
@@ -124,6 +124,9 @@ def bench_pipeline(folder: Path, encoder: str = "standin", precision: str = "fp3
         "source_frames": frames, "wall_s": round(wall, 1), "end_to_end_fps": round(e2e_fps, 1),
         "real_time_factor": round(e2e_fps / 30.0, 2),
         "stage_wall_s": {stage: figures["wall_s"] for stage, figures in stats.items()},
+        "stage_frames_per_s": {stage: {"busy": figures.get("frames_per_s"),
+                                       "per_worker": figures.get("frames_per_worker_s")}
+                               for stage, figures in stats.items() if figures.get("frames_per_s")},
         "encoder_busy_share": stats["encode"]["busy_share"],
         "cpu_utilisation": round(cpu / (wall * cores()), 3), "cores": cores(),
         "peak_memory_mb": {"worker_max": round(after[0].ru_maxrss / 1024, 1), "runner": round(after[1].ru_maxrss / 1024, 1)},
@@ -143,11 +146,13 @@ def pack_model(pack: Path, precision: str) -> Path:
 
 def pipeline_text(r: dict) -> str:
     stages = ", ".join(f"{k} {v}" for k, v in r["stage_wall_s"].items())
+    rates = ", ".join(f"{k} {v['busy']} ({v['per_worker']} a worker)" for k, v in r["stage_frames_per_s"].items())
     return "\n".join([
         f"machine: {r['machine']} ({r['date']}); {r['input']}; encoder {r['encoder']} {r['precision']}",
         f"end to end: {r['source_frames']} source frames in {r['wall_s']} s = {r['end_to_end_fps']} frames/s "
         f"({r['real_time_factor']}x real time), CPU {100 * r['cpu_utilisation']:.0f}% of {r['cores']} cores",
         f"stages (wall s, first start to last end; streamed stages overlap): {stages}",
+        f"stage rates (frames/s of each stage's own busy time): {rates}",
         f"encoder busy {100 * r['encoder_busy_share']:.0f}% of the wall time",
         f"bare: encoder {r['bare']['encoder_fps']} frames/s (batch {r['bare']['encoder_best_batch']}), decode "
         f"{r['bare']['decode_fps']}, detection {r['bare']['detect_fps_per_source_frame']} per source frame",

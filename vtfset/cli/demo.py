@@ -34,7 +34,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         say(f"demo input: reusing {manifest.parent}")
     else:
         say(f"demo input: writing a synthetic corpus (stand-in heads talking) to {manifest.parent}")
-        write_corpus(manifest.parent, CorpusConfig(subjects=3, utterances=2, seconds=(2.5, 3.5)),
+        write_corpus(manifest.parent, CorpusConfig(subjects=3, utterances=2, seconds=(2.5, 3.5), size=DEMO_SIZE),
                      progress=lambda vid, seconds: say(f"  {vid}: {seconds:.1f} s"))
     execute(recipe_path("demo"), manifest, workdir, args.workers, None, claim=False)
     datasets = finished_outputs(workdir, "stats", "table")
@@ -48,6 +48,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0
 
 
+# 480p: faces of 165-185 px, well above QA's 96 px (at 640x360 they were 125-147, within 1.4x of it).
+DEMO_SIZE = (854, 480)
 # Enough that the animation opens and closes the mouth (jaw 1.4-6.4 degrees against the clip's own
 # 0.1-8.5; 8 + 8 epochs kept it at 1.8-2.6) in about 16 s on 2 cores; docs/trainer.md measures more.
 DEMO_TRAIN_EPOCHS = 80

@@ -21,12 +21,15 @@ class FlagThresholds:
     """A QA metric past its threshold raises the flag of the same name (set on the demo corpus, where the
     fit is known to be good, and on the failures review is meant to catch)."""
 
-    landmark_error: float = setting(0.06, "mean over frames of the model's 5 points vs the detected ones, in face "
+    # About 1.9x the good real clips' 95th percentile (0.043) and half the smallest offset the flag is
+    # tested on; at 0.06 the demo's clean clips sat at 0.72x of it (issue 39).
+    landmark_error: float = setting(0.08, "mean over frames of the model's 5 points vs the detected ones, in face "
                                        "sizes", min=0.0, max=10.0)
     landmark_error_frame: float = setting(0.12, "one frame's landmark error that counts as a bad frame", min=0.0,
                                        max=10.0)
     bad_frame_share: float = setting(0.10, "share of bad frames that flags the clip", min=0.0, max=1.0)
-    jitter: float = setting(0.004, "smoothed on-screen jitter of the model's 5 points, face sizes per frame^2",
+    # 1.5x the most any good real clip read (0.0043 of 48; docs/qa-guide.md): 0.004 flagged 5 of them.
+    jitter: float = setting(0.0065, "smoothed on-screen jitter of the model's 5 points, face sizes per frame^2",
                          min=0.0, max=10.0)
     face_size_px: float = setting(96.0, "median face box side in source pixels (below: flagged)", min=0.0, max=8192.0)
     detection_score: float = setting(0.85, "mean detector score over the clip (below: flagged)", min=0.0, max=1.0)

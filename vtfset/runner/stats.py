@@ -1,14 +1,23 @@
 """Each stage's figures for the run that last ran its items, kept by the runner in the workspace
-(`W/<stage>/_stats.json`), read by `vtfset status --json` and the benches:
+(`W/<stage>/_stats.json`), read by `vtfset status --json` and the benches.
 
-    wall_s        from the stage's first item's start to its last item's end in that run (stages
-                  that stream overlap, so these add up to more than the run's wall time)
-    items, failed items that ran (failed among them)
-    items_per_s   items / wall_s
-    frames        the sum of the items' `frames` results (stages that report frames), and frames_per_s
-    busy_share    the share of the run's wall time with at least one of the stage's items running
-                  (for the encoder: how well the stages before it keep it fed; 1.0 = never idle)
-    item_s        the median and the largest item's seconds
+A stage's own speed is its frames over the seconds it was busy, not over the run's wall time:
+stages stream into each other, so every stage of a run spans nearly the whole run, and frames over
+that span would give every stage about the same (wrong) rate.
+
+    run_wall_s           the whole run's wall time, for comparison
+    wall_s               from the stage's first item's start to its last item's end
+    busy_s               seconds with at least one of the stage's items running (the union of their spans)
+    item_seconds         the items' seconds added up: worker-seconds the stage took
+    workers_mean         item_seconds / busy_s: how many of its items ran at once, on average
+    items, failed        items that ran (failed among them); items_per_s = items / busy_s
+    frames               the sum of the items' `frames` results (stages that report frames)
+    frames_per_s         frames / busy_s: the stage's rate while it ran, with the workers it had
+    frames_per_worker_s  frames / item_seconds: one worker's rate (items sharing the cores with
+                         other stages' items run slower than alone; bench pipeline times parts alone)
+    busy_share           busy_s / run_wall_s (for the encoder: how well the stages before it keep it
+                         fed; 1.0 = never idle)
+    item_s               the median and the largest item's seconds
 """
 
 from __future__ import annotations
@@ -28,18 +37,27 @@ def _union_seconds(spans: list[tuple[float, float]]) -> float:
     return busy
 
 
+def _rate(count: float, seconds: float, digits: int) -> float | None:
+    return round(count / seconds, digits) if seconds > 0 else None
+
+
 def stage_stats(run: str, outcomes: list[Outcome], run_started: float, run_ended: float) -> dict:
     spans = [(o.started, o.started + o.seconds) for o in outcomes]
     wall = max(b for _, b in spans) - min(a for a, _ in spans)
+    busy = _union_seconds(spans)
+    seconds = [o.seconds for o in outcomes]
+    worker_seconds = sum(seconds)
     frames = [o.frames for o in outcomes if o.ok and o.frames is not None]
     run_wall = run_ended - run_started
-    seconds = [o.seconds for o in outcomes]
     return {
-        "run": run, "items": len(outcomes), "failed": sum(not o.ok for o in outcomes), "wall_s": round(wall, 3),
-        "items_per_s": round(len(outcomes) / wall, 3) if wall > 0 else None,
+        "run": run, "run_wall_s": round(run_wall, 3), "wall_s": round(wall, 3), "busy_s": round(busy, 3),
+        "item_seconds": round(worker_seconds, 3), "workers_mean": _rate(worker_seconds, busy, 2),
+        "items": len(outcomes), "failed": sum(not o.ok for o in outcomes),
+        "items_per_s": _rate(len(outcomes), busy, 3),
         "frames": sum(frames) if frames else None,
-        "frames_per_s": round(sum(frames) / wall, 2) if frames and wall > 0 else None,
-        "busy_share": round(_union_seconds(spans) / run_wall, 3) if run_wall > 0 else None,
+        "frames_per_s": _rate(sum(frames), busy, 2) if frames else None,
+        "frames_per_worker_s": _rate(sum(frames), worker_seconds, 2) if frames else None,
+        "busy_share": _rate(busy, run_wall, 3),
         "item_s": {"median": round(statistics.median(seconds), 4), "max": round(max(seconds), 4)},
     }
 
