@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from vtfset.bench.isa import forced_env, level_below, native_level
+from vtfset.bench.isa import HELD, forced_env, level_below, native_level
 from vtfset.manifest import load_manifest, write_manifest_csv
 from vtfset.qa.calibrate import THRESHOLDS, _current
 from vtfset.recipes import load_recipe, recipe_path
@@ -39,9 +39,11 @@ def test_the_numeric_libraries_can_be_held_to_each_lower_level():
 
 
 def test_a_clip_rerun_on_the_lower_instruction_set_keeps_its_flags_and_figures(demo_run, tmp_path):
-    level = level_below(native_level() or "x86-64-v2")
+    # Under `make test-isa` this process is held already: the rerun goes one level lower still.
+    running = os.environ.get(HELD) or native_level() or "x86-64-v2"
+    level = level_below(running)
     if level is None:
-        pytest.skip("this CPU has no instruction-set level below its own to hold the libraries to")
+        pytest.skip(f"no instruction-set level below {running} to hold the libraries to")
     row = load_manifest(demo_run.work / "input" / "manifest.csv")[0]
     write_manifest_csv(tmp_path / "one.csv", [row])
     env = {**os.environ, **forced_env(level)}

@@ -50,8 +50,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 # 480p: faces of 165-185 px, well above QA's 96 px (at 640x360 they were 125-147, within 1.4x of it).
 DEMO_SIZE = (854, 480)
-# Enough that the animation opens and closes the mouth (jaw 1.4-6.4 degrees against the clip's own
-# 0.1-8.5; 8 + 8 epochs kept it at 1.8-2.6) in about 16 s on 2 cores; docs/trainer.md measures more.
+# Enough that the animation opens and closes the mouth (jaw 0.7-6.7 degrees against the clip's own
+# 0.3-8.7; 8 + 8 epochs kept it at 1.8-2.6) in about 16 s on 2 cores; docs/trainer.md measures more.
 DEMO_TRAIN_EPOCHS = 80
 DEMO_CHECKPOINT_EVERY = 20  # the tiny model's epoch is quicker than its checkpoint
 

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 import torch
+from threadpoolctl import threadpool_limits
 
 from vtfset.heads import lbs
 from vtfset.heads.layout import GLOBAL_ROTATION, JAW_ROTATION, N_SHAPE, ROTATION_ENTRIES, Joint
@@ -30,6 +31,13 @@ from vtfset.heads.model import HeadModel, LandmarkEmbedding
 class LandmarkRig:
     def __init__(self, head: HeadModel, embedding: LandmarkEmbedding, shape: np.ndarray,
                  dtype: torch.dtype = torch.float64):
+        # One BLAS thread: on some CPUs' kernels (OpenBLAS's SSE4.2 ones) a product split over two
+        # threads rounds differently, and a Ray worker (1 thread) and a local one (2) must give the
+        # same fit (docs/architecture.md, "Determinism"). The products are small.
+        with threadpool_limits(1, user_api="blas"):
+            self._build(head, embedding, shape, dtype)
+
+    def _build(self, head: HeadModel, embedding: LandmarkEmbedding, shape: np.ndarray, dtype: torch.dtype) -> None:
         if head.parents[Joint.JAW] != Joint.NECK or head.parents[Joint.NECK] != Joint.ROOT:
             raise ValueError(f"{head.name}: the rig expects FLAME's tree (jaw under neck under root), "
                              f"got parents {head.parents}")
