@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from vtfset.encoder.contract import OUTPUTS, PACKED_ORDER, PACKED_WIDTH
-from vtfset.encoder.packs import write_pack
+from vtfset.packs import write_pack
 from vtfset.heads.standin import ASSET_DIR, STANDIN_ASSET
 
 

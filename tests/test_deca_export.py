@@ -25,7 +25,7 @@ from vtfset.encoder import deca_export
 from vtfset.encoder.contract import OUTPUTS, PACKED_ORDER, Encoder, check_model
 from vtfset.encoder.deca_arch import CHECKPOINT_KEYS, build_deca
 from vtfset.encoder.deca_export import DecaExportError, export_deca, random_deca_checkpoint
-from vtfset.encoder.packs import load_pack
+from vtfset.packs import load_pack
 
 pytestmark = pytest.mark.slow
 
@@ -133,9 +133,8 @@ def test_qa_measures_landmark_figures_with_the_exported_pack(exported: tuple[Pat
 
 def test_a_flame_pack_without_a_landmark_file_takes_five_points_from_its_face_mesh_embedding(
         exported: tuple[Path, str], tmp_path: Path) -> None:
-    from vtfset.encoder.packs import write_pack
-    from vtfset.fit import pack_head
-    from vtfset.fit.embedding import write_embedding
+    from vtfset.packs import write_pack
+    from vtfset.packs import pack_head, write_embedding
     from vtfset.heads.layout import MESH_FIVE_POINT_GROUPS
 
     out, _ = exported

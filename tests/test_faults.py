@@ -18,7 +18,7 @@ from processes import as_from_a_shell
 from encoder_fixtures import make_pack, named_encoder
 from vtfset.cli import main
 from vtfset.config import ConfigError, load_config
-from vtfset.encoder.packs import PackError, load_pack
+from vtfset.packs import PackError, load_pack
 from vtfset.manifest import ManifestError, load_manifest
 from vtfset.recipes import recipe_path
 from vtfset.workspace import Workspace, WorkspaceBusy

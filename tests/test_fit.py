@@ -11,10 +11,11 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from vtfset.encoder.packs import load_pack
-from vtfset.fit import FitConfig, fit_clip, pack_head
-from vtfset.fit.embedding import (DeriveConfig, EmbeddingError, derive_embedding, read_embedding, with_ids,
-                                  write_embedding)
+from vtfset.packs import load_pack
+from vtfset.fit import FitConfig, fit_clip
+from vtfset.fit.embedding import DeriveConfig, derive_embedding
+from vtfset.packs import EmbeddingError, pack_head, read_embedding, write_embedding
+from vtfset.packs.embedding import with_ids
 from vtfset.fit.rig import LandmarkRig
 from vtfset.fit.solve import ENCODER_SIZE, _pixels_from_encoder
 from vtfset.geometry import rescale_transform
@@ -257,7 +258,7 @@ def test_a_pack_without_an_embedding_is_refused_up_front_naming_the_command(tmp_
     import shutil
 
     from vtfset.config import parse_config
-    from vtfset.encoder.packs import write_pack
+    from vtfset.packs import write_pack
     from vtfset.runner import ConfigView, StageRefused
     from vtfset.stages import fit
 

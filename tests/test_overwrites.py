@@ -8,7 +8,7 @@ import shutil
 import pytest
 
 from vtfset.cli import main
-from vtfset.encoder.packs import load_pack, write_pack
+from vtfset.packs import load_pack, write_pack
 from vtfset.heads.standin import ASSET_DIR
 
 

@@ -4,7 +4,7 @@ figures (run here on the CPU, which is slower at fp16; on a GPU it is what tenso
 import numpy as np
 
 from vtfset.encoder.contract import OUTPUTS, Encoder, half_precision
-from vtfset.encoder.packs import load_pack
+from vtfset.packs import load_pack
 from vtfset.encoder.standin_data import StandinTrainConfig, render_set
 
 

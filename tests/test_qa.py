@@ -14,7 +14,7 @@ import numpy as np
 import OpenImageIO as oiio
 import pytest
 
-from vtfset.encoder.packs import load_pack
+from vtfset.packs import load_pack
 from vtfset.qa import (ClipFiles, ClipInputError, Decision, DecisionError, DecisionLogWarning, FlagThresholds,
                        RenderConfig, RenderModel, append_decision, export, load_decisions, render_clip)
 from vtfset.qa.decisions import now

@@ -17,7 +17,7 @@ from pathlib import Path
 
 import pytest
 
-from vtfset.encoder.packs import load_pack
+from vtfset.packs import load_pack
 from vtfset.qa import RenderConfig, RenderModel, clip_entry, load_decisions, make_server, render_clip
 from vtfset.qa.fixture import FixtureClip, write_fixture_clip
 from vtfset.qa.server import MAX_BODY

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from vtfset.encoder.contract import OUTPUTS, Encoder
-from vtfset.encoder.packs import load_pack
+from vtfset.packs import load_pack
 from vtfset.encoder.standin_data import StandinTrainConfig, render_set
 from vtfset.encoder.standin_eval import constant_mean_figures, correlations, evaluate_encoder
 from vtfset.encoder.standin_train import train_net, train_refiner

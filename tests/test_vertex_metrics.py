@@ -8,6 +8,7 @@ import math
 import numpy as np
 import pytest
 
+from vtfset.heads import regions as regions_of
 from vtfset.trainer import vertex_metrics as vm
 
 
@@ -40,7 +41,7 @@ def test_upper_face_dynamics_deviation_compares_each_vertex_spread_over_time():
 
 
 def test_mouth_opening_difference_uses_the_inner_lips_midpoints():
-    regions = vm.FaceRegions(lips=np.array([0, 1, 2, 3]), upper_face=np.array([], int),
+    regions = regions_of.FaceRegions(lips=np.array([0, 1, 2, 3]), upper_face=np.array([], int),
                              upper_lip=np.array([0, 1]), lower_lip=np.array([2, 3]))
     vertices = np.zeros((1, 4, 3))
     vertices[0, :2, 1] = [1.0, 3.0]  # upper lip's mean y 2
@@ -67,7 +68,7 @@ def test_on_the_stand_in_a_wrong_jaw_opening_is_millimetres_of_lip_error():
     from vtfset.heads.standin import load_standin
 
     standin = load_standin()
-    regions = vm.standin_regions(standin.head, standin.vertex_part)
+    regions = regions_of.standin_regions(standin.head, standin.vertex_part)
     assert len(regions.lips) > 20 and len(regions.upper_face) > 50
     metrics = vm.VertexMetrics(standin.head, regions)
     real = np.zeros((4, 184))
@@ -89,7 +90,7 @@ def flame_pack(folder, rng_seed: int = 0):
     import pickle
 
     from test_flame_loader import flame_arrays, write_flame, write_landmark_embedding
-    from vtfset.encoder.packs import write_pack
+    from vtfset.packs import write_pack
 
     rng = np.random.default_rng(rng_seed)
     folder.mkdir(parents=True)
@@ -104,18 +105,18 @@ def flame_pack(folder, rng_seed: int = 0):
 
 
 def test_flame_regions_are_flame_masks_lips_and_upper_face(tmp_path):
-    from vtfset.encoder.packs import load_pack
-    from vtfset.fit import pack_head
+    from vtfset.packs import load_pack
+    from vtfset.packs import pack_head
     from vtfset.heads.layout import JAW_ROTATION
 
     pack, masks_file, masks = flame_pack(tmp_path / "pack")
     head = pack_head(load_pack(str(pack), need=("head",)))
-    regions = vm.flame_regions(head, vm.read_flame_masks(masks_file), masks_file)
+    regions = regions_of.flame_regions(head, regions_of.read_flame_masks(masks_file), masks_file)
     np.testing.assert_array_equal(regions.lips, np.sort(masks["lips"]))
     np.testing.assert_array_equal(regions.upper_face, np.union1d(masks["forehead"], masks["eye_region"]))  # no nose
     # The inner lips' midpoints: the three lip vertices nearest iBUG points 62 and 66 with the jaw open.
     pose = np.zeros((1, 6))
-    pose[0, JAW_ROTATION.start] = vm.OPEN_JAW_RAD
+    pose[0, JAW_ROTATION.start] = regions_of.OPEN_JAW_RAD
     opened = head.vertices(np.zeros((1, 100)), np.zeros((1, 50)), pose)[0]
     point_62 = head.landmarks68.locate(opened[None])[0][62]
     lips = np.sort(masks["lips"])
@@ -127,8 +128,8 @@ def test_flame_regions_are_flame_masks_lips_and_upper_face(tmp_path):
 def test_damaged_or_hostile_region_masks_are_one_line_naming_the_file(tmp_path):
     import pickle
 
-    from vtfset.encoder.packs import load_pack
-    from vtfset.fit import pack_head
+    from vtfset.packs import load_pack
+    from vtfset.packs import pack_head
     from vtfset.heads import UnsafePickleError
 
     pack, masks_file, masks = flame_pack(tmp_path / "pack")
@@ -138,12 +139,12 @@ def test_damaged_or_hostile_region_masks_are_one_line_naming_the_file(tmp_path):
                              ({**masks, "forehead": np.array([0, 6000])}, "region 'forehead' is not a list of vertex indices"),
                              ([1, 2], "expected a pickled dict")):
         bad.write_bytes(pickle.dumps(content, protocol=2))
-        with pytest.raises(vm.RegionError, match=message) as caught:
-            vm.flame_regions(head, vm.read_flame_masks(bad), bad)
+        with pytest.raises(regions_of.RegionError, match=message) as caught:
+            regions_of.flame_regions(head, regions_of.read_flame_masks(bad), bad)
         assert str(bad) in str(caught.value)
     bad.write_bytes(pickle.dumps(__import__("os").getcwd))  # a pickle naming code: refused, never run
     with pytest.raises(UnsafePickleError):
-        vm.read_flame_masks(bad)
+        regions_of.read_flame_masks(bad)
     bad.write_bytes(b"\x80\x02not a pickle")
-    with pytest.raises(vm.RegionError, match="not a readable FLAME_masks.pkl"):
-        vm.read_flame_masks(bad)
+    with pytest.raises(regions_of.RegionError, match="not a readable FLAME_masks.pkl"):
+        regions_of.read_flame_masks(bad)

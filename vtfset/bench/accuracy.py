@@ -127,7 +127,7 @@ def _video_of(tracks: dict, clip: str) -> str:
 
 
 def bench_accuracy(folder: Path, corpus_config: CorpusConfig = BENCH_CORPUS) -> dict:
-    from ..encoder.packs import PackError, load_pack
+    from ..packs import PackError, load_pack
     from ..encoder.quantize import quantize_pack
 
     corpus = folder / "corpus"

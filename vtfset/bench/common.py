@@ -159,7 +159,7 @@ def run_workspace(config: PipelineConfig, videos: list[Video], workdir: Path, wo
 def encoder_pack(folder: Path, name: str, encoder: Path) -> Path:
     """A pack named `name` around `encoder`, with the bundled stand-in pack's other files (its detail
     decoder, head and Face Mesh embedding)."""
-    from ..encoder.packs import load_pack, write_pack
+    from ..packs import load_pack, write_pack
 
     standin = load_pack("standin")
     pack = folder / f"pack-{name}"

@@ -60,7 +60,7 @@ def bench_encoder(folder: Path, repeats: int = 3, deca_sized: bool = True) -> di
     """Bare session at its best batch (the limit), the encode stage end to end, and a naive
     one-frame-at-a-time loop, for the stand-in encoder and a DECA-sized model (random weights)."""
     from ..encoder.deca_export import export_random_deca_encoder
-    from ..encoder.packs import PackError, load_pack
+    from ..packs import PackError, load_pack
     from ..encoder.quantize import quantize_pack
 
     folder.mkdir(parents=True, exist_ok=True)

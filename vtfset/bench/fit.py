@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..encoder.packs import load_pack
-from ..fit import fit_clip, pack_head
+from ..packs import load_pack, pack_head
+from ..fit import fit_clip
 from ..heads.layout import GLOBAL_ROTATION
 from ..manifest import load_manifest
 from ..pose import euler_degrees, jaw_degrees

@@ -48,7 +48,7 @@ def corpus(folder: Path, videos: int, seconds: float) -> list[Video]:
 
 def _encoder_model(folder: Path, encoder: str) -> Path:
     from ..encoder.deca_export import export_random_deca_encoder
-    from ..encoder.packs import load_pack
+    from ..packs import load_pack
 
     if encoder == "standin":
         return load_pack("standin").path("encoder")
@@ -139,7 +139,7 @@ def bench_pipeline(folder: Path, encoder: str = "standin", precision: str = "fp3
 
 
 def pack_model(pack: Path, precision: str) -> Path:
-    from ..encoder.packs import load_pack
+    from ..packs import load_pack
 
     return load_pack(pack).path("encoder_int8" if precision == "int8" else "encoder")
 

@@ -28,7 +28,7 @@ def bench_render(model: RenderModel | None = None, size: int = 512, repeats: int
                  config: RenderConfig | None = None) -> dict:
     """Measure; returns a JSON-able dict of the figures and what they were measured on."""
     if model is None:
-        from vtfset.encoder.packs import load_pack
+        from vtfset.packs import load_pack
 
         model = RenderModel.from_pack(load_pack("standin"))
     config = config or RenderConfig()

@@ -112,7 +112,7 @@ def cmd_models_train_standin(args: argparse.Namespace) -> int:
 
 
 def cmd_models_quantize(args: argparse.Namespace) -> int:
-    from ..encoder.packs import PackError, load_pack, resolve
+    from ..packs import PackError, load_pack, resolve
     from ..encoder.quantize import QuantizeError, quantize_pack
 
     if args.frames < 1:
@@ -133,9 +133,8 @@ def cmd_models_embed_mesh(args: argparse.Namespace) -> int:
     source = Path(args.embedding) if args.embedding else None
     if source is None:
         say(f"measuring where Face Mesh's points sit on the head of {args.pack} ({args.views} renders)")
-    from ..encoder.packs import PackError
-    from ..fit import EmbeddingError
     from ..heads import HeadModelError
+    from ..packs import EmbeddingError, PackError
 
     try:
         path, figures = embed_pack(args.pack, DeriveConfig(views=args.views, seed=args.seed), source)

@@ -1,1 +1,1 @@
-"""The encoder: the DECA-compatible ONNX contract, model packs, and the encode stage."""
+"""The encoder: the DECA-compatible ONNX contract, its precisions and the stand-in encoder's training (model packs: vtfset/packs/)."""

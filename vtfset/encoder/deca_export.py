@@ -35,7 +35,7 @@ from torch import nn
 
 from vtfset.encoder.contract import INPUT_NAME, INPUT_SIZE, OUTPUTS, Encoder
 from vtfset.encoder.deca_arch import CHECKPOINT_KEYS, N_DETAIL_INPUT, ContractEncoder, build_deca, randomize
-from vtfset.encoder.packs import sha256_of, write_pack
+from vtfset.packs import sha256_of, write_pack
 from vtfset.heads import load_flame
 from vtfset.heads.model import HeadModelError
 from vtfset.heads.safe_pickle import UnsafePickleError

@@ -19,7 +19,7 @@ from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantTy
 from onnxruntime.quantization.shape_inference import quant_pre_process
 
 from .contract import INPUT_NAME, Encoder
-from .packs import ROLES, load_pack, write_pack
+from ..packs import ROLES, load_pack, write_pack
 from .frames import frames_224
 
 INT8_ROLE = "encoder_int8"

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from vtfset.encoder.contract import INPUT_SIZE, OUTPUTS, Encoder
-from vtfset.encoder.packs import load_pack
+from vtfset.packs import load_pack
 from vtfset.heads.layout import GLOBAL_ROTATION, JAW_ROTATION
 from vtfset.heads.standin import STANDIN_ASSET, Part, load_standin
 from vtfset.pose import geodesic_degrees

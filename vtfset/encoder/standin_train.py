@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from vtfset.encoder.contract import INPUT_SIZE, OUTPUTS, check_model
-from vtfset.encoder.packs import BUNDLED, load_pack, write_pack
+from vtfset.packs import BUNDLED, load_pack, write_pack
 from vtfset.heads.layout import N_EXPRESSION, N_SHAPE
 from vtfset.heads.standin import STANDIN_ASSET, load_standin
 from vtfset.heads.standin_detail import DETAIL_DECODER_ASSET

@@ -15,32 +15,22 @@ stand-in, or a FLAME the user has no embedding file for) `derive_embedding` meas
    their coordinate-wise median (a robust average that is still a point on the surface).
 
 Held-out views (other angles) then measure the embedding's reprojection error: Face Mesh's points
-against the embedded points projected with the known camera, in crop pixels.
-
-Files. vtfset writes an uncompressed npz with `point_ids` (L, Face Mesh's numbers), `face_index`
-(L) and `barycentric` (L x 3), plus the derivation's figures. The FLAME-to-MediaPipe embedding
-published with the metrical tracker (`mediapipe_landmark_embedding.npz`: `lmk_face_idx`,
-`lmk_b_coords`, `landmark_indices`, 105 points) is read too (docs/deca.md).
+against the embedded points projected with the known camera, in crop pixels. The file format is
+vtfset/packs/embedding.py's.
 """
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from vtfset.heads.model import HeadModel, HeadModelError, LandmarkEmbedding
+from vtfset.packs.embedding import N_POINTS, read_embedding, with_ids, write_embedding
 
-N_POINTS = 468
-# Keys of the two file formats.
-VTFSET_KEYS = ("point_ids", "face_index", "barycentric")
-PUBLISHED_KEYS = ("landmark_indices", "lmk_face_idx", "lmk_b_coords")
+PLAIN_SKIN = np.array([0.72, 0.55, 0.45])  # renders of a head with no albedo model of its own (FLAME)
 
-
-class EmbeddingError(ValueError):
-    """An embedding file that does not hold what it should; the message names the file and key."""
 
 
 @dataclass(frozen=True)
@@ -185,51 +175,6 @@ def derive_embedding(head: HeadModel, albedo: np.ndarray, config: DeriveConfig =
     return embedding, figures
 
 
-def with_ids(embedding: LandmarkEmbedding, ids: np.ndarray) -> LandmarkEmbedding:
-    return LandmarkEmbedding(embedding.vertex_index, embedding.weights, np.asarray(ids, np.int64))
-
-
-def write_embedding(path: Path, face_index: np.ndarray, barycentric: np.ndarray, point_ids: np.ndarray,
-                    figures: dict) -> Path:
-    """The vtfset format, byte-reproducible (the dataset's npz writer: fixed entry order and date)."""
-    from vtfset.dataset.format import encode_npz
-
-    arrays = {"point_ids": np.asarray(point_ids, np.int32), "face_index": np.asarray(face_index, np.int32),
-              "barycentric": np.asarray(barycentric, np.float64),
-              "figures": np.frombuffer(json.dumps(figures, sort_keys=True).encode(), np.uint8)}
-    path.write_bytes(encode_npz(arrays))
-    return path
-
-
-def read_embedding(path: Path, faces: np.ndarray) -> LandmarkEmbedding:
-    """A Face Mesh embedding file in either format, checked against the head's faces."""
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise EmbeddingError(f"{path}: not an npz embedding file ({e})") from None
-    for keys in (VTFSET_KEYS, PUBLISHED_KEYS):
-        if all(k in arrays for k in keys):
-            ids, face_index, bary = (arrays[k] for k in keys)
-            break
-    else:
-        raise EmbeddingError(f"{path}: expected arrays {', '.join(VTFSET_KEYS)} (vtfset) or "
-                             f"{', '.join(PUBLISHED_KEYS)} (the published FLAME-MediaPipe embedding); "
-                             f"it has {', '.join(sorted(arrays)) or 'none'}")
-    ids, face_index = np.asarray(ids).reshape(-1), np.asarray(face_index).reshape(-1)
-    bary = np.asarray(bary, np.float64).reshape(len(face_index), -1) if len(face_index) else np.zeros((0, 3))
-    if len(ids) != len(face_index) or bary.shape[1:] != (3,):
-        raise EmbeddingError(f"{path}: {len(ids)} point ids, {len(face_index)} faces and barycentric "
-                             f"{bary.shape}: expected L, L and L x 3")
-    if len(ids) == 0 or ids.min() < 0 or ids.max() >= N_POINTS or len(set(ids.tolist())) != len(ids):
-        raise EmbeddingError(f"{path}: point ids must be distinct Face Mesh numbers in [0, {N_POINTS})")
-    if not np.all(np.isfinite(bary)) or np.abs(bary.sum(1) - 1).max() > 1e-3:
-        raise EmbeddingError(f"{path}: barycentric rows must be finite and sum to 1")
-    try:
-        embedding = LandmarkEmbedding.on_faces(faces, face_index, bary)
-    except HeadModelError as e:
-        raise EmbeddingError(f"{path}: {e}") from None
-    return with_ids(embedding, ids)
 
 
 def embed_pack(ref: str | Path, config: DeriveConfig = DeriveConfig(), source: Path | None = None,
@@ -237,9 +182,7 @@ def embed_pack(ref: str | Path, config: DeriveConfig = DeriveConfig(), source: P
     """Give a model pack its Face Mesh embedding: measured on its head (stand-in or FLAME), or read
     from `source` (a published embedding file, checked against the head), then written into the pack
     folder and named in its pack.toml with its sha256. Returns the file and the figures."""
-    from vtfset.encoder.packs import load_pack, write_pack
-    from vtfset.fit import MESH_EMBEDDING, pack_head
-    from vtfset.heads import load_standin
+    from vtfset.packs import MESH_EMBEDDING, load_pack, pack_albedo, pack_head, write_pack
 
     pack = load_pack(ref)
     head = pack_head(pack)
@@ -248,8 +191,9 @@ def embed_pack(ref: str | Path, config: DeriveConfig = DeriveConfig(), source: P
         figures = {"source": Path(source).name, "points": len(embedding)}
         face_index, barycentric = _faces_of(embedding, head.faces)
     else:
-        albedo = (load_standin(pack.path("head")).albedo.colours(np.zeros((1, 50)))[0] if pack.kind == "standin"
-                  else np.broadcast_to(np.array([0.72, 0.55, 0.45]), (head.n_vertices, 3)))
+        colours = pack_albedo(pack)
+        albedo = (colours(np.zeros((1, 50)))[0] if colours is not None
+                  else np.broadcast_to(PLAIN_SKIN, (head.n_vertices, 3)))
         embedding, figures = derive_embedding(head, albedo, config, progress)
         face_index, barycentric = _faces_of(embedding, head.faces)
     name = f"{MESH_EMBEDDING}.npz"

@@ -45,15 +45,12 @@ class RenderModel:
 
     @classmethod
     def from_pack(cls, pack, threads: int = 1) -> RenderModel:
-        """From a loaded vtfset.encoder.packs.ModelPack (standin: its head and albedo; deca: FLAME)."""
-        from vtfset.fit import pack_head
-        from vtfset.heads import load_standin
+        """From a loaded vtfset.packs.ModelPack (standin: its head and albedo; deca: FLAME)."""
+        from vtfset.packs import pack_albedo, pack_head
 
         decoder = DetailDecoder(pack.path("detail_decoder"), threads=threads)
         head = pack_head(pack)  # with its Face Mesh embedding when the pack has one
-        if pack.kind == "standin":
-            return cls(head, load_standin(pack.path("head")).albedo.colours, decoder, pack.kind)
-        return cls(head, None, decoder, pack.kind)
+        return cls(head, pack_albedo(pack), decoder, pack.kind)
 
     def albedo_of(self, tex: np.ndarray) -> np.ndarray:
         """Per-vertex albedo V x 3 for one frame's tex (50)."""

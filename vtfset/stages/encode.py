@@ -22,7 +22,7 @@ from ..encoder.config import EncodeConfig
 from ..encoder.contract import ContractError, Encoder
 from ..encoder.contract import OUTPUTS as CONTRACT_OUTPUTS
 from ..encoder.frames import batches, prefetch
-from ..encoder.packs import PackError, load_pack
+from ..packs import PackError, load_pack
 from ..encoder.precision import effective
 from ..geometry import rescale_transform
 from ..lazy import lazy_module

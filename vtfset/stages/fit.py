@@ -24,8 +24,8 @@ from typing import TypedDict
 import numpy as np
 
 from ..encoder.contract import OUTPUTS as CONTRACT_OUTPUTS
-from ..encoder.packs import PackError, load_pack
-from ..fit import MESH_EMBEDDING, EmbeddingError, FitConfig, fit_clip, pack_head
+from ..packs import MESH_EMBEDDING, EmbeddingError, PackError, load_pack, pack_head
+from ..fit import FitConfig, fit_clip
 from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Ship, Stage, StageRefused
 from . import track
 

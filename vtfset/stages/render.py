@@ -53,7 +53,7 @@ def _renderer(pack: str, threads: int, subdivisions: int):
     """The pack's head model, detail decoder and a renderer of them (a PanelRenderer), made once per
     worker process and kept for every clip it renders (never closed: the process's exit frees the
     GL context). pyrender and EGL load here, in the workers, not wherever the stage is declared."""
-    from ..encoder.packs import load_pack
+    from ..packs import load_pack
     from ..qa.panels import PanelRenderer, RenderModel
 
     return PanelRenderer(RenderModel.from_pack(load_pack(pack, verify=False), threads=threads), subdivisions)

@@ -187,12 +187,11 @@ def _score_rows(score: Scorer, rows: dict[str, list[np.ndarray]]) -> dict[str, d
 def _vertex_setup(clips: list[Clip], pack: str | Path | None, regions: str | Path | None):
     """The vertex metrics for the head the clips' coefficients drive, and the report's note on
     them; (None, why) when that head's lip and upper-face regions are not known."""
-    from vtfset.encoder.packs import PackError, load_pack
-    from vtfset.fit import pack_head
-    from vtfset.heads import UnsafePickleError, load_standin
+    from vtfset.heads import UnsafePickleError
+    from vtfset.heads.regions import RegionError
+    from vtfset.packs import PackError, RegionsUnavailable, load_pack, pack_kind
     from vtfset.trainer.errors import TrainerError
-    from vtfset.trainer.vertex_metrics import (RegionError, VertexMetrics, flame_regions, read_flame_masks,
-                                               standin_regions)
+    from vtfset.trainer.vertex_metrics import VertexMetrics
 
     heads = sorted({c.head for c in clips})
     if len(heads) != 1:
@@ -206,25 +205,15 @@ def _vertex_setup(clips: list[Clip], pack: str | Path | None, regions: str | Pat
             raise TrainerError(f"--pack {pack}: {e}") from None
         if loaded.kind != kind:
             raise TrainerError(f"--pack {pack}: a {loaded.kind} pack, but the clips' coefficients drive the {kind} head")
-    note = "millimetres, neutral identity, no head rotation"
-    if kind == "standin":
-        if regions is not None:
-            raise TrainerError(f"--regions {regions}: the clips drive the stand-in head, whose regions vtfset "
-                               "defines itself; --regions is FLAME's region masks, for a deca pack's clips")
-        standin = load_standin(loaded.path("head")) if loaded else load_standin()
-        return VertexMetrics(standin.head, standin_regions(standin.head, standin.vertex_part)), f"stand-in head; {note}"
-    if regions is not None and loaded is None:
-        raise TrainerError(f"--regions {regions}: needs --pack DIR, the pack whose FLAME head the regions are of")
-    if loaded is None or regions is None:
-        return None, (f"unavailable: the clips drive the {kind} pack's head (FLAME); LVE, FDD and MOD need its lip "
-                      "and upper-face regions: pass --pack DIR (the pack the shards were made with) and "
-                      "--regions FLAME_masks.pkl (from the FLAME download)")
-    head = pack_head(loaded)
     try:
-        return VertexMetrics(head, flame_regions(head, read_flame_masks(Path(regions)), regions)), \
-            f"{kind} pack's head ({head.name}) with the regions of {regions}; {note}"
+        head, face_regions, which = pack_kind(kind).regions(loaded, Path(regions) if regions is not None else None)
+    except RegionsUnavailable as e:
+        return None, f"unavailable: {e}"
     except (RegionError, UnsafePickleError) as e:
         raise TrainerError(f"--regions {e}") from None
+    except ValueError as e:  # an option the kind's head cannot take
+        raise TrainerError(str(e)) from None
+    return VertexMetrics(head, face_regions), f"{which}; millimetres, neutral identity, no head rotation"
 
 
 def format_report(report: dict) -> str:

@@ -1,6 +1,6 @@
 """Model packs: a folder with a `pack.toml` naming its files and their sha256.
 
-    kind = "standin"            # or "deca"
+    kind = "standin"            # or "deca": a kind of vtfset/packs/registry.py
     name = "standin"
     version = "2"
     [files.encoder]             # the DECA-compatible encoder (ONNX)
@@ -28,10 +28,11 @@ import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 
-KINDS = ("standin", "deca")
+from .registry import KINDS
+
 ROLES = ("encoder", "encoder_int8", "detail_decoder", "head", "landmarks", "mesh_embedding")
 REQUIRED_ROLES = ("encoder", "detail_decoder", "head")
-BUNDLED = {"standin": Path(__file__).resolve().parent.parent / "assets"}
+BUNDLED = {name: kind.bundled for name, kind in KINDS.items() if kind.bundled is not None}
 # DECA's bbox mode: its released encoder was trained on faces framed this way.
 DECA_FRAMING = {"box_scale": 1.25, "centre_shift": 0.12}
 

@@ -1,0 +1,73 @@
+"""The Face Mesh embedding file of a model pack (its `mesh_embedding` role): where each of Face
+Mesh's 468 points sits on the pack's head, as a face and barycentric coordinates.
+
+vtfset writes an uncompressed npz with `point_ids` (L, Face Mesh's numbers), `face_index` (L) and
+`barycentric` (L x 3), plus the derivation's figures (vtfset/fit/embedding.py measures them). The
+FLAME-to-MediaPipe embedding published with the metrical tracker (`mediapipe_landmark_embedding.npz`:
+`lmk_face_idx`, `lmk_b_coords`, `landmark_indices`, 105 points) is read too (docs/deca.md).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from vtfset.heads.model import HeadModelError, LandmarkEmbedding
+
+N_POINTS = 468
+# Keys of the two file formats.
+VTFSET_KEYS = ("point_ids", "face_index", "barycentric")
+PUBLISHED_KEYS = ("landmark_indices", "lmk_face_idx", "lmk_b_coords")
+
+
+class EmbeddingError(ValueError):
+    """An embedding file that does not hold what it should; the message names the file and key."""
+
+
+def with_ids(embedding: LandmarkEmbedding, ids: np.ndarray) -> LandmarkEmbedding:
+    return LandmarkEmbedding(embedding.vertex_index, embedding.weights, np.asarray(ids, np.int64))
+
+
+def write_embedding(path: Path, face_index: np.ndarray, barycentric: np.ndarray, point_ids: np.ndarray,
+                    figures: dict) -> Path:
+    """The vtfset format, byte-reproducible (the dataset's npz writer: fixed entry order and date)."""
+    from vtfset.dataset.format import encode_npz
+
+    arrays = {"point_ids": np.asarray(point_ids, np.int32), "face_index": np.asarray(face_index, np.int32),
+              "barycentric": np.asarray(barycentric, np.float64),
+              "figures": np.frombuffer(json.dumps(figures, sort_keys=True).encode(), np.uint8)}
+    path.write_bytes(encode_npz(arrays))
+    return path
+
+
+def read_embedding(path: Path, faces: np.ndarray) -> LandmarkEmbedding:
+    """A Face Mesh embedding file in either format, checked against the head's faces."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise EmbeddingError(f"{path}: not an npz embedding file ({e})") from None
+    for keys in (VTFSET_KEYS, PUBLISHED_KEYS):
+        if all(k in arrays for k in keys):
+            ids, face_index, bary = (arrays[k] for k in keys)
+            break
+    else:
+        raise EmbeddingError(f"{path}: expected arrays {', '.join(VTFSET_KEYS)} (vtfset) or "
+                             f"{', '.join(PUBLISHED_KEYS)} (the published FLAME-MediaPipe embedding); "
+                             f"it has {', '.join(sorted(arrays)) or 'none'}")
+    ids, face_index = np.asarray(ids).reshape(-1), np.asarray(face_index).reshape(-1)
+    bary = np.asarray(bary, np.float64).reshape(len(face_index), -1) if len(face_index) else np.zeros((0, 3))
+    if len(ids) != len(face_index) or bary.shape[1:] != (3,):
+        raise EmbeddingError(f"{path}: {len(ids)} point ids, {len(face_index)} faces and barycentric "
+                             f"{bary.shape}: expected L, L and L x 3")
+    if len(ids) == 0 or ids.min() < 0 or ids.max() >= N_POINTS or len(set(ids.tolist())) != len(ids):
+        raise EmbeddingError(f"{path}: point ids must be distinct Face Mesh numbers in [0, {N_POINTS})")
+    if not np.all(np.isfinite(bary)) or np.abs(bary.sum(1) - 1).max() > 1e-3:
+        raise EmbeddingError(f"{path}: barycentric rows must be finite and sum to 1")
+    try:
+        embedding = LandmarkEmbedding.on_faces(faces, face_index, bary)
+    except HeadModelError as e:
+        raise EmbeddingError(f"{path}: {e}") from None
+    return with_ids(embedding, ids)
