@@ -166,15 +166,15 @@ def test_qa_calibrate_reports_every_metric_and_writes_a_fragment_the_recipe_acce
     import tomllib
 
     from vtfset.config import load_config
-    from vtfset.qa.calibrate import THRESHOLDS
+    from vtfset.stages import declared_flags
 
     root, _ = built
     out = tmp_path / "thresholds.toml"
     capsys.readouterr()
     assert main(["qa", "calibrate", str(root / "w"), "--out", str(out)]) == 0
     printed = capsys.readouterr().out
-    for t in THRESHOLDS:
-        assert t.metric in printed
+    for _, flag in declared_flags():
+        assert flag.figure is None or flag.figure in printed
     fragment = tomllib.loads(out.read_text())
     assert set(fragment) >= {"render", "sync", "agree"} and "landmark_error" in fragment["render"]["thresholds"]
     recipe = tmp_path / "recipe.toml"

@@ -9,9 +9,8 @@ import av
 import pytest
 
 from vtfset.cli import main
-from vtfset.qa.calibrate import THRESHOLDS, _current
 from vtfset.recipes import load_recipe
-from vtfset.stages import finished
+from vtfset.stages import declared_flags, finished
 
 pytestmark = pytest.mark.slow
 
@@ -66,15 +65,15 @@ def test_every_demo_clip_is_far_from_every_flags_threshold(demo_run):
     assert len(rendered) == 6
     judged = set()
     for clip, record in rendered.items():
-        for t in THRESHOLDS:
-            value = record.result["metrics"].get(t.metric)
+        for _, flag in declared_flags():
+            value = record.result["metrics"].get(flag.figure) if flag.figure else None
             if value is None:  # not judged on this clip (docs/qa-guide.md says when)
                 continue
-            value = abs(value) if t.absolute else value
-            near = closeness(value, _current(config, t.key) * t.scale, t.worse, t.metric)
-            margin = NARROWER.get(t.metric, MARGIN)
-            assert near <= margin, f"{clip}: {t.metric} {value} is {near:.2f} of the way to {t.key}"
-            judged.add(t.metric)
+            value = abs(value) if flag.absolute else value
+            near = closeness(value, flag.limit(config), flag.worse, flag.figure)
+            margin = NARROWER.get(flag.figure, MARGIN)
+            assert near <= margin, f"{clip}: {flag.figure} {value} is {near:.2f} of the way to {flag.threshold}"
+            judged.add(flag.figure)
     # The figures the demo's faces must keep clear of are all measured.
     assert {"landmark_error", "jitter", "face_size_px", "blur", "sync_correlation", "fit_residual_px"} <= judged
     for subject in finished(demo_run.work, "identity").values():

@@ -11,9 +11,8 @@ import pytest
 
 from vtfset.bench.isa import HELD, forced_env, level_below, native_level
 from vtfset.manifest import load_manifest, write_manifest_csv
-from vtfset.qa.calibrate import THRESHOLDS, _current
 from vtfset.recipes import load_recipe, recipe_path
-from vtfset.stages import finished
+from vtfset.stages import declared_flags, finished
 
 pytestmark = pytest.mark.slow
 
@@ -58,10 +57,12 @@ def test_a_clip_rerun_on_the_lower_instruction_set_keeps_its_flags_and_figures(d
     for clip, record in held.items():
         here, there = record.result, plain[clip].result
         assert here["flags"] == there["flags"] == []
-        for t in THRESHOLDS:
-            a, b = here["metrics"].get(t.metric), there["metrics"].get(t.metric)
-            assert (a is None) == (b is None), t.metric
+        for _, flag in declared_flags():
+            if flag.figure is None:
+                continue
+            a, b = here["metrics"].get(flag.figure), there["metrics"].get(flag.figure)
+            assert (a is None) == (b is None), flag.figure
             if a is not None:
-                allowed = FIGURE_SHARE_OF_THRESHOLD * _current(config, t.key) * t.scale
-                assert abs(a - b) <= allowed, f"{clip}: {t.metric} {b} here, {a} held to {level}"
+                allowed = FIGURE_SHARE_OF_THRESHOLD * flag.limit(config)
+                assert abs(a - b) <= allowed, f"{clip}: {flag.figure} {b} here, {a} held to {level}"
     print(json.dumps({"level": level, "clips": sorted(held)}))

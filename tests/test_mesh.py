@@ -165,7 +165,7 @@ def test_a_frozen_jaw_is_flagged(corpus, tmp_path):
     out.mkdir()
     figures = agree.run(None, inputs, ConfigView(PipelineConfig(), ("agree",)), out, Budget(1, False))
     assert figures["jaw"] < 0.5 and figures["yaw"] < 0
-    assert figures["flags"] == [agree.JAW_FLAG, agree.POSE_FLAG]
+    assert figures["flags"] == [agree.JAW.name, agree.POSE[0].name]
     # The encoder's own figures stand beside the shipped motion's: it did follow the mouth.
     assert figures["encoder"]["jaw"] > 0.5 and figures["encoder"]["yaw"] > 0.5, figures
     assert json.loads((out / "agreement.json").read_text())["flags"] == figures["flags"]

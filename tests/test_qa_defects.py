@@ -20,8 +20,8 @@ from vtfset.workspace import Workspace
 
 pytestmark = pytest.mark.slow  # runs the track, crop and mesh stages on generated videos
 
-PICTURE_DEFECTS = {"blur": crop.BLUR_FLAG, "frozen": crop.FROZEN_FLAG, "shake": track.SHAKE_FLAG,
-                   "second_face": track.SECOND_FACE_FLAG, "occluded_mouth": mesh.OCCLUDED_FLAG}
+PICTURE_DEFECTS = {"blur": crop.BLURRED.name, "frozen": crop.FROZEN.name, "shake": track.CAMERA_SHAKE.name,
+                   "second_face": track.SECOND_FACE.name, "occluded_mouth": mesh.OCCLUDED.name}
 PICTURE_FLAGS = set(PICTURE_DEFECTS.values())
 RECIPE = """
 name = "defects-test"

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from ..manifest import load_manifest
 from ..runner.session import load_workspace
-from ..stages import finished
+from ..stages import declared_flags, finished
 from ..stages.qa_index import clips_index, early_records
 from ..atomic import dumps
 from .common import CliError, say
@@ -47,6 +47,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                     "shake, occluded_mouth, second_face, still)")
     qd.add_argument("--force", action="store_true", help="replace existing manifests")
     qd.set_defaults(fn=cmd_qa_defects)
+    qf = qa.add_parser("flags", help="every QA flag: the stage that raises it, its figure, threshold, direction "
+                       "and meaning")
+    qf.add_argument("--pipeline", default=None, help="a recipe (a shipped one's name or a file) for its thresholds "
+                    "(default: the settings' defaults)")
+    qf.add_argument("--json", action="store_true")
+    qf.set_defaults(fn=cmd_qa_flags)
     qm = qa.add_parser("sync-model", help="check the sync model on finished clips (leave-one-out), and train one")
     qm.add_argument("--workdir", action="append", required=True, help="a workspace with finished mesh clips (repeat)")
     qm.add_argument("--out", default=None, help="write a model trained on every clip (for sync.model)")
@@ -104,7 +110,7 @@ def cmd_qa_calibrate(args: argparse.Namespace) -> int:
         raise CliError(f"{args.workdir}: no rendered clips to calibrate on (run the recipe through its render stage, "
                        "or --early for the figures of the stages run so far)" if not args.early else
                        f"{args.workdir}: no cropped clips to calibrate on (run the recipe through its crop stage)")
-    report = calibrate(records, config, args.percentile)
+    report = calibrate(records, config, [flag for _, flag in declared_flags()], args.percentile)
     text = fragment(report, args.workdir)
     if args.json:
         print(dumps(report))
@@ -115,6 +121,26 @@ def cmd_qa_calibrate(args: argparse.Namespace) -> int:
         partial.write_text(text, encoding="utf-8")
         partial.replace(args.out)
         say(f"{args.out}: the suggested thresholds (paste them into your recipe)")
+    return 0
+
+
+def cmd_qa_flags(args: argparse.Namespace) -> int:
+    from ..qa.flag import flags_table
+
+    if args.pipeline is None:
+        from ..config import PipelineConfig
+
+        config = PipelineConfig()
+    else:
+        from ..config import ConfigError, load_config
+        from ..recipes import recipe_path
+
+        try:
+            config = load_config(args.pipeline if Path(args.pipeline).is_file() else recipe_path(args.pipeline))
+        except (ConfigError, FileNotFoundError) as e:
+            raise CliError(f"--pipeline {args.pipeline}: {e}") from None
+    rows = [flag.row(stage, config) for stage, flag in declared_flags()]
+    print(dumps(rows) if args.json else flags_table(rows), end="" if args.json else "\n")
     return 0
 
 

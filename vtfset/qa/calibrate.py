@@ -9,58 +9,22 @@ still catches the defects it is for is a separate question, answered by the inje
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from functools import reduce
-
 import numpy as np
 
 
-@dataclass(frozen=True)
-class Threshold:
-    metric: str  # key of the render record's metrics
-    key: str  # the recipe key it is compared with
-    worse: str  # "above" or "below": which side of the threshold flags
-    flag: str
-    scale: float = 1.0  # metric units per recipe unit (sync_lag_ms against sync.max_offset_s)
-    absolute: bool = False  # compared by its size (a lag either way)
-
-
-THRESHOLDS = (
-    Threshold("landmark_error", "render.thresholds.landmark_error", "above", "landmark_error"),
-    Threshold("bad_frame_share", "render.thresholds.bad_frame_share", "above", "bad_frame_share"),
-    Threshold("jitter", "render.thresholds.jitter", "above", "jitter"),
-    Threshold("face_size_px", "render.thresholds.face_size_px", "below", "face_size_px"),
-    Threshold("detection_score", "render.thresholds.detection_score", "below", "detection_score"),
-    Threshold("interpolated_share", "render.thresholds.interpolated_share", "above", "interpolated_share"),
-    Threshold("identity_spread", "render.thresholds.identity_spread", "above", "identity_spread"),
-    Threshold("sync_correlation", "sync.min_correlation", "below", "no_av_sync"),
-    Threshold("sync_confidence", "sync.min_confidence", "below", "no_av_sync"),
-    Threshold("sync_lag_ms", "sync.max_offset_s", "above", "av_offset", scale=1000.0, absolute=True),
-    Threshold("mouth_detail", "mesh.min_mouth_detail", "below", "mouth_occluded"),
-    Threshold("blur", "crop.max_blur", "above", "blurred_face"),
-    Threshold("frozen_s", "crop.max_frozen_s", "above", "frozen_picture"),
-    Threshold("camera_shake", "track.max_camera_shake", "above", "camera_shake"),
-    Threshold("second_face_share", "track.max_second_face_share", "above", "second_face"),
-    Threshold("fit_residual_px", "fit.max_residual_px", "above", "fit_residual_high"),
-    Threshold("encoder_jaw_r", "agree.min_jaw_correlation", "below", "encoder_jaw_disagrees"),
-    Threshold("encoder_yaw_r", "agree.min_yaw_correlation", "below", "encoder_pose_disagrees"),
-    Threshold("encoder_pitch_r", "agree.min_pitch_correlation", "below", "encoder_pose_disagrees"),
-)
 PERCENTILES = (5, 10, 50, 90, 95)
 
 
-def _current(config, key: str):
-    return reduce(getattr, key.split("."), config)
-
-
-def calibrate(records: dict[str, dict], config, percentile: float = 95.0) -> dict:
-    """records: {clip: the render stage's result}. Returns metrics, flags and suggestions."""
+def calibrate(records: dict[str, dict], config, flags, percentile: float = 95.0) -> dict:
+    """records: {clip: the render stage's result}; flags: the declared vtfset.qa.flag.Flag objects
+    (`vtfset.stages.declared_flags`), each measured when it has a threshold. Returns metrics, flags
+    and suggestions."""
     metrics, suggestions = {}, {}
-    for t in THRESHOLDS:
-        values = [r["metrics"].get(t.metric) for r in records.values()]
+    for t in (f for f in flags if f.threshold is not None):
+        values = [r["metrics"].get(t.figure) for r in records.values()]
         values = np.array([abs(v) if t.absolute else v for v in values if v is not None], dtype=np.float64)
-        current = _current(config, t.key)
-        row = {"key": t.key, "flag": t.flag, "worse": t.worse, "clips": int(len(values)), "threshold": current,
+        current = t.setting(config)
+        row = {"key": t.threshold, "flag": t.name, "worse": t.worse, "clips": int(len(values)), "threshold": current,
                "threshold_in_metric_units": current * t.scale}
         if len(values):
             row.update({f"p{p}": round(float(np.percentile(values, p)), 4) for p in PERCENTILES})
@@ -68,14 +32,14 @@ def calibrate(records: dict[str, dict], config, percentile: float = 95.0) -> dic
             row["past_threshold"] = round(float(past.mean()), 3)
             if values.max() > values.min():  # every clip alike (all 0, say) gives no threshold to set
                 at = np.percentile(values, percentile if t.worse == "above" else 100 - percentile) / t.scale
-                suggestions[t.key] = float(f"{at:.3g}")
-        metrics[t.metric] = row
-    flags: dict[str, int] = {}
+                suggestions[t.threshold] = float(f"{at:.3g}")
+        metrics[t.figure] = row
+    raised: dict[str, int] = {}
     for record in records.values():
         for flag in record.get("flags", []):
-            flags[flag] = flags.get(flag, 0) + 1
+            raised[flag] = raised.get(flag, 0) + 1
     return {"clips": len(records), "percentile": percentile, "metrics": metrics,
-            "flags": {f: {"clips": n, "share": round(n / len(records), 3)} for f, n in sorted(flags.items())},
+            "flags": {f: {"clips": n, "share": round(n / len(records), 3)} for f, n in sorted(raised.items())},
             "suggested": suggestions}
 
 

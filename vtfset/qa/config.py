@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 
 from vtfset.settings import ConfigError, setting
 
+from .flag import Flag
+
 IMAGE_FORMATS = ("png", "jpeg")
 
 
@@ -71,6 +73,24 @@ class RenderConfig:
     def _check(self, where: str) -> None:
         if self.sample_frames + self.worst_frames == 0:
             raise ConfigError(f"{where}sample_frames, worst_frames: both 0, expected at least one frame to show")
+
+
+def _render_flag(name: str, worse: str, meaning: str) -> Flag:
+    return Flag(name, name, f"render.thresholds.{name}", worse, meaning)
+
+
+# The render stage's own flags: each is judged by the QA metric of its name against the threshold
+# of its name (FlagThresholds).
+RENDER_FLAGS = (
+    _render_flag("landmark_error", "above", "the fitted head's five points sit off the detected face (a head "
+                                            "that slipped, a wrong camera)"),
+    _render_flag("bad_frame_share", "above", "many single frames where the head sits off the face"),
+    _render_flag("jitter", "above", "the fitted head trembles on screen from frame to frame"),
+    _render_flag("face_size_px", "below", "the face is too small in the source to fit well"),
+    _render_flag("detection_score", "below", "the face detector was unsure of the face over the clip"),
+    _render_flag("interpolated_share", "above", "many frames bridged over detector misses"),
+    _render_flag("identity_spread", "above", "the encoder's identity drifts over the clip's frames"),
+)
 
 
 def image_extension(image_format: str) -> str:

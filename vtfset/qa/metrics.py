@@ -27,21 +27,17 @@ from vtfset.heads.layout import GLOBAL_ROTATION
 from vtfset.heads.view import View, frame_view
 from vtfset.pose import euler_degrees, jaw_degrees
 
-from .config import FlagThresholds
+from .config import RENDER_FLAGS, FlagThresholds
 from .inputs import ClipArrays
 
 ENCODER_SIZE = 224  # DECA's input, the crop the camera was regressed in
 VERTEX_CHUNK = 64  # frames posed at once: bounds memory to the chunk, not the clip
-# Metrics that flag a clip when they fall below their threshold (all others flag above it).
-LOWER_IS_WORSE = ("face_size_px", "detection_score")
 # Scores in [0, 1] are compared by their shortfall from a perfect 1, (1 - value) / (1 - threshold):
 # the plain threshold / value would put every clip with a near-perfect score at 0.85 of suspicion.
 SHORTFALL = ("detection_score",)
-# The metrics that raise flags, each by the threshold of the same name (landmark_error_frame is
-# the per-frame threshold behind bad_frame_share).
-FLAGGED = ("landmark_error", "bad_frame_share", "jitter", "face_size_px", "detection_score", "interpolated_share",
-           "identity_spread")
-THRESHOLD_NAMES = FLAGGED + ("landmark_error_frame",)
+# The render stage's flags, each judged by the metric and the threshold of its name, and the
+# per-frame threshold behind bad_frame_share.
+THRESHOLD_NAMES = tuple(f.name for f in RENDER_FLAGS) + ("landmark_error_frame",)
 MAX_RATIO = 1e6  # a ratio for "infinitely bad" that JSON can carry
 
 
@@ -206,7 +202,8 @@ def flags(metrics: dict[str, float | None], thresholds: FlagThresholds) -> tuple
     their worst metric is past (or short of) its threshold.
     """
     ratios: dict[str, float] = {}
-    for name in FLAGGED:
+    for flag in RENDER_FLAGS:
+        name = flag.name
         threshold, value = getattr(thresholds, name), metrics.get(name)
         if value is None:
             continue
@@ -214,7 +211,7 @@ def flags(metrics: dict[str, float | None], thresholds: FlagThresholds) -> tuple
             ratios[name] = MAX_RATIO  # a metric that cannot be measured sensibly is as suspicious as can be
         elif name in SHORTFALL:
             ratios[name] = min(float((1 - value) / (1 - threshold)), MAX_RATIO) if threshold < 1 else MAX_RATIO
-        elif name in LOWER_IS_WORSE:
+        elif flag.worse == "below":
             ratios[name] = float(threshold / value) if value > 0 else MAX_RATIO
         else:
             ratios[name] = min(float(value / threshold), MAX_RATIO)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from ..atomic import atomic_write_json
 from ..workspace import RECORD, Workspace
-from .stage import Budget, ConfigView, Item, ItemError, Stage, result_problem
+from .stage import Budget, ConfigView, Item, ItemError, Stage, flag_problem, result_problem
 
 
 @dataclass(frozen=True)
@@ -60,7 +60,8 @@ def run_task(task: Task, budget: Budget) -> Outcome:
                 continue
             return _fail(ws, task, t0, attempt, type(e).__name__, type(e).__name__, str(e), tmp,
                          tb=traceback.format_exc(limit=8))
-        problem = _undeclared(stage, tmp) or result_problem(stage, result or {})
+        problem = (_undeclared(stage, tmp) or result_problem(stage, result or {})
+                   or flag_problem(stage, result or {}, task.inputs))
         if problem:
             return _fail(ws, task, t0, attempt, "output_contract", "OutputContract", problem, tmp)
         seconds = time.time() - t0

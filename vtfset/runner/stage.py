@@ -206,6 +206,9 @@ class Stage:
     # checks each finished item's result against it (key present, value of the declared type); a
     # result that breaks it fails the item as `output_contract`, so a reader never finds a key missing.
     result: type | None = None
+    # The QA flags it raises (vtfset.qa.flag.Flag: name, figure, threshold, direction, meaning): a
+    # result's "flags" may hold only these and the flags of the results it read.
+    flags: tuple = ()
 
     @property
     def sections(self) -> tuple[str, ...]:
@@ -229,6 +232,33 @@ def result_problem(stage: Stage, result: dict) -> str:
             return (f"{stage.name}: the result's {key!r} is {type(result[key]).__name__} {result[key]!r:.60}, "
                     f"its {stage.result.__name__} declares {hints[key]}")
     return ""
+
+
+def flag_problem(stage: Stage, result: dict, inputs: dict) -> str:
+    """A flag in the result's "flags" that neither the stage declares (Stage.flags) nor any result it
+    read carries, or "": every flag a reviewer sees has one declaration (`vtfset qa flags`)."""
+    raised = result.get("flags") or []
+    if not isinstance(raised, list):
+        return ""  # the result contract says what "flags" must be
+    known = {f.name for f in stage.flags} | _carried_flags(inputs)
+    unknown = [f for f in raised if not (isinstance(f, str) and f in known)]
+    if unknown:
+        return (f"{stage.name}: the result raises {', '.join(map(repr, unknown))}, which the stage does not declare "
+                "in its Stage.flags (vtfset.qa.flag.Flag)")
+    return ""
+
+
+def _carried_flags(value) -> set:
+    """Every flag named in the "flags" lists anywhere in the upstream results (a per-video stage
+    keeps its clips' flags in their entries)."""
+    if isinstance(value, Result):
+        return _carried_flags(value.result)
+    if isinstance(value, dict):
+        found = {f for f in value["flags"] if isinstance(f, str)} if isinstance(value.get("flags"), list) else set()
+        return found.union(*(_carried_flags(v) for k, v in value.items() if k != "flags"))
+    if isinstance(value, list):
+        return set().union(*(_carried_flags(v) for v in value))
+    return set()
 
 
 def _is_a(value, declared) -> bool:

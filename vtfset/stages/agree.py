@@ -24,6 +24,7 @@ import numpy as np
 
 from ..heads.layout import GLOBAL_ROTATION
 from ..pose import euler_degrees, jaw_degrees
+from ..qa.flag import Flag
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
 from ..settings import setting
 from . import track
@@ -57,7 +58,10 @@ class AgreeConfig:
 
 VERSION = "2"  # 2: the encoder's raw figures beside the shipped motion's
 OUTPUTS = {"agreement": File("agreement.json", "json")}
-JAW_FLAG, POSE_FLAG = "encoder_jaw_disagrees", "encoder_pose_disagrees"
+JAW = Flag("encoder_jaw_disagrees", "encoder_jaw_r", "agree.min_jaw_correlation", "below",
+           "the shipped jaw does not follow the mesh's mouth opening")
+POSE = tuple(Flag("encoder_pose_disagrees", f"encoder_{angle}_r", f"agree.min_{angle}_correlation", "below",
+                  f"the shipped head's {angle} does not follow the mesh's") for angle in ("yaw", "pitch"))
 ANGLES = {"pitch": 0, "yaw": 1}  # columns of euler_degrees and of the mesh's head_angles
 
 
@@ -105,9 +109,9 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     figures["encoder"] = {k: encoder[k] for k in ("jaw", *ANGLES)}
     flags = []
     if figures["jaw"] is not None and figures["jaw"] < cfg.min_jaw_correlation:
-        flags.append(JAW_FLAG)
+        flags.append(JAW.name)
     if any(figures[n] is not None and figures[n] < getattr(cfg, f"min_{n}_correlation") for n in ANGLES):
-        flags.append(POSE_FLAG)
+        flags.append(POSE[0].name)
     figures["flags"] = flags
     (out / OUTPUTS["agreement"].name).write_text(json.dumps(figures, indent=2) + "\n")
     return figures
@@ -115,4 +119,4 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
 
 STAGE = Stage(name="agree", version=VERSION, run=run,
               result=AgreeResult, settings=AgreeConfig, after=("mesh", "encode", "smooth"),
-              items=track.CLIPS, outputs=OUTPUTS)
+              items=track.CLIPS, outputs=OUTPUTS, flags=(JAW, *POSE))

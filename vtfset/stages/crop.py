@@ -32,6 +32,7 @@ from ..media.encode import VideoWriter
 from ..media.motion import follow_smooth
 from ..media.quality import FrozenSpan, blur
 from ..media.warp import warp, warp_yuv420, yuv420_planes
+from ..qa.flag import Flag
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
 from . import track
 
@@ -39,7 +40,10 @@ av = lazy_module("av")
 
 VERSION = "6"  # 2: repeated frames and padded audio checked; 3: `detected` mask; 4: smoothing follows shake;
 # 5: 4:2:0 sources warped in YUV; 6: the face's blur and frozen spans, and their flags
-BLUR_FLAG, FROZEN_FLAG = "blurred_face", "frozen_picture"
+BLURRED = Flag("blurred_face", "blur", "crop.max_blur", "above",
+               "the face is blurred (out of focus, motion blur, a low-resolution upload): Crete's blur of the face")
+FROZEN = Flag("frozen_picture", "frozen_s", "crop.max_frozen_s", "above",
+              "the picture stands still for a while (a frozen stream, a still photograph over speech)")
 OUTPUTS = {
     "video": File("crop.mp4", "video/mp4"),
     "arrays": File("crop.npz", "npz"),
@@ -121,8 +125,8 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
              box=boxes.astype(np.float32), frame_index=np.arange(a, b, dtype=np.int32),
              time=np.asarray(times, dtype=np.float64), detected=detected.astype(bool))
     face_blur = float(np.median(blurs)) if blurs else None
-    flags = [f for f, bad in ((BLUR_FLAG, face_blur is not None and face_blur > cfg.max_blur),
-                              (FROZEN_FLAG, frozen.longest_s > cfg.max_frozen_s)) if bad]
+    flags = [f.name for f, bad in ((BLURRED, face_blur is not None and face_blur > cfg.max_blur),
+                                   (FROZEN, frozen.longest_s > cfg.max_frozen_s)) if bad]
     return {"frames": written, "start_frame": a, "stop_frame": b, "start_s": origin + a / fps,
             "blur": None if face_blur is None else round(face_blur, 4), "frozen_s": round(frozen.longest_s, 3),
             "flags": flags,
@@ -151,4 +155,4 @@ def _crop_frame(frame: av.VideoFrame, m: np.ndarray, size: int, interpolation: s
 
 
 STAGE = Stage(name="crop", version=VERSION, run=run, result=CropResult, config=("media", "crop"), after=("track",),
-              items=track.CLIPS, outputs=OUTPUTS)
+              items=track.CLIPS, outputs=OUTPUTS, flags=(BLURRED, FROZEN))

@@ -11,8 +11,7 @@ encoder's coefficients through unchanged.
 
 Output `fitted.npz`: the contract's arrays (what smooth reads), the encoder's transforms, and
 `residual_px` N (weighted mean point distance, 512-crop pixels; -1 where the mesh measured
-nothing, and on every frame when the fit is off). Flags: fit_residual_high (median residual above fit.max_residual_px), fit_diverged (the
-fit ended worse than it started, or left the face model's range: the encoder's values are kept).
+nothing, and on every frame when the fit is off). Flags: RESIDUAL and DIVERGED below.
 """
 
 from __future__ import annotations
@@ -26,12 +25,16 @@ import numpy as np
 from ..encoder.contract import OUTPUTS as CONTRACT_OUTPUTS
 from ..packs import MESH_EMBEDDING, EmbeddingError, PackError, load_pack, pack_head
 from ..fit import FitConfig, fit_clip
+from ..qa.flag import Flag
 from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Ship, Stage, StageRefused
 from . import track
 
 VERSION = "1"
 OUTPUTS = {"coefficients": File("fitted.npz", "npz")}
-RESIDUAL_FLAG, DIVERGED_FLAG = "fit_residual_high", "fit_diverged"
+RESIDUAL = Flag("fit_residual_high", "fit_residual_px", "fit.max_residual_px", "above",
+                "the fitted head cannot explain Face Mesh's points (a face unlike the head model, bad points)")
+DIVERGED = Flag("fit_diverged", None, None, None,
+                "the fit ended worse than it started, or left the face model's range: the encoder's values ship")
 # What every shard sample carries of the fit: its per-frame residual.
 SHIPS = (Ship("fit_residual_px", "coefficients", "residual_px", (), "float32",
               "the fit's per-frame reprojection residual, 512-crop pixels; -1: Face Mesh did not measure the frame"),)
@@ -99,14 +102,14 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     figures = outcome.figures
     flags = []
     if figures["diverged"]:
-        flags.append(DIVERGED_FLAG)
+        flags.append(DIVERGED.name)
     median = figures["residual_px"]["median"]
     if median is not None and median > cfg.max_residual_px:
-        flags.append(RESIDUAL_FLAG)
+        flags.append(RESIDUAL.name)
     return {**figures, "fps": encoded.result["fps"], "enabled": True, "flags": flags,
             MESH_EMBEDDING: pack.files[MESH_EMBEDDING][1]}
 
 
 STAGE = Stage(name="fit", version=VERSION, run=run, result=FitResult, config=("encode",), settings=FitConfig,
               after=("mesh", "encode"), items=track.CLIPS, outputs=OUTPUTS, prepare=prepare, ships=SHIPS,
-              resources=Resources(threads=1, memory_mb=1024))
+              resources=Resources(threads=1, memory_mb=1024), flags=(RESIDUAL, DIVERGED))

@@ -17,10 +17,13 @@ import numpy as np
 
 from ..dataset.config import IdentityConfig
 from ..dataset.identity import FLAG, identity_json, subject_identity
+from ..qa.flag import Flag
 from ..runner import Budget, ConfigView, File, Item, PerGroup, Result, Stage
 
 VERSION = "1"
 OUTPUTS = {"identity": File("identity.npz", "npz")}
+FAR = Flag(FLAG, "identity_distance", "identity.flag_distance", "above",
+           "the clip's identity lies far from its subject's other clips (the wrong person, a mislabelled row)")
 
 
 class IdentityResult(TypedDict):
@@ -55,4 +58,4 @@ def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, ou
 
 STAGE = Stage(name="identity", version=VERSION, run=run,
               result=IdentityResult, settings=IdentityConfig, after=("smooth",),
-              items=PerGroup("smooth", by="subject"), outputs=OUTPUTS)
+              items=PerGroup("smooth", by="subject"), outputs=OUTPUTS, flags=(FAR,))

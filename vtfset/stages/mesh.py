@@ -37,7 +37,8 @@ from ..face.mesh import (FaceMesh, MeshUnavailable, Roi, head_angles, mouth_deta
 from ..lazy import lazy_module
 from ..media.audio import read_wav
 from ..media.decode import codec_threads
-from ..media.sync import SyncModel, SyncModelError, envelope, measure, model_path, sha256
+from ..media.sync import NO_SYNC, OFFSET, SyncModel, SyncModelError, envelope, measure, model_path, sha256
+from ..qa.flag import Flag
 from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage, StageRefused
 from ..settings import setting
 from . import track
@@ -72,7 +73,16 @@ class MeshConfig:
 
 
 VERSION = "3"  # 2: sync by the learned lips-audio model; 3: the mouth's detail (an occluded mouth)
-OCCLUDED_FLAG = "mouth_occluded"
+OCCLUDED = Flag("mouth_occluded", "mouth_detail", "mesh.min_mouth_detail", "below",
+                "the mouth is covered (a hand, a microphone): the mouth's detail is far below the face's")
+# The sync flags (vtfset/media/sync.py names them): no sync on either figure, or a lag beyond the limit.
+FLAGS = (Flag(NO_SYNC, "sync_correlation", "sync.min_correlation", "below",
+              "the mouth does not follow the audio (another speaker, dubbed or wrong audio): the lips-audio peak"),
+         Flag(NO_SYNC, "sync_confidence", "sync.min_confidence", "below",
+              "the mouth does not follow the audio: the peak stands too little above the other lags"),
+         Flag(OFFSET, "sync_lag_ms", "sync.max_offset_s", "above",
+              "the audio is early or late against the mouth by more than the limit", scale=1000.0, absolute=True),
+         OCCLUDED)
 OUTPUTS = {"mesh": File("mesh.npz", "npz")}
 NO_MESH = "no_face_mesh"
 # The mesh points nearest the detector's five (eye centres, nose tip, mouth corners), image order:
@@ -188,10 +198,11 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
         "five_point_error": {"detected": _median(error[ok & seen]), "interpolated": _median(error[ok & ~seen])},
         "mouth": {"median": round(float(np.median(mouth)), 4), "p95": round(float(np.percentile(mouth, 95)), 4)},
         "mouth_detail": detail,
-        "sync": sync.record(), "flags": ([sync.flag] if sync.flag else []) + ([OCCLUDED_FLAG] if occluded else []),
+        "sync": sync.record(), "flags": ([sync.flag] if sync.flag else []) + ([OCCLUDED.name] if occluded else []),
     }
 
 
 STAGE = Stage(name="mesh", version=VERSION, run=run,
               result=MeshResult, config=("media", "sync"), settings=MeshConfig, after=("crop",),
-              items=track.CLIPS, outputs=OUTPUTS, resources=Resources(threads=1, memory_mb=512), prepare=prepare)
+              items=track.CLIPS, outputs=OUTPUTS, resources=Resources(threads=1, memory_mb=512), prepare=prepare,
+              flags=FLAGS)

@@ -19,7 +19,7 @@ from typing import TypedDict
 
 import numpy as np
 
-from ..qa.config import RenderConfig
+from ..qa.config import RENDER_FLAGS, RenderConfig
 from ..qa.files import FRAMES_DIR, METRICS, PLOT, SHEET, VIDEO
 from ..qa.inputs import ClipFiles, ClipInputError
 from ..qa.upstream import upstream_flags, upstream_metrics
@@ -97,4 +97,4 @@ def with_face_checks(result: dict, clip: dict, crop: dict, mesh: dict, fit: dict
 
 STAGE = Stage(name="render", version=VERSION, run=run, result=RenderResult, config=("encode",), settings=RenderConfig,
               after=("track", "crop", "encode", "fit", "smooth", "mesh", "agree"), items=track.CLIPS, outputs=OUTPUTS,
-              resources=Resources(threads=1, memory_mb=1536))
+              resources=Resources(threads=1, memory_mb=1536), flags=RENDER_FLAGS)

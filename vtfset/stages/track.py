@@ -34,6 +34,7 @@ from ..media.decode import DecodeError, frames_at_rate, to_rgb, upright_size, vi
 from ..media.motion import CameraMotion, off_line
 from ..media.quality import camera_shake
 from ..media.shots import ShotDetector
+from ..qa.flag import Flag
 from ..runner import EMPTY, Budget, ConfigView, File, Item, ItemError, PerClip, Resources, Result, Stage
 from ..settings import ConfigError, setting
 
@@ -90,7 +91,10 @@ class TrackConfig:
 
 VERSION = "5"  # 2: timestamp gaps end tracks; 3: a video with no clip says why (status counts it); 4: camera shake;
 # 5: each clip's second-face share and camera shake, and their flags
-SECOND_FACE_FLAG, SHAKE_FLAG = "second_face", "camera_shake"
+SECOND_FACE = Flag("second_face", "second_face_share", "track.max_second_face_share", "above",
+                   "another face (a second person, a poster, a screen) beside the speaker's in many detector frames")
+CAMERA_SHAKE = Flag("camera_shake", "camera_shake", "track.max_camera_shake", "above",
+                    "the camera shakes (hand-held): the crop follows it, but fast shake blurs the face")
 OUTPUTS = {"tracks": File("tracks.npz", "npz")}
 CLIPS = PerClip("track", "clips")  # the item kind of every per-clip stage: the clips this stage lists
 
@@ -140,8 +144,8 @@ def _checks(own: Track, tracks: list[Track], a: int, b: int, path: np.ndarray, d
     side = float(np.mean([f.side for f, frame in zip(own.faces, own.frames) if a <= frame < b] or
                          [f.side for f in own.faces]))
     shake = camera_shake(path[rows], side) if len(path) else 0.0
-    flags = [f for f, bad in ((SECOND_FACE_FLAG, share > cfg.max_second_face_share),
-                              (SHAKE_FLAG, shake > cfg.max_camera_shake)) if bad]
+    flags = [f.name for f, bad in ((SECOND_FACE, share > cfg.max_second_face_share),
+                                   (CAMERA_SHAKE, shake > cfg.max_camera_shake)) if bad]
     return {"second_face_share": round(share, 4), "camera_shake": round(shake, 5), "flags": flags}
 
 
@@ -302,4 +306,4 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
 
 STAGE = Stage(name="track", version=VERSION, run=run,
               result=TrackResult, config=("media",), settings=TrackConfig, after=("probe",),
-              outputs=OUTPUTS, resources=Resources(threads=2, memory_mb=1024))
+              outputs=OUTPUTS, resources=Resources(threads=2, memory_mb=1024), flags=(SECOND_FACE, CAMERA_SHAKE))
