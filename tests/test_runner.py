@@ -306,3 +306,27 @@ def test_a_stage_rate_is_its_frames_over_its_own_busy_seconds_not_the_runs():
     pair = stage_stats("r", items("pair", [(0.0, 2.0), (0.0, 2.0)], 30), 0.0, 4.0)
     assert pair["frames_per_s"] == 30.0 and pair["frames_per_worker_s"] == 15.0 and pair["workers_mean"] == 2.0
     assert pair["busy_share"] == 0.5
+
+
+def test_a_new_executor_is_its_class_and_one_registry_entry(tmp_path, monkeypatch):
+    """As docs/architecture.md says: the run command's choices, its option checks and the run itself
+    come from vtfset/runner/executors.py's EXECUTORS."""
+    from vtfset.cli import build_parser
+    from vtfset.runner.executors import EXECUTORS, ExecutorKind, ExecutorOptionError, executor_kind
+    from vtfset.runner.session import run_recipe
+
+    def check(workers, address):
+        if address is not None:
+            raise ExecutorOptionError("--address: the one-at-a-time executor has no cluster")
+
+    monkeypatch.setitem(EXECUTORS, "one", ExecutorKind("one", "one item at a time", check,
+                                                       lambda workers, address: OneAtATime()))
+    run = build_parser().parse_args(["run", "--workdir", str(tmp_path / "w"), "--executor", "one"])
+    assert run.executor == "one"
+    with pytest.raises(ExecutorOptionError, match="no cluster"):
+        executor_kind("one").check(None, "host:6379")
+    with pytest.raises(ExecutorOptionError, match="expected one of local, ray, one"):
+        executor_kind("slurm")
+    videos = toystages.make_videos(tmp_path / "in", 2)
+    summary = run_recipe(toystages.STAGES, PipelineConfig(), videos, tmp_path / "mine", executor="one")
+    assert summary["stages"]["dataset"]["done"] == 1

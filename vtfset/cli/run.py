@@ -9,6 +9,7 @@ from .. import __version__
 from ..config import load_config
 from ..manifest import load_manifest
 from ..runner import RunRefused, pipeline_status
+from ..runner.executors import EXECUTORS, ExecutorOptionError, executor_kind
 from ..runner.session import load_workspace, run_recipe
 from ..stages import recipe_stages, stage_names
 from ..atomic import dumps
@@ -25,8 +26,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--workdir", required=True, help="workspace folder (created if missing)")
     r.add_argument("--pack", default=None, help="model pack folder, relative to the current directory (overrides "
                    "the recipe's encode.pack; e.g. the folder `vtfset models export-deca --out` wrote)")
-    r.add_argument("--executor", choices=["local", "ray"], default="local",
-                   help="where items run: local process pool, or a Ray cluster (docs/distributed.md)")
+    r.add_argument("--executor", choices=list(EXECUTORS), default="local",
+                   help="where items run: " + "; ".join(f"{k.name}: {k.help}" for k in EXECUTORS.values()))
     r.add_argument("--address", default=None,
                    help="Ray cluster address for --executor ray (host:6379, ray://host:10001, auto; "
                         "default: RAY_ADDRESS, a cluster started on this machine, else a new local one)")
@@ -45,23 +46,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     s.set_defaults(fn=cmd_status)
 
 
-def _check_ray(workers: int | None) -> None:
-    """Before anything is read or written: Ray installed, and no local-pool option given with it."""
-    from ..runner.ray import RayMissing, require_ray
-
-    try:
-        require_ray()
-    except RayMissing as e:
-        raise CliError(str(e)) from None
-    if workers is not None:
-        raise CliError(f"--workers {workers} sizes the local process pool; under --executor ray the cluster's "
-                       "CPUs and each stage's declared resources decide how many items run at once")
-
-
 def execute(pipeline: Path, manifest: Path, workdir: Path, workers: int | None, until: str | None,
             claim: bool = True, executor: str = "local", address: str | None = None, pack: str | None = None) -> dict:
-    if executor == "ray":
-        _check_ray(workers)
+    try:
+        executor_kind(executor).check(workers, address)
+    except ExecutorOptionError as e:
+        raise CliError(str(e)) from None
     config = load_config(pipeline)
     if pack is not None:
         config = _with_pack(config, pack)
@@ -122,8 +112,6 @@ def _recorded_sources(args: argparse.Namespace) -> tuple[str, str, str | None]:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    if args.address is not None and args.executor != "ray":
-        raise CliError("--address names a Ray cluster; it needs --executor ray")
     pipeline, manifest, pack = _recorded_sources(args)
     summary = execute(Path(pipeline), Path(manifest), Path(args.workdir), args.workers, args.until,
                       executor=args.executor, address=args.address, pack=pack)

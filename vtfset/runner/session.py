@@ -11,7 +11,7 @@ from .. import __version__
 from ..config import ConfigError, parse_config
 from ..manifest import Video
 from ..workspace import Workspace, WorkspaceError
-from .local import LocalExecutor
+from .executors import executor_kind
 from .run import run_stages
 from .stage import Stage
 
@@ -23,8 +23,8 @@ def run_recipe(stages: list[Stage], config: PipelineConfig, videos: list[Video],
                workers: int | None = None, until: str | None = None, stream=None,
                sources: dict | None = None, announce: Callable[[str], None] | None = None,
                claim: bool = True, executor: str = "local", address: str | None = None) -> dict:
-    """Run `stages` over `videos` into `workdir` on the `executor` ("local" or "ray", see
-    make_executor); returns run_stages' summary.
+    """Run `stages` over `videos` into `workdir` on the `executor` (a name of
+    vtfset/runner/executors.py); returns run_stages' summary.
     `sources` (recipe and manifest file names) go into the workspace snapshot. `claim=False`: the
     caller checked the folder itself before putting its own input into it (the demo)."""
     ws = Workspace(workdir)
@@ -34,22 +34,10 @@ def run_recipe(stages: list[Stage], config: PipelineConfig, videos: list[Video],
         ws.save_snapshot({"vtfset_version": __version__, "config": config.to_dict(), "updated": time.time(),
                           "until": until, **(sources or {})},
                          [v.to_dict() for v in videos])
-        with make_executor(executor, workers if workers is not None else config.runner.workers, address) as ex:
+        with executor_kind(executor).make(workers if workers is not None else config.runner.workers, address) as ex:
             if announce is not None:
                 announce(f"{len(videos)} video(s), recipe {config.name!r}, {ex.describe()}, workspace {ws.root}")
             return run_stages(stages, config, videos, ws, ex, until=until, stream=stream)
-
-
-def make_executor(kind: str, workers: int = 0, address: str | None = None):
-    """"local": a process pool of `workers` on this machine; "ray": the Ray cluster at `address`
-    (Ray is an optional extra, imported only here, so the local path never needs it)."""
-    if kind == "ray":
-        from .ray import RayExecutor
-
-        return RayExecutor(address)
-    if kind != "local":
-        raise ValueError(f"executor {kind!r}: expected local or ray")
-    return LocalExecutor(workers)
 
 
 def load_workspace(root: str | Path) -> tuple[Workspace, PipelineConfig, list[Video], dict]:
