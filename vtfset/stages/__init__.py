@@ -49,6 +49,8 @@ def declared_flags(stages: list[Stage] | None = None) -> list[tuple[str, object]
     """(stage name, vtfset.qa.flag.Flag) for every flag the stages declare, in registry order: what
     `vtfset qa flags` lists and `vtfset qa calibrate` measures."""
     return [(stage.name, flag) for stage in (RECIPE if stages is None else stages) for flag in stage.flags]
+
+
 # The recipe's config: config.py's sections and each stage's own (vtfset.config.PipelineConfig).
 PipelineConfig = assemble(tuple((s.name, s.settings) for s in RECIPE if s.settings is not None))
 
