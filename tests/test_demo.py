@@ -79,3 +79,19 @@ def test_every_demo_clip_is_far_from_every_flags_threshold(demo_run):
     for subject in finished(demo_run.work, "identity").values():
         for clip, figures in subject.result["clips"].items():
             assert figures["distance"] <= MARGIN * config.identity.flag_distance, (clip, figures)
+
+
+def test_a_view_plans_each_stage_once_and_answers_as_one_off_queries(demo_run, monkeypatch):
+    from vtfset.runner.plan import Planner
+    from vtfset.stages import view
+
+    one_off = {stage: set(finished(demo_run.work, stage)) for stage in ("render", "crop", "identity")}
+    planned = []
+    plan = Planner.plan
+    monkeypatch.setattr(Planner, "plan", lambda self, stage, prepared: planned.append(stage.name) or
+                        plan(self, stage, prepared))
+    workspace = view(demo_run.work)
+    answers = {stage: set(workspace.finished(stage)) for stage in ("render", "crop", "identity")}
+    assert answers == one_off and len(answers["render"]) == 6
+    assert planned == [s.name for s in workspace.stages][:len(planned)] and len(planned) == len(set(planned))
+    assert planned[-1] == "identity"  # planned as far as the questions went, each stage once

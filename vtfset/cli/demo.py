@@ -10,7 +10,7 @@ import numpy as np
 
 from ..pose import jaw_degrees
 from ..recipes import recipe_path
-from ..stages import finished, finished_outputs
+from ..stages import finished_outputs, view
 from ..workspace import Workspace
 from .common import CliError, check_workers, say
 from .run import execute
@@ -74,13 +74,14 @@ def _demo_trainer(workdir: Path, dataset: Path) -> None:
     train(dataset, config, run, log=lines.append)
     say(f"  {lines[-1] if lines else ''}\n  run: {run}")
     say(format_report(evaluate(run, dataset, split="test")))
-    (split,) = finished(workdir, "split").values()
+    workspace = view(workdir)
+    (split,) = workspace.finished("split").values()
     test_clip = next(s["members"][0] for s in split.result["splits"] if s["id"] == "test" and s["members"])
-    audio = finished(workdir, "crop")[test_clip].path("audio")
+    audio = workspace.finished("crop")[test_clip].path("audio")
     video, motion = animate(run, audio, workdir / "train" / f"animate-{test_clip}.mp4")
     with np.load(motion) as z:
         jaw = jaw_degrees(z["pose"])
-    with np.load(finished(workdir, "smooth")[test_clip].path("coefficients")) as z:
+    with np.load(workspace.finished("smooth")[test_clip].path("coefficients")) as z:
         own = jaw_degrees(z["pose"])
     say(f"animated the test utterance {test_clip}: {video} (jaw opening {jaw.min():.1f}-{jaw.max():.1f} degrees; "
         f"the clip's own motion: {own.min():.1f}-{own.max():.1f})")

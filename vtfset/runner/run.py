@@ -210,13 +210,3 @@ def pipeline_status(stages: list[Stage], config: Any, videos: list[Video], ws: W
         out[stage.name] = counts(plan, ws) | {"outputs": describe_outputs(stage),
                                                "last_run": last_run_stats(ws, stage.name)}
     return out
-
-
-def done_items(stages: list[Stage], config: Any, videos: list[Video], ws: Workspace, stage_name: str) -> list[str]:
-    """The ids of the up-to-date finished items of one stage (not every folder on disk: an item
-    the sources no longer yield, or a stale one, is not listed)."""
-    planner = Planner(stages, config, videos, ws)
-    for stage in stages_until(stages, stage_name):
-        plan = planner.plan(stage, known_prepared(stage, config, ws))
-        planner.settle(plan)
-    return sorted(planner.fresh[stage_name])

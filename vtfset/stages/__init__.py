@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ..config import ConfigError, assemble
 from ..dataset.shards import INDEX
-from ..runner import Result, Stage, done_items
+from ..runner import Result, Stage, WorkspaceView
 from ..runner.session import load_workspace
 from ..workspace import Workspace, WorkspaceError
 from . import agree, crop, encode, fit, identity, mesh, probe, render, review, shard, smooth, split, stats, track
@@ -97,18 +97,23 @@ def output_path(workdir: str | Path, stage: str, item: str, role: str) -> Path:
     return Workspace(workdir).item_dir(stage, item) / by_name(stage).outputs[role].name
 
 
+def view(workdir: str | Path) -> WorkspaceView:
+    """A workspace's finished items as its recipe plans them, planned once for as many questions as
+    the caller asks of it (vtfset/runner/view.py)."""
+    ws, config, videos, _ = load_workspace(workdir)
+    return WorkspaceView(ws, recipe_stages(config), config, videos)
+
+
 def finished(workdir: str | Path, stage: str) -> dict[str, Result]:
     """Every up-to-date finished item of `stage` in a workspace (not every folder on disk: a stale
-    item, or one its source no longer yields, is left out), by item id."""
-    ws, config, videos, _ = load_workspace(workdir)
-    declared = by_name(stage).outputs
-    return {item: Result(ws.item_dir(stage, item), ws.record(stage, item)["result"], declared)
-            for item in done_items(recipe_stages(config), config, videos, ws, stage)}
+    item, or one its source no longer yields, is left out), by item id. One question: a caller
+    with several asks one `view`."""
+    return view(workdir).finished(stage)
 
 
 def finished_outputs(workdir: str | Path, stage: str, role: str) -> list[Path]:
     """The `role` files of every up-to-date finished item of `stage`, sorted by item id."""
-    return [result.path(role) for _, result in sorted(finished(workdir, stage).items())]
+    return view(workdir).outputs(stage, role)
 
 
 def dataset_root(path: str | Path, require_index: bool = True) -> Path:

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..runner.session import load_workspace
-from . import finished, recipe_stages
+from . import view
 from .identity import clip_flags, far_clips
 
 
@@ -13,12 +12,13 @@ def clips_index(workdir: str) -> list[dict]:
     from ..qa.errors import NoRenderRecords
     from ..qa.server import clip_entry
 
-    renders = finished(workdir, "render")
+    workspace = view(workdir)
+    renders = workspace.finished("render")
     if not renders:
         raise NoRenderRecords(f"{workdir}: no finished render records; run the pipeline through the render stage "
                               f"first (vtfset run ... --until render)")
-    far = far_clips(r.result for r in finished(workdir, "identity").values())
-    crops = finished(workdir, "crop")
+    far = far_clips(r.result for r in workspace.finished("identity").values())
+    crops = workspace.finished("crop")
     root = Path(workdir).resolve()
     index = []
     for clip, result in sorted(renders.items()):
@@ -37,10 +37,10 @@ def early_records(workdir: str) -> dict[str, dict]:
     """Each cropped clip's figures and flags from the stages run so far (track to agree)."""
     from ..qa.upstream import upstream_record
 
-    config = load_workspace(workdir)[1]
-    ran = {s.name for s in recipe_stages(config)}
-    results = {name: finished(workdir, name) if name in ran else {} for name in ("mesh", "fit", "agree")}
-    clips = {c["id"]: c for r in finished(workdir, "track").values() for c in r.result.get("clips", [])}
+    workspace = view(workdir)
+    ran = {s.name for s in workspace.stages}
+    results = {name: workspace.finished(name) if name in ran else {} for name in ("mesh", "fit", "agree")}
+    clips = {c["id"]: c for r in workspace.finished("track").values() for c in r.result.get("clips", [])}
     return {clip: upstream_record(clips.get(clip, {}), crop.result,
                                   *(results[n][clip].result if clip in results[n] else {} for n in ("mesh", "fit", "agree")))
-            for clip, crop in finished(workdir, "crop").items()}
+            for clip, crop in workspace.finished("crop").items()}
