@@ -95,3 +95,22 @@ def test_a_view_plans_each_stage_once_and_answers_as_one_off_queries(demo_run, m
     assert answers == one_off and len(answers["render"]) == 6
     assert planned == [s.name for s in workspace.stages][:len(planned)] and len(planned) == len(set(planned))
     assert planned[-1] == "identity"  # planned as far as the questions went, each stage once
+
+
+def test_a_review_decision_after_the_build_names_the_rebuild_and_the_rerun_makes_it(demo_run, tmp_path, capsys):
+    """A reviewer's decision makes the built dataset stale: the dataset commands say so and name
+    the command that rebuilds it, instead of "no finished dataset yet" (issue 43)."""
+    import shutil
+
+    from vtfset.qa.decisions import Decision, append_decision, decisions_path, now
+
+    work = tmp_path / "w"
+    shutil.copytree(demo_run.work, work, ignore=shutil.ignore_patterns("train"))
+    clip = sorted(finished(work, "render"))[0]
+    append_decision(decisions_path(work), Decision(clip, "accept", "", now(), "test"))
+    capsys.readouterr()
+    assert main(["stats", str(work)]) == 2
+    err = capsys.readouterr().err
+    assert "is out of date" in err and f"vtfset run --workdir {work}" in err
+    assert main(["run", "--workdir", str(work)]) == 0
+    assert main(["stats", str(work)]) == 0

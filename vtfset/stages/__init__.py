@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ..config import ConfigError, assemble
 from ..dataset.shards import INDEX
-from ..runner import Result, Stage, WorkspaceView
+from ..runner import DATASET, Result, Stage, WorkspaceView
 from ..runner.session import load_workspace
 from ..workspace import Workspace, WorkspaceError
 from . import agree, crop, encode, fit, identity, mesh, probe, render, review, shard, smooth, split, stats, track
@@ -124,6 +124,11 @@ def dataset_root(path: str | Path, require_index: bool = True) -> Path:
     if Workspace(root).is_workspace():
         folders = finished_outputs(root, "stats", "index")
         if not folders:
+            built = Workspace(root).item_dir("stats", DATASET) / INDEX
+            if built.is_file():  # built once, and something before it changed since (a review decision)
+                raise WorkspaceError(f"{root}: the dataset in {built.parent} is out of date: a stage before it "
+                                     "changed since it was built (a review decision, the recipe, a video); rebuild "
+                                     f"it with `vtfset run --workdir {root}` (what is still fresh is not redone)")
             raise WorkspaceError(f"{root}: the workspace has no finished dataset yet; run the pipeline through stats")
         return folders[0].parent
     if require_index and not (root / INDEX).is_file():
