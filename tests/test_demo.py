@@ -19,16 +19,19 @@ pytestmark = pytest.mark.slow
 # (issue 39; rerun on another instruction set, figures moved by under 3%: tests/test_isa.py).
 MARGIN = 0.7
 # Three figures the stand-in head cannot keep that far, with the margin they do keep and why (the
-# human stand-in head of issue 41 and the learned sync model of issue 42 are meant to lift them):
+# human stand-in head of issue 41 and the learned sync model of issue 42 are meant to lift them).
+# Each limit sits above the largest value measured (blur 0.84, jitter 0.80, sync 0.79): jitter's and
+# sync's, which go through the models, by more than the 7% the demo's jitter moved between an
+# AVX-512 and an AVX2 machine; blur, read from decoded pixels, did not move under held libraries.
 NARROWER = {
     # Crete's blur reads 0.35-0.6 on sharp real faces; the stand-in's smooth, untextured skin reads
     # 0.47-0.56, and the threshold cannot rise: a blur of 3% of the face reads 0.70.
     "blur": 0.9,
     # Face Mesh reads the mannequin's features unsteadily (docs/fit.md): the fit's shake on the demo,
     # 0.0028-0.0052, is 2-4x its true motion's.
-    "jitter": 0.85,
+    "jitter": 0.9,
     # The synthetic sync model's in-sync peaks reach down to 0.54, another clip's audio up to 0.36.
-    "sync_correlation": 0.85,
+    "sync_correlation": 0.9,
 }
 
 

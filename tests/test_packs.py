@@ -67,3 +67,14 @@ def test_no_module_outside_packs_asks_which_kind_a_pack_is():
              if "packs" not in path.relative_to(PACKAGE).parts
              for n, line in enumerate(path.read_text().splitlines(), 1) if asks.search(line)]
     assert not found, f"branch on the kind's functions (vtfset/packs/kinds.py) instead: {found}"
+
+
+def test_clips_of_a_head_no_kind_names_get_the_vertex_metrics_reported_unavailable():
+    """Samples whose json names no pack kind (the trainer calls their head "unknown") are scored
+    without the vertex metrics, and the report says why; it is not an error."""
+    from types import SimpleNamespace
+
+    from vtfset.trainer.eval import _vertex_setup
+
+    metrics, why = _vertex_setup([SimpleNamespace(head="unknown")], None, None)
+    assert metrics is None and why.startswith("unavailable:") and "unknown head" in why

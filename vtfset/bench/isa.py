@@ -18,7 +18,8 @@ from __future__ import annotations
 
 import os
 import sys
-from pathlib import Path
+
+from ..encoder.precision import cpu_features
 
 LEVELS = ("x86-64-v2", "avx2", "avx512")  # lowest first
 HELD = "VTFSET_ISA"  # set beside the libraries' switches: the level a run was held to, for its figures
@@ -56,19 +57,9 @@ _HOLD = {  # each library's own switch, set to the level
 }
 
 
-def cpu_flags() -> set[str]:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
-
-
 def native_level(flags: set[str] | None = None) -> str | None:
     """The highest level this CPU has (None: not an x86-64 CPU these levels describe)."""
-    flags = cpu_flags() if flags is None else flags
+    flags = cpu_features() if flags is None else flags
     have = [level for level in LEVELS if set(LEVEL_FLAGS[level]) <= flags]
     return have[-1] if have and have[0] == LEVELS[0] else None
 
@@ -80,7 +71,7 @@ def level_below(level: str) -> str | None:
 
 def forced_env(level: str, flags: set[str] | None = None) -> dict[str, str]:
     """The variables that hold the libraries to `level` on this CPU ({} for the CPU's own best)."""
-    flags = cpu_flags() if flags is None else flags
+    flags = cpu_features() if flags is None else flags
     native = native_level(flags)
     if level not in LEVELS or native is None or LEVELS.index(level) > LEVELS.index(native):
         raise ValueError(f"instruction-set level {level!r}: expected one of this CPU's "

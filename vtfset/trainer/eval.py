@@ -189,7 +189,7 @@ def _vertex_setup(clips: list[Clip], pack: str | Path | None, regions: str | Pat
     them; (None, why) when that head's lip and upper-face regions are not known."""
     from vtfset.heads import UnsafePickleError
     from vtfset.heads.regions import RegionError
-    from vtfset.packs import PackError, RegionsUnavailable, load_pack, pack_kind
+    from vtfset.packs import KINDS, PackError, RegionsUnavailable, load_pack, pack_kind
     from vtfset.trainer.errors import TrainerError
     from vtfset.trainer.vertex_metrics import VertexMetrics
 
@@ -197,6 +197,8 @@ def _vertex_setup(clips: list[Clip], pack: str | Path | None, regions: str | Pat
     if len(heads) != 1:
         return None, f"unavailable: the clips drive {', '.join(heads) or 'no head'}; the metrics need one head"
     (kind,) = heads
+    if kind not in KINDS:  # samples that name no pack kind vtfset knows (no pack in their json)
+        return None, f"unavailable: the clips drive the {kind} head, of no pack kind vtfset knows ({', '.join(KINDS)})"
     loaded = None
     if pack is not None:
         try:
