@@ -15,7 +15,7 @@ import sys
 from pathlib import Path
 
 import toystages
-from vtfset.config import PipelineConfig
+from vtfset.recipe import PipelineConfig
 from vtfset.runner import Resources, run_stages
 from vtfset.workspace import Workspace
 

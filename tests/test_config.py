@@ -6,8 +6,8 @@ from pathlib import Path
 import pytest
 
 from vtfset.cli import main
-from vtfset.config import ConfigError, load_config
-from vtfset.recipes import recipe_path
+from vtfset.config import ConfigError
+from vtfset.recipe import load_config, recipe_path
 
 ROOT = Path(__file__).parents[1]
 
@@ -57,7 +57,7 @@ def test_ints_are_accepted_where_floats_are_expected(tmp_path):
 
 
 def test_configuration_doc_has_the_current_key_table():
-    from vtfset.config import markdown_reference
+    from vtfset.recipe import markdown_reference
 
     doc = (ROOT / "docs" / "configuration.md").read_text()
     assert markdown_reference() in doc, ("docs/configuration.md is out of date: paste "

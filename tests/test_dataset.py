@@ -127,7 +127,7 @@ def test_three_subjects_fill_three_splits_and_two_cannot():
 def test_a_manifest_with_too_few_subjects_is_refused_before_any_media_work(tmp_path, capsys):
     from vtfset.cli import main
     from vtfset.manifest import Video, write_manifest_csv
-    from vtfset.recipes import recipe_path
+    from vtfset.recipe import recipe_path
 
     for name in ("a", "b"):
         (tmp_path / f"{name}.mp4").write_bytes(b"never opened: the run is refused first")
@@ -153,7 +153,7 @@ def test_a_run_the_workspace_disk_cannot_hold_is_refused_before_any_media_work(t
 
     from vtfset.cli import main
     from vtfset.manifest import Video, write_manifest_csv
-    from vtfset.recipes import recipe_path
+    from vtfset.recipe import recipe_path
 
     rows = [Video(name, str(astronaut_videos[0]), name) for name in ("a", "b", "c")]
     write_manifest_csv(tmp_path / "m.csv", rows)

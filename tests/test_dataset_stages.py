@@ -14,7 +14,7 @@ from pipeline_fixtures import tiny_recipe
 from vtfset.cli import main
 from vtfset.dataset import iter_samples, read_index
 from vtfset.qa.decisions import Decision, append_decision, decisions_path
-from vtfset.stages import finished, finished_outputs, output_path
+from vtfset.recipe import finished, finished_outputs, output_path
 from vtfset.synth.corpus import CorpusConfig, write_corpus
 from vtfset.workspace import Workspace
 
@@ -124,7 +124,8 @@ def test_a_clip_the_identity_stage_flags_carries_identity_far_into_its_sample_th
     """The identity stage's verdict travels: its record's flagged clip is flagged in the shard's json,
     counted by the stats and shown by the review page's index."""
     from vtfset.atomic import atomic_write_json
-    from vtfset.stages.qa_index import clips_index
+    from vtfset.qa.index import clips_index
+    from vtfset.recipe import workspace_view
 
     root, args = built
     work = tmp_path / "w"
@@ -142,7 +143,7 @@ def test_a_clip_the_identity_stage_flags_carries_identity_far_into_its_sample_th
     assert "identity_far" in samples[clip]["json"]["qa"]["flags"]
     assert all("identity_far" not in s["json"]["qa"]["flags"] for key, s in samples.items() if key != clip)
     assert json.loads((dataset_of(work) / "stats.json").read_text())["qa"]["flags"].get("identity_far") == 1
-    assert [e["clip"] for e in clips_index(str(work)) if "identity_far" in e["flags"]] == [clip]
+    assert [e["clip"] for e in clips_index(workspace_view(work)) if "identity_far" in e["flags"]] == [clip]
 
 
 def test_a_changed_smoothing_weight_reruns_smooth_and_what_follows_only(built, tmp_path):
@@ -165,7 +166,7 @@ def test_a_changed_smoothing_weight_reruns_smooth_and_what_follows_only(built, t
 def test_qa_calibrate_reports_every_metric_and_writes_a_fragment_the_recipe_accepts(built, tmp_path, capsys):
     import tomllib
 
-    from vtfset.config import load_config
+    from vtfset.recipe import load_config
     from vtfset.stages import declared_flags
 
     root, _ = built
@@ -192,7 +193,8 @@ def test_qa_calibrate_reports_every_metric_and_writes_a_fragment_the_recipe_acce
 def test_qa_serve_and_export_pass_over_a_render_record_that_breaks_its_contract(built, tmp_path, capsys):
     """A render record edited by hand (no `sheet`, `flags: 5`) counts as not done (so it reruns, as
     test_stage_api checks): the QA commands list the other clips (it was a KeyError or TypeError traceback)."""
-    from vtfset.stages.qa_index import clips_index
+    from vtfset.qa.index import clips_index
+    from vtfset.recipe import workspace_view
 
     root, _ = built
     work = tmp_path / "w"
@@ -203,7 +205,7 @@ def test_qa_serve_and_export_pass_over_a_render_record_that_breaks_its_contract(
         record = json.loads(path.read_text())
         edit(record["result"])
         path.write_text(json.dumps(record))
-    assert [entry["clip"] for entry in clips_index(str(work))] == rest  # what `qa serve` shows
+    assert [entry["clip"] for entry in clips_index(workspace_view(work))] == rest  # what `qa serve` shows
     assert main(["qa", "export", str(work), "--out", str(tmp_path / "export.json")]) == 0
     assert json.loads((tmp_path / "export.json").read_text())["unreviewed"] == rest
     assert "Traceback" not in capsys.readouterr().err

@@ -9,8 +9,8 @@ import av
 import pytest
 
 from vtfset.cli import main
-from vtfset.recipes import load_recipe
-from vtfset.stages import declared_flags, finished
+from vtfset.recipe import Recipe, finished
+from vtfset.stages import declared_flags
 
 pytestmark = pytest.mark.slow
 
@@ -63,7 +63,7 @@ def closeness(value: float, threshold: float, worse: str, metric: str) -> float:
 
 
 def test_every_demo_clip_is_far_from_every_flags_threshold(demo_run):
-    config = load_recipe("demo")
+    config = Recipe.named("demo").config
     rendered = finished(demo_run.work, "render")
     assert len(rendered) == 6
     judged = set()
@@ -86,14 +86,14 @@ def test_every_demo_clip_is_far_from_every_flags_threshold(demo_run):
 
 def test_a_view_plans_each_stage_once_and_answers_as_one_off_queries(demo_run, monkeypatch):
     from vtfset.runner.plan import Planner
-    from vtfset.stages import view
+    from vtfset.recipe import workspace_view
 
     one_off = {stage: set(finished(demo_run.work, stage)) for stage in ("render", "crop", "identity")}
     planned = []
     plan = Planner.plan
     monkeypatch.setattr(Planner, "plan", lambda self, stage, prepared: planned.append(stage.name) or
                         plan(self, stage, prepared))
-    workspace = view(demo_run.work)
+    workspace = workspace_view(demo_run.work)
     answers = {stage: set(workspace.finished(stage)) for stage in ("render", "crop", "identity")}
     assert answers == one_off and len(answers["render"]) == 6
     assert planned == [s.name for s in workspace.stages][:len(planned)] and len(planned) == len(set(planned))

@@ -12,7 +12,8 @@ from encoder_fixtures import bad_encoder, greedy_encoder, lying_encoder, make_pa
 from pipeline_fixtures import RECIPE
 from vtfset.cli import main
 from vtfset.encoder.contract import OUTPUTS, PACKED_ORDER, Encoder
-from vtfset.stages import finished, output_path, stage_names
+from vtfset.stages import stage_names
+from vtfset.recipe import finished, output_path
 from vtfset.workspace import Workspace
 
 pytestmark = pytest.mark.slow  # most tests here share the probe..smooth workspace (conftest `cropped`)
@@ -253,7 +254,7 @@ def test_int8_variant_is_calibrated_on_crops_and_selectable(cropped, tmp_path):
 
 
 def test_auto_precision_runs_int8_only_on_a_cpu_with_vnni_or_amx(cropped, tmp_path, monkeypatch):
-    from vtfset.config import parse_config
+    from vtfset.recipe import parse_config
     from vtfset.encoder import precision
     from vtfset.runner import ConfigView
     from vtfset.stages import encode

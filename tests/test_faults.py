@@ -17,10 +17,10 @@ import toystages
 from processes import as_from_a_shell
 from encoder_fixtures import make_pack, named_encoder
 from vtfset.cli import main
-from vtfset.config import ConfigError, load_config
+from vtfset.config import ConfigError
+from vtfset.recipe import load_config, recipe_path
 from vtfset.packs import PackError, load_pack
 from vtfset.manifest import ManifestError, load_manifest
-from vtfset.recipes import recipe_path
 from vtfset.workspace import Workspace, WorkspaceBusy
 
 TESTS = Path(__file__).parent

@@ -11,10 +11,9 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from vtfset.packs import load_pack
+from vtfset.packs import EmbeddingError, load_pack, pack_head, read_embedding, write_embedding
 from vtfset.fit import FitConfig, fit_clip
 from vtfset.fit.embedding import DeriveConfig, derive_embedding
-from vtfset.packs import EmbeddingError, pack_head, read_embedding, write_embedding
 from vtfset.packs.embedding import with_ids
 from vtfset.fit.rig import LandmarkRig
 from vtfset.fit.solve import ENCODER_SIZE, _pixels_from_encoder
@@ -231,18 +230,18 @@ def test_the_data_format_lists_every_shipped_array():
 
 def test_a_recipe_picks_its_stages_and_a_list_the_registry_cannot_run_is_refused(tmp_path, capsys):
     from vtfset.cli import main
-    from vtfset.config import ConfigError, parse_config
-    from vtfset.stages import recipe_stages
+    from vtfset.config import ConfigError
+    from vtfset.recipe import parse_config, select
 
     names = ["probe", "track", "crop", "encode"]
-    assert [s.name for s in recipe_stages(parse_config({"stages": names}))] == names
-    assert len(recipe_stages(parse_config({}))) == 14
+    assert [s.name for s in select(parse_config({"stages": names}))] == names
+    assert len(select(parse_config({}))) == 14
     with pytest.raises(ConfigError, match="'fit' reads 'mesh', which the list lacks: add 'mesh' or drop 'fit'"):
-        recipe_stages(parse_config({"stages": names + ["fit"]}))
+        select(parse_config({"stages": names + ["fit"]}))
     with pytest.raises(ConfigError, match="unknown stage 'fitt'"):
-        recipe_stages(parse_config({"stages": ["probe", "fitt"]}))
+        select(parse_config({"stages": ["probe", "fitt"]}))
     with pytest.raises(ConfigError, match="'probe' is listed twice"):
-        recipe_stages(parse_config({"stages": ["probe", "probe"]}))
+        select(parse_config({"stages": ["probe", "probe"]}))
     with pytest.raises(ConfigError, match=r"fit\.iteration: unknown key"):
         parse_config({"fit": {"iteration": 3}})
     # From the command line: one line, exit 2, before the workspace is touched.
@@ -257,7 +256,7 @@ def test_a_recipe_picks_its_stages_and_a_list_the_registry_cannot_run_is_refused
 def test_a_pack_without_an_embedding_is_refused_up_front_naming_the_command(tmp_path):
     import shutil
 
-    from vtfset.config import parse_config
+    from vtfset.recipe import parse_config
     from vtfset.packs import write_pack
     from vtfset.runner import ConfigView, StageRefused
     from vtfset.stages import fit

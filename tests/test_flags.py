@@ -10,7 +10,7 @@ from pathlib import Path
 
 from vtfset import stages as stage_package
 from vtfset.cli import main
-from vtfset.config import PipelineConfig
+from vtfset.recipe import PipelineConfig
 from vtfset.qa.flag import Flag, flags_table
 from vtfset.runner import Result, Stage
 from vtfset.runner.stage import flag_problem

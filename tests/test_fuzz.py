@@ -16,8 +16,7 @@ import threading
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from dataset_fixtures import ClipSpec, write_dataset
 
@@ -148,7 +147,8 @@ pipeline_keys = {"track": ["detect_score", "max_gap_s", "min_face_px"], "smooth"
 @BOUNDED
 @given(data=st.data())
 def test_pipeline_recipes_load_or_refuse_naming_the_key(tmp_path_factory, data):
-    from vtfset.config import ConfigError, load_config
+    from vtfset.config import ConfigError
+    from vtfset.recipe import load_config
 
     path, section, keys = _drawn_config(data, pipeline_keys, tmp_path_factory.mktemp("p"))
     try:

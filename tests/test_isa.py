@@ -11,8 +11,8 @@ import pytest
 
 from vtfset.bench.isa import HELD, forced_env, level_below, native_level
 from vtfset.manifest import load_manifest, write_manifest_csv
-from vtfset.recipes import load_recipe, recipe_path
-from vtfset.stages import declared_flags, finished
+from vtfset.recipe import Recipe, finished, recipe_path
+from vtfset.stages import declared_flags
 
 pytestmark = pytest.mark.slow
 
@@ -53,7 +53,7 @@ def test_a_clip_rerun_on_the_lower_instruction_set_keeps_its_flags_and_figures(d
     assert done.returncode == 0, done.stdout + done.stderr
     held, plain = finished(tmp_path / "held", "render"), finished(demo_run.work, "render")
     assert held and set(held) <= set(plain)
-    config = load_recipe("demo")
+    config = Recipe.named("demo").config
     for clip, record in held.items():
         here, there = record.result, plain[clip].result
         assert here["flags"] == there["flags"] == []

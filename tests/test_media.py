@@ -14,7 +14,7 @@ from vtfset.media.audio import read_wav, sample_range
 from vtfset.media.decode import frames_at_rate, video_origin
 from vtfset.media.encode import VideoWriter
 from vtfset.synth.astronaut import AstronautVideo, chirp_phase, write_video
-from vtfset.stages import output_path
+from vtfset.recipe import output_path
 from vtfset.workspace import Workspace
 
 pytestmark = pytest.mark.slow

@@ -13,7 +13,7 @@ import pytest
 
 from sync_fixtures import replaced, shifted, still
 from vtfset.cli import main
-from vtfset.config import PipelineConfig
+from vtfset.recipe import PipelineConfig
 from vtfset.face.mesh import MODEL_ENV, FaceMesh, MeshUnavailable
 from vtfset.geometry import apply_transforms
 from vtfset.manifest import Video, write_manifest_csv

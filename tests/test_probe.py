@@ -7,12 +7,12 @@ import av
 import numpy as np
 
 from vtfset.cli import main
-from vtfset.stages import finished
+from vtfset.recipe import finished, recipe_path
 from vtfset.stages.probe import probe_file
 from vtfset.media.audio import mux_audio
 from vtfset.workspace import Workspace
 
-DEMO_RECIPE = str(__import__("vtfset.recipes", fromlist=["x"]).recipe_path("demo"))
+DEMO_RECIPE = str(recipe_path("demo"))
 
 
 def write_audio_only(path):

@@ -18,12 +18,11 @@ import ray
 import toystages
 from raytoys import first_killed_once, run_toys, second_killed_once, toy_stages
 from vtfset.cli import main
-from vtfset.config import PipelineConfig
+from vtfset.recipe import PipelineConfig, finished_outputs, recipe_path
 from vtfset.dataset import read_index
 from vtfset.runner import LocalExecutor
-from vtfset.recipes import recipe_path
 from vtfset.runner.ray import ClusterRefused, RayExecutor, probe_workspace
-from vtfset.stages import RECIPE, finished_outputs
+from vtfset.stages import RECIPE
 from vtfset.synth.corpus import CorpusConfig, write_corpus
 from vtfset.workspace import Workspace
 

@@ -14,7 +14,8 @@ from pathlib import Path
 import pytest
 import toystages
 from processes import as_from_a_shell
-from vtfset.config import MediaConfig, PipelineConfig
+from vtfset.config import MediaConfig
+from vtfset.recipe import PipelineConfig
 from vtfset.runner import Budget, Executor, run_stages
 from vtfset.runner.execute import run_task
 from vtfset.smoothing import SmoothConfig

@@ -10,10 +10,9 @@ from scipy.spatial.transform import Rotation
 
 from pipeline_fixtures import RECIPE
 from vtfset.cli import main
-from vtfset.smoothing import SmoothConfig
-from vtfset.stages import finished, output_path
+from vtfset.smoothing import SmoothConfig, clip_identity, jitter, lag_frames, smooth, smooth_rotations, smooth_vectors, window
+from vtfset.recipe import finished, output_path
 from vtfset.workspace import Workspace
-from vtfset.smoothing import clip_identity, jitter, lag_frames, smooth, smooth_rotations, smooth_vectors, window
 
 PAPER = window([-3, -2, -1, 0], [0.1, 0.2, 0.3, 0.4], centred=False)
 

@@ -9,7 +9,7 @@ from typing import TypedDict
 
 import pytest
 import toystages
-from vtfset.config import PipelineConfig
+from vtfset.recipe import PipelineConfig
 from vtfset.encoder.config import EncodeConfig
 from vtfset.runner import Budget, File, Listed, PerClip, PerGroup, Resources, Stage
 from vtfset.workspace import Workspace

@@ -16,7 +16,7 @@ import torch
 
 from vtfset.trainer import checkpoint
 from vtfset.trainer.animation import animate, read_audio
-from vtfset.trainer.commands import add_commands
+from vtfset.cli.train import add_commands
 from vtfset.trainer.config import (FeatureConfig, OptimConfig, TransformerConfig, VQConfig, load_config, preset)
 from vtfset.trainer.errors import TrainerError
 from vtfset.trainer.eval import evaluate, format_report

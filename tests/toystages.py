@@ -14,7 +14,7 @@ import sys
 import time
 from pathlib import Path
 
-from vtfset.config import PipelineConfig
+from vtfset.recipe import PipelineConfig
 from vtfset.manifest import Video
 from vtfset.runner import (File, Interrupted, ItemError, LocalExecutor, PerClip, PerGroup, Stage, run_stages)
 from vtfset.workspace import Workspace

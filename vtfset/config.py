@@ -1,38 +1,36 @@
-"""Typed pipeline configuration: the defaults of every section, recipes in pipelines/*.toml override them.
+"""The recipe's shared config sections, and how a recipe's TOML becomes sections.
 
-The sections written here are the older stages'; a stage may declare its own section beside its code
-(`Stage.settings`), and `assemble` joins both into the recipe's PipelineConfig.
+The sections written here are those no one stage owns (runner, media, crop, sync); every other
+section is a stage's own, declared beside its code (`Stage.settings`). vtfset/recipe.py joins them
+with `assemble` into the recipe's PipelineConfig; recipes in pipelines/*.toml override the defaults.
 
 A recipe is a TOML file with one table per section. Loading refuses unknown keys, wrong types and
-out-of-range values with the file, the dotted key, the value and what was expected, so a typo never
-silently falls back to a default.
+out-of-range values (pydantic checks each section: vtfset/settings.py) with the file, the dotted
+key, the value and what was expected, so a typo never silently falls back to a default.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import math
 import tomllib
 import typing
-from dataclasses import dataclass, field
+from dataclasses import field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-from .settings import ConfigError, setting
+import pydantic
 
-if TYPE_CHECKING:  # assembled in the stage registry, which imports this module's callers
-    from .stages import PipelineConfig
+from .settings import ConfigError, field_meta, section, setting
 
 
-@dataclass(frozen=True)
+@section
 class RunnerConfig:
     workers: int = setting(0, "worker processes of the local executor; 0 = one per CPU core", min=0, max=1024,
                         speed=True)
     retries: int = setting(0, "extra attempts for an item that fails with an unexpected error", min=0, max=10)
 
 
-
-@dataclass(frozen=True)
+@section
 class MediaConfig:
     """The recipe's normalisation targets (the paper: 512x512 faces, 30 fps, 16 kHz audio)."""
 
@@ -49,8 +47,7 @@ class MediaConfig:
                                               "source has none (reason mostly_padded_audio)", min=0.0, max=1.0)
 
 
-
-@dataclass(frozen=True)
+@section
 class CropConfig:
     """The 512x512 face crops, their transforms, landmarks and audio (the crop stage)."""
 
@@ -77,7 +74,6 @@ class CropConfig:
                                         "flagged frozen_picture", min=0.0, max=600.0)
 
 
-
 # Sync thresholds, from the leave-one-out check on the real calibration clips (docs/qa-guide.md,
 # `vtfset qa sync-model`): in-sync clips' peaks and confidences against those with another clip's audio.
 MIN_CORRELATION = 0.15
@@ -85,7 +81,7 @@ MIN_CONFIDENCE = 1.0
 MAX_OFFSET_S = 0.134  # four frames at 30 fps: in-sync real clips read up to about +-3.8
 
 
-@dataclass(frozen=True)
+@section
 class SyncConfig:
     """Audio-visual sync: the lips' shape against the audio through a learned CCA (the mesh stage;
     docs/media.md). Thresholds set on the real calibration set, leave-one-out (docs/qa-guide.md)."""
@@ -106,33 +102,23 @@ class SyncConfig:
 
 
 
-
-
-
-
-
-
-
-
 # The sections no one stage owns: how the runner runs, the media targets every media stage shares,
-# the crop's framing (which the encoder's pack is trained for) and the sync model (the mesh stage's,
-# also trained by `vtfset qa sync-model`). Every other section is a stage's own (`Stage.settings`:
-# e.g. the smooth stage's SmoothConfig in vtfset/smoothing.py), added after these in registry order
-# by vtfset/stages/__init__.py.
+# the crop's framing (which the encoder's pack is trained for) and the sync model (the mesh stage's
+# thresholds, which `vtfset qa sync-model` also reads). Every other section is a stage's own
+# (`Stage.settings`: e.g. the smooth stage's SmoothConfig in vtfset/smoothing.py), added after these
+# in registry order by vtfset/recipe.py.
 SECTIONS: tuple[tuple[str, type], ...] = (
     ("runner", RunnerConfig), ("media", MediaConfig), ("crop", CropConfig), ("sync", SyncConfig),
 )
 
 
-def assemble(owned: tuple[tuple[str, type], ...]) -> type:
-    """The recipe's config class: its top-level keys, then SECTIONS, then the stage-owned sections.
-
-    Its instances are frozen dataclasses like every section; it is `vtfset.config.PipelineConfig`
-    (built once, on first use, from the stage registry)."""
+def assemble(owned: tuple[tuple[str, type], ...], module: str) -> type:
+    """The recipe's config class: its top-level keys, then SECTIONS, then the stage-owned sections,
+    a section like every other; `module` is where it is kept (so that pickle finds it)."""
     taken = {name for name, _ in SECTIONS}
     for name, cls in owned:
-        if name in taken or not dataclasses.is_dataclass(cls):
-            raise TypeError(f"stage-owned config section {name!r}: the name is taken or {cls!r} is no dataclass")
+        if name in taken or not pydantic.dataclasses.is_pydantic_dataclass(cls):
+            raise TypeError(f"stage-owned config section {name!r}: the name is taken or {cls!r} is no `section`")
         taken.add(name)
     top = [
         ("name", str, setting("custom", "recipe name, recorded in provenance")),
@@ -142,88 +128,61 @@ def assemble(owned: tuple[tuple[str, type], ...]) -> type:
                                      "later are refused", names=True)),
     ]
     sections = [(name, cls, field(default_factory=cls)) for name, cls in SECTIONS + tuple(owned)]
-    cls = dataclasses.make_dataclass("PipelineConfig", top + sections, frozen=True,
-                                     namespace={"to_dict": lambda self: dataclasses.asdict(self),
-                                                "__doc__": "Every setting of one recipe."})
-    cls.__module__ = __name__  # so that pickle finds it as vtfset.config.PipelineConfig
-    return cls
+    cls = type("PipelineConfig", (), {
+        "__annotations__": {name: tp for name, tp, _ in top + sections},
+        **{name: default for name, _, default in top + sections},
+        "to_dict": lambda self: dataclasses.asdict(self),
+        "__doc__": "Every setting of one recipe.", "__module__": module, "__qualname__": "PipelineConfig"})
+    return section(cls)
 
 
-def __getattr__(name: str) -> Any:
-    if name == "PipelineConfig":  # assembled from the stage registry (PEP 562: built on first use)
-        from .stages import PipelineConfig
-
-        return PipelineConfig
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-
-
-def _type_name(tp: Any) -> str:
+def _expected(error: dict, meta: dict, tp: Any) -> str:
+    """What a key accepts, in the words of docs/configuration.md's table, for a pydantic error."""
+    kind = error["type"]
+    if kind in ("greater_than_equal", "less_than_equal"):
+        return f"a value in [{meta['min']}, {meta['max']}]"
+    if kind == "finite_number":
+        return "finite numbers (no nan or inf)"
+    if meta.get("choices") is not None:
+        listed = ", ".join(map(repr, meta["choices"]))
+        return f"a list of {listed}" if meta["list"] else f"one of {listed}"
+    if meta.get("list"):
+        return "a list of names (strings)" if meta.get("names") else "a list of numbers"
     return getattr(tp, "__name__", str(tp))
 
 
-def _check_value(value: Any, tp: Any, f: dataclasses.Field, where: str) -> Any:
-    """Coerce (int -> float only) and validate one scalar or list value against its field."""
-    expected = _type_name(tp)
-    if tp is float and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if tp is bool:
-        ok = isinstance(value, bool)
-    elif tp in (int, float):
-        ok = isinstance(value, tp) and not isinstance(value, bool)
-    elif tp is list and f.metadata.get("names"):
-        ok = isinstance(value, list) and all(isinstance(v, str) for v in value)
-        expected = "a list of names (strings)"
-    elif tp is list and f.metadata.get("choices"):
-        ok = isinstance(value, list) and all(v in f.metadata["choices"] for v in value)
-        expected = f"a list of {', '.join(map(repr, f.metadata['choices']))}"
-    elif tp is list:
-        ok = isinstance(value, list) and all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in value)
-        expected = "a list of numbers"
-    else:
-        ok = isinstance(value, tp)
-    if not ok:
-        raise ConfigError(f"{where}: got {value!r} ({type(value).__name__}), expected {expected}")
-    numbers = value if tp is list and not (f.metadata.get("choices") or f.metadata.get("names")) else [value] if tp is float else []
-    if any(not math.isfinite(v) for v in numbers):
-        raise ConfigError(f"{where}: got {value!r}, expected finite numbers (no nan or inf)")
-    lo, hi, choices = f.metadata.get("min"), f.metadata.get("max"), f.metadata.get("choices")
-    if lo is not None and value < lo or hi is not None and value > hi:
-        raise ConfigError(f"{where}: got {value!r}, expected a value in [{lo}, {hi}]")
-    if choices is not None and tp is not list and value not in choices:
-        raise ConfigError(f"{where}: got {value!r}, expected one of {', '.join(map(repr, choices))}")
-    return value
-
-
-def _build(cls: type, table: dict, where: str) -> Any:
+def build(cls: type, table: dict, where: str) -> Any:
+    """A section from its TOML table, nested sections first; refused in one line (ConfigError)
+    naming `where` + the dotted key, the value and what was expected."""
     hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls)}
+    fields = [f.name for f in dataclasses.fields(cls)]
     unknown = sorted(set(table) - set(fields))
     if unknown:
         raise ConfigError(f"{where}{unknown[0]}: unknown key, expected one of {', '.join(sorted(fields))}")
     kwargs = {}
     for name, value in table.items():
-        tp, key = hints[name], f"{where}{name}"
-        if dataclasses.is_dataclass(tp):
+        if pydantic.dataclasses.is_pydantic_dataclass(hints[name]):
             if not isinstance(value, dict):
-                raise ConfigError(f"{key}: got {value!r}, expected a table of {name} settings")
-            kwargs[name] = _build(tp, value, f"{key}.")
-        else:
-            kwargs[name] = _check_value(value, tp, fields[name], key)
-    obj = cls(**kwargs)
+                raise ConfigError(f"{where}{name}: got {value!r}, expected a table of {name} settings")
+            value = build(hints[name], value, f"{where}{name}.")
+        kwargs[name] = value
+    try:
+        obj = cls(**kwargs)
+    except pydantic.ValidationError as e:
+        error = e.errors()[0]
+        name = error["loc"][0]
+        value = table[name]
+        expected = _expected(error, field_meta(cls).get(name, {}), typing.get_type_hints(cls)[name])
+        shown = f"{value!r} ({type(value).__name__})" if error["type"].endswith("_type") else repr(value)
+        raise ConfigError(f"{where}{name}: got {shown}, expected {expected}") from None
     check = getattr(obj, "_check", None)
     if check is not None:
         check(where)
     return obj
 
 
-def parse_config(table: dict, source: str = "<config>") -> PipelineConfig:
-    from .stages import PipelineConfig
-
-    return _build(PipelineConfig, table, f"{source}: ")
-
-
-def load_config(path: str | Path) -> PipelineConfig:
-    path = Path(path)
+def read_toml(path: Path) -> dict:
+    """A recipe file's table, or one line saying why it is none."""
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as e:
@@ -231,45 +190,43 @@ def load_config(path: str | Path) -> PipelineConfig:
     except UnicodeDecodeError as e:
         raise ConfigError(f"{path}: not a text recipe (byte {e.start} is not UTF-8); expected a TOML file") from None
     try:
-        table = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML ({e})") from None
-    return _resolve_paths(parse_config(table, str(path)), path.resolve().parent)
 
 
-def _resolve_paths(obj: Any, base: Path) -> Any:
+def resolve_paths(obj: Any, base: Path) -> Any:
     """Relative path keys made absolute against the recipe's folder, so a recipe means the same
     files from whatever directory it is run."""
     changes = {}
+    meta = field_meta(type(obj))
     for f in dataclasses.fields(obj):
         value = getattr(obj, f.name)
-        if dataclasses.is_dataclass(value):
-            changes[f.name] = _resolve_paths(value, base)
-        elif f.metadata.get("path_unless") is not None and value not in f.metadata["path_unless"]:
+        if pydantic.dataclasses.is_pydantic_dataclass(type(value)):
+            changes[f.name] = resolve_paths(value, base)
+        elif meta.get(f.name, {}).get("path_unless") is not None and value not in meta[f.name]["path_unless"]:
             target = Path(value).expanduser()
             changes[f.name] = str(target if target.is_absolute() else (base / target).resolve())
     return dataclasses.replace(obj, **changes)
 
 
-def describe(cls: type | None = None, prefix: str = "") -> list[tuple[str, Any, dict]]:
-    """(dotted key, default, field metadata) for every key (of the whole recipe by default)."""
-    if cls is None:
-        from .stages import PipelineConfig as cls
+def describe(cls: type, prefix: str = "") -> list[tuple[str, Any, dict]]:
+    """(dotted key, default, declaration) for every key of a section and the sections in it."""
     rows = []
-    defaults = cls()
+    defaults, meta = cls(), field_meta(cls)
     for f in dataclasses.fields(cls):
         value = getattr(defaults, f.name)
-        if dataclasses.is_dataclass(value):
+        if pydantic.dataclasses.is_pydantic_dataclass(type(value)):
             rows += describe(type(value), f"{prefix}{f.name}.")
         else:
-            rows.append((f"{prefix}{f.name}", value, f.metadata))
+            rows.append((f"{prefix}{f.name}", value, meta[f.name]))
     return rows
 
 
-def markdown_reference() -> str:
-    """The key table of docs/configuration.md (a test keeps the two identical)."""
+def markdown_reference(cls: type) -> str:
+    """The key table of docs/configuration.md for a config class (a test keeps the two identical)."""
     lines = ["| key | default | allowed | what it does |", "|---|---|---|---|"]
-    for key, default, meta in describe():
+    for key, default, meta in describe(cls):
         if meta.get("min") is not None:
             allowed = f"{meta['min']} .. {meta['max']}"
         elif meta.get("choices"):
@@ -279,4 +236,3 @@ def markdown_reference() -> str:
         speed = " (speed only: changing it reruns nothing)" if meta.get("speed") else ""
         lines.append(f"| `{key}` | `{default!r}` | {allowed} | {meta.get('help', '')}{speed} |")
     return "\n".join(lines)
-

@@ -1,14 +1,24 @@
-"""How a config key is declared: its default, one line of help and the values it may take.
+"""How a config section and its keys are declared: a `section` of `setting` fields, each with its
+default, one line of help and the values it may take, validated by pydantic.
 
-A leaf module, so that a stage can declare its own section (a frozen dataclass of `setting`
-fields) beside its code without importing the recipe machinery in vtfset/config.py, which
-assembles every section into the recipe's PipelineConfig.
+A leaf module, so that a stage can declare its own section beside its code without importing the
+recipe machinery (vtfset/config.py builds sections from TOML tables and words pydantic's errors;
+vtfset/recipe.py assembles every section into the recipe's PipelineConfig).
+
+Sections are pydantic dataclasses (frozen, strict, no unknown keys, no nan or inf): they keep the
+dataclass API the code uses (`dataclasses.replace` validates again, `asdict`, pickling), and a
+setting's range or choices is a field constraint, checked the same way wherever a section is made.
 """
 
 from __future__ import annotations
 
-from dataclasses import field
-from typing import Any
+from typing import Any, Literal
+
+import pydantic
+import pydantic.dataclasses
+from pydantic.fields import FieldInfo
+
+STRICT = pydantic.ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
 
 
 class ConfigError(ValueError):
@@ -29,5 +39,34 @@ def setting(default: Any, help: str, *, min: float | None = None, max: float | N
     meta = {"help": help, "min": min, "max": max, "choices": choices, "speed": speed, "path_unless": path_unless,
             "names": names}
     if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: type(default)(default), metadata=meta)
-    return field(default=default, metadata=meta)
+        return pydantic.Field(default_factory=lambda: type(default)(default), ge=min, le=max, description=help,
+                              json_schema_extra=meta)
+    return pydantic.Field(default, ge=min, le=max, description=help, json_schema_extra=meta)
+
+
+def _field_type(annotation: Any, meta: dict) -> Any:
+    """The type pydantic checks: choices become a Literal, a bare `list` a list of names or numbers."""
+    is_list = annotation in ("list", list)
+    if meta["choices"] is not None:
+        one = Literal[tuple(meta["choices"])]
+        return list[one] if is_list else one
+    if is_list:
+        return list[str] if meta["names"] else list[int | float]
+    return annotation
+
+
+def section(cls: type) -> type:
+    """Declare a config section: `@section class XConfig:` with `setting` fields."""
+    for name, annotation in list(cls.__annotations__.items()):
+        info = cls.__dict__.get(name)
+        if isinstance(info, FieldInfo) and isinstance(info.json_schema_extra, dict):
+            info.json_schema_extra["list"] = annotation in ("list", list)
+            cls.__annotations__[name] = _field_type(annotation, info.json_schema_extra)
+    return pydantic.dataclasses.dataclass(frozen=True, config=STRICT)(cls)
+
+
+def field_meta(cls: type) -> dict[str, dict]:
+    """Each `setting` field's declaration (help, min, max, choices, speed, path_unless, names, and
+    whether it is a list), by name; a field that is a nested section has none."""
+    return {name: info.json_schema_extra for name, info in cls.__pydantic_fields__.items()
+            if isinstance(info.json_schema_extra, dict)}

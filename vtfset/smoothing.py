@@ -18,12 +18,11 @@ introduces (minus its weighted mean offset, in frames; the record's `lag_frames`
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numpy as np
 
 from .heads.layout import GLOBAL_ROTATION, JAW_ROTATION
-from .settings import ConfigError, setting
+from .settings import ConfigError, section, setting
 
 VECTOR_GROUPS = ("exp", "detail", "cam", "light")
 ROTATION_GROUPS = {"global": GLOBAL_ROTATION, "jaw": JAW_ROTATION}  # within `pose`
@@ -31,7 +30,7 @@ GROUPS = tuple(ROTATION_GROUPS) + VECTOR_GROUPS
 IDENTITY = ("shape", "tex")
 
 
-@dataclass(frozen=True)
+@section
 class SmoothConfig:
     """The paper smooths each frame t with a weighted average of frames t-3..t."""
 

@@ -24,16 +24,14 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from ..config import PipelineConfig
+from ..recipe import PipelineConfig, Recipe, finished, finished_outputs
 from ..encoder.config import EncodeConfig
 from ..geometry import camera_to_source_px, crop_squares_of
 from ..heads.layout import GLOBAL_ROTATION, JAW_ROTATION
 from ..manifest import load_manifest
 from ..pose import geodesic_degrees
-from ..recipes import load_recipe
 from ..runner import cores
 from ..smoothing import SmoothConfig
-from ..stages import finished, finished_outputs
 from ..synth.corpus import CorpusConfig, write_corpus
 from ..synth.truth import load_truth, rebox_camera
 from .common import BENCH_CORPUS, machine, run_workspace, step
@@ -136,7 +134,7 @@ def bench_accuracy(folder: Path, corpus_config: CorpusConfig = BENCH_CORPUS) -> 
         write_corpus(corpus, corpus_config)
     videos = load_manifest(corpus / "manifest.csv")
     work = folder / "work"
-    base = load_recipe("demo")
+    base = Recipe.named("demo").config
     results: dict[str, dict] = {}
 
     def run(config: PipelineConfig, smoothed: str, raw: str | None = None) -> None:

@@ -13,11 +13,10 @@ from pathlib import Path
 
 import av
 
-from ..config import PipelineConfig
+from ..recipe import PipelineConfig, select
 from ..manifest import Video
 from ..runner import cores
 from ..runner.session import run_recipe
-from ..stages import recipe_stages
 from ..synth.astronaut import AstronautVideo, write_video
 from ..synth.corpus import CorpusConfig
 from ..workspace import Workspace
@@ -152,7 +151,7 @@ def run_workspace(config: PipelineConfig, videos: list[Video], workdir: Path, wo
     step(f"running {len(videos)} video(s) through the recipe{f' up to {until}' if until else ''} into {workdir}")
     with open(os.devnull, "w") as quiet:
         t0 = time.perf_counter()
-        run_recipe(recipe_stages(config), config, videos, workdir, workers, until=until, stream=quiet)
+        run_recipe(select(config), config, videos, workdir, workers, until=until, stream=quiet)
         return time.perf_counter() - t0
 
 

@@ -10,13 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import PipelineConfig
+from ..recipe import PipelineConfig, finished, finished_outputs
 from ..encoder.config import EncodeConfig
 from ..encoder.contract import Encoder
 from ..encoder.frames import frames_224
 from ..manifest import Video
 from ..runner import Budget, ConfigView, Item, Result, cores
-from ..stages import encode, finished, finished_outputs
+from ..stages import encode
 from ..synth.astronaut import AstronautVideo, write_video
 from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_media, step, usable_video
 

@@ -25,9 +25,8 @@ from ..fit import fit_clip
 from ..heads.layout import GLOBAL_ROTATION
 from ..manifest import load_manifest
 from ..pose import euler_degrees, jaw_degrees
-from ..recipes import load_recipe
+from ..recipe import Recipe, finished
 from ..runner import cores
-from ..stages import finished
 from .common import BENCH_CORPUS, machine, run_workspace, step
 
 CONTRACT = ("shape", "tex", "exp", "pose", "cam", "light", "detail")
@@ -48,7 +47,7 @@ def bench_fit(folder: Path, corpus: Path | None = None, repeats: int = 3) -> dic
             step(f"writing the synthetic corpus {corpus}")
             write_corpus(corpus, BENCH_CORPUS)
     videos = load_manifest(corpus / "manifest.csv")
-    config = load_recipe("demo")
+    config = Recipe.named("demo").config
     work = folder / f"work-{corpus.name}"
     run_workspace(config, videos, work, cores(), until="encode")
     head = pack_head(load_pack(config.encode.pack))

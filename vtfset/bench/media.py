@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import PipelineConfig
+from ..recipe import PipelineConfig
 from ..face.retinaface import RetinaFace
 from ..media.decode import frames_at_rate, to_rgb, video_origin
 from ..media.encode import VideoWriter

@@ -17,15 +17,13 @@ import resource
 import time
 from pathlib import Path
 
-from ..config import PipelineConfig
+from ..recipe import PipelineConfig, Recipe, finished, finished_outputs, select
 from ..encoder.config import EncodeConfig
 from ..encoder.contract import Encoder
 from ..face.retinaface import RetinaFace
 from ..manifest import Video
 from ..media.decode import frames_at_rate, to_rgb, video_origin
-from ..recipes import load_recipe
 from ..runner import cores, last_run_stats
-from ..stages import finished, finished_outputs, recipe_stages
 from ..synth.astronaut import AstronautVideo, write_video
 from ..workspace import Workspace
 from .common import bare_encoder_rates, encoder_pack, machine, median_rate, run_workspace, step, usable_video
@@ -95,7 +93,7 @@ def bench_pipeline(folder: Path, encoder: str = "standin", precision: str = "fp3
     rows = corpus(folder / "corpus", videos, seconds)
     model = _encoder_model(folder, encoder)
     pack = encoder_pack(folder, f"pipeline-{encoder}", model)
-    base = load_recipe("demo")
+    base = Recipe.named("demo").config
     session_precision = "fp16" if precision == "fp16" else "fp32"  # int8 is quantised below, from fp32 crops
     config = dataclasses.replace(base, encode=EncodeConfig(pack=str(pack), precision=session_precision))
     if precision == "int8":
@@ -112,7 +110,7 @@ def bench_pipeline(folder: Path, encoder: str = "standin", precision: str = "fp3
     after = resource.getrusage(resource.RUSAGE_CHILDREN), resource.getrusage(resource.RUSAGE_SELF)
     cpu = sum(a.ru_utime + a.ru_stime - b.ru_utime - b.ru_stime for a, b in zip(after, before))
     frames = sum(r.result["frames"] for r in finished(work, "track").values())
-    stats = {s.name: last_run_stats(Workspace(work), s.name) for s in recipe_stages(config)}
+    stats = {s.name: last_run_stats(Workspace(work), s.name) for s in select(config)}
     stats = {name: figures for name, figures in stats.items() if figures}
 
     step("timing the bare limits: encoder, decode, detection")

@@ -1,5 +1,5 @@
 """The `vtfset` command line. Each area's commands live in their own module (run, synth, models,
-qa, dataset, bench here; train, eval and animate in vtfset/trainer/commands.py), each with an
+qa, dataset, train, bench), each with an
 `add_commands(subparsers)` and handlers that return an exit code.
 
 Exit codes: 0 done; 1 some items failed (their reasons are printed; `--allow-failures` makes that 0);
@@ -16,22 +16,18 @@ from ..config import ConfigError
 from ..manifest import ManifestError
 from ..runner import Interrupted, StageRefused
 from ..workspace import WorkspaceError
-from . import bench, dataset, demo, models, qa, run, synth
+from . import bench, dataset, demo, models, qa, run, synth, train
 from .common import EXIT_BAD_INPUT, EXIT_FAILED_ITEMS, EXIT_INTERRUPTED, CliError
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_FAILED_ITEMS", "EXIT_INTERRUPTED", "CliError", "build_parser", "main"]
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from ..trainer.commands import add_commands as add_trainer_commands
-
     p = argparse.ArgumentParser(prog="vtfset", description="Build 3D talking-face datasets (3D-VTFSET recipe).")
     p.add_argument("--version", action="version", version=f"vtfset {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
-    for area in (run, demo, synth, models, qa, dataset):
+    for area in (run, demo, synth, models, qa, dataset, train, bench):
         area.add_commands(sub)
-    add_trainer_commands(sub)
-    bench.add_commands(sub)
     return p
 
 

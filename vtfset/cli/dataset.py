@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from ..stages import dataset_root
+from ..recipe import dataset_root
 from ..atomic import dumps
 from .common import CliError, say
 

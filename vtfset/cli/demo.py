@@ -9,8 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from ..pose import jaw_degrees
-from ..recipes import recipe_path
-from ..stages import finished_outputs, view
+from ..recipe import finished_outputs, recipe_path, workspace_view
 from ..workspace import Workspace
 from .common import CliError, check_workers, say
 from .run import execute
@@ -74,7 +73,7 @@ def _demo_trainer(workdir: Path, dataset: Path) -> None:
     train(dataset, config, run, log=lines.append)
     say(f"  {lines[-1] if lines else ''}\n  run: {run}")
     say(format_report(evaluate(run, dataset, split="test")))
-    workspace = view(workdir)
+    workspace = workspace_view(workdir)
     (split,) = workspace.finished("split").values()
     test_clip = next(s["members"][0] for s in split.result["splits"] if s["id"] == "test" and s["members"])
     audio = workspace.finished("crop")[test_clip].path("audio")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ..stages import finished_outputs
+from ..recipe import finished_outputs
 from .common import CliError, say
 
 

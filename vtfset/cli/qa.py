@@ -7,9 +7,9 @@ import sys
 from pathlib import Path
 
 from ..manifest import load_manifest
-from ..runner.session import load_workspace
-from ..stages import declared_flags, finished
-from ..stages.qa_index import clips_index, early_records
+from ..recipe import finished, load_workspace, workspace_view
+from ..stages import declared_flags
+from ..qa.index import clips_index, early_records
 from ..atomic import dumps
 from .common import CliError, say
 
@@ -71,7 +71,7 @@ def cmd_qa_serve(args: argparse.Namespace) -> int:
 
     if not 0 <= args.port <= 65535:
         raise CliError(f"--port {args.port}: expected 0 to 65535 (0: any free port)")
-    index = clips_index(args.workdir)
+    index = clips_index(workspace_view(args.workdir))
     try:
         serve(Path(args.workdir), index, host=args.host, port=args.port, reviewer=args.reviewer or getpass.getuser())
     except OSError as e:  # the port is taken, or the host is not this machine's
@@ -82,7 +82,7 @@ def cmd_qa_serve(args: argparse.Namespace) -> int:
 def cmd_qa_export(args: argparse.Namespace) -> int:
     from ..qa.decisions import decisions_path, export, load_decisions, write_export
 
-    index = clips_index(args.workdir)
+    index = clips_index(workspace_view(args.workdir))
     log = decisions_path(args.workdir)
     target = Path(args.out) if args.out else Path(args.workdir) / "qa" / "export.json"
     if target.resolve() == log.resolve() or (target.exists() and log.exists() and target.samefile(log)):
@@ -103,8 +103,8 @@ def cmd_qa_calibrate(args: argparse.Namespace) -> int:
         raise CliError(f"--percentile {args.percentile}: expected 50 <= p < 100")
     if args.out and Path(args.out).exists() and not args.force:
         raise CliError(f"{args.out} exists: choose another --out, or --force to replace it")
-    config = load_workspace(args.workdir)[1]
-    records = early_records(args.workdir) if args.early else \
+    config = load_workspace(args.workdir)[1].config
+    records = early_records(workspace_view(args.workdir)) if args.early else \
         {item: result.result for item, result in finished(args.workdir, "render").items()}
     if not records:
         raise CliError(f"{args.workdir}: no rendered clips to calibrate on (run the recipe through its render stage, "
@@ -128,15 +128,15 @@ def cmd_qa_flags(args: argparse.Namespace) -> int:
     from ..qa.flag import flags_table
 
     if args.pipeline is None:
-        from ..config import PipelineConfig
+        from ..recipe import PipelineConfig
 
         config = PipelineConfig()
     else:
-        from ..config import ConfigError, load_config
-        from ..recipes import recipe_path
+        from ..config import ConfigError
+        from ..recipe import Recipe
 
         try:
-            config = load_config(args.pipeline if Path(args.pipeline).is_file() else recipe_path(args.pipeline))
+            config = (Recipe.load(args.pipeline) if Path(args.pipeline).is_file() else Recipe.named(args.pipeline)).config
         except (ConfigError, FileNotFoundError) as e:
             raise CliError(f"--pipeline {args.pipeline}: {e}") from None
     rows = [flag.row(stage, config) for stage, flag in declared_flags()]
@@ -195,8 +195,9 @@ def cmd_qa_sync_model(args: argparse.Namespace) -> int:
 
     if args.out and Path(args.out).exists() and not args.force:
         raise CliError(f"{args.out} exists: choose another --out, or --force to replace it")
-    config = [load_workspace(workdir)[1] for workdir in args.workdir][0]  # each one's own check, first one's config
-    clips = workspace_clips(args.workdir)
+    views = [workspace_view(workdir) for workdir in args.workdir]  # each one's own check, the first one's config
+    config = views[0].config
+    clips = workspace_clips(views)
     say(f"{len(clips)} clip(s) with a finished mesh in {', '.join(args.workdir)}")
     try:
         rows = leave_one_out(clips, config.sync, components=args.components, ridge=args.ridge, shift_s=args.shift)

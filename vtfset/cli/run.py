@@ -6,13 +6,13 @@ import argparse
 from pathlib import Path
 
 from .. import __version__
-from ..config import load_config
+from ..atomic import dumps
 from ..manifest import load_manifest
 from ..runner import RunRefused, pipeline_status
 from ..runner.executors import EXECUTORS, ExecutorOptionError, executor_kind
-from ..runner.session import load_workspace, run_recipe
-from ..stages import recipe_stages, stage_names
-from ..atomic import dumps
+from ..recipe import Recipe, load_workspace
+from ..runner.session import run_recipe
+from ..stages import stage_names
 from ..workspace import Workspace
 from .common import EXIT_FAILED_ITEMS, CliError, check_workers, print_summary, say
 
@@ -52,10 +52,10 @@ def execute(pipeline: Path, manifest: Path, workdir: Path, workers: int | None, 
         executor_kind(executor).check(workers, address)
     except ExecutorOptionError as e:
         raise CliError(str(e)) from None
-    config = load_config(pipeline)
+    recipe = Recipe.load(pipeline)  # refuses a stage list the registry cannot run, before any work
     if pack is not None:
-        config = _with_pack(config, pack)
-    stages = recipe_stages(config)  # refuses a stage list the registry cannot run, before any work
+        recipe = Recipe.of(_with_pack(recipe.config, pack))
+    config, stages = recipe.config, list(recipe.stages)
     videos = load_manifest(manifest)  # refuses before the workspace is touched
     names = [s.name for s in stages]
     if until is not None and until not in names:
@@ -124,8 +124,9 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    ws, config, videos, snapshot = load_workspace(args.workdir)
-    stages = pipeline_status(recipe_stages(config), config, videos, ws, until=snapshot.get("until"), verify=args.verify)
+    ws, recipe, videos, snapshot = load_workspace(args.workdir)
+    config = recipe.config
+    stages = pipeline_status(list(recipe.stages), config, videos, ws, until=snapshot.get("until"), verify=args.verify)
     if args.json:
         print(dumps({"workspace": str(ws.root), "recipe": config.name, "videos": len(videos),
                      "stages": stages}, sort_keys=False, indent=2))

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from vtfset.settings import ConfigError, setting
+from vtfset.settings import ConfigError, section, setting
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,7 @@ class ReaderConfig:
     seed: int = 0  # shard and buffer shuffles; each epoch reshuffles from (seed, epoch)
 
 
-@dataclass(frozen=True)
+@section
 class IdentityConfig:
     """A subject's identity (shape, tex) from all its clips, and clips far from it flagged."""
 
@@ -50,7 +50,7 @@ class IdentityConfig:
                           min=2, max=1000)
 
 
-@dataclass(frozen=True)
+@section
 class SplitConfig:
     """Subject-disjoint train / val / test, deterministic from the subject ids and the seed; the
     manifest's `split` column pins a subject."""
@@ -69,7 +69,7 @@ class SplitConfig:
             raise ConfigError(f"{where}train, val, test: got {self.ratios()}, expected a positive sum")
 
 
-@dataclass(frozen=True)
+@section
 class ShardConfig:
     """WebDataset shards per split (format: docs/data-format.md)."""
 
@@ -85,7 +85,7 @@ class ShardConfig:
     audio_format: str = setting("flac", "audio member of each sample", choices=("flac", "wav"))
 
 
-@dataclass(frozen=True)
+@section
 class StatsConfig:
     """The dataset's statistics: the paper's Table 1 row, per-split counts, histograms."""
 

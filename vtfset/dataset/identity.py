@@ -18,6 +18,8 @@ median cannot outvote a wrong clip, so nothing is flagged and the result says it
 
 from __future__ import annotations
 
+from collections.abc import Iterable
+
 import numpy as np
 
 from .config import IdentityConfig
@@ -82,3 +84,14 @@ def subject_identity(clips: dict[str, tuple[np.ndarray, np.ndarray]],
 def identity_json(result: dict) -> dict:
     """subject_identity's result with its arrays as lists, for a JSON record."""
     return {key: (value.tolist() if isinstance(value, np.ndarray) else value) for key, value in result.items()}
+
+
+def far_clips(results: Iterable[dict]) -> set[str]:
+    """The clips the identity stage flagged, from its finished subjects' results."""
+    return {clip for result in results for clip, figures in result["clips"].items() if figures["flagged"]}
+
+
+def clip_flags(flags: list[str], far: bool) -> list[str]:
+    """A clip's flags as every reader sees them (the QA index, the shards): its review record's
+    (QA and every stage before it), then the identity stage's."""
+    return list(flags) + ([FLAG] if far and FLAG not in flags else [])

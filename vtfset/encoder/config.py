@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
-from ..settings import setting
+from ..settings import section, setting
 
 
-@dataclass(frozen=True)
+@section
 class EncodeConfig:
     pack: str = setting("standin", "model pack: 'standin' (bundled) or a pack folder, relative to the recipe file",
                      path_unless=("standin",))

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
-from vtfset.settings import setting
+from vtfset.settings import section, setting
 
 
-@dataclass(frozen=True)
+@section
 class FitConfig:
     """Jaw, expression, head rotation and camera fitted to Face Mesh's points, the whole clip at once."""
 

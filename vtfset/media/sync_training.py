@@ -13,7 +13,6 @@ with another clip's audio (no_av_sync).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -33,14 +32,13 @@ class Clip:
     fps: float
 
 
-def workspace_clips(workdirs: list[str | Path]) -> list[Clip]:
-    """Every clip with a finished mesh and crop in the workspaces, sorted by workspace and id."""
-    from ..stages import finished  # the registry imports the stages, which import this module's package
-
+def workspace_clips(workspaces: list) -> list[Clip]:
+    """Every clip with a finished mesh and crop in the workspaces (views, vtfset.recipe.workspace_view),
+    sorted by workspace and id."""
     clips = []
-    for workdir in workdirs:
-        crops = finished(workdir, "crop")
-        for item, mesh in sorted(finished(workdir, "mesh").items()):
+    for workspace in workspaces:
+        crops = workspace.finished("crop")
+        for item, mesh in sorted(workspace.finished("mesh").items()):
             if item not in crops:
                 continue
             samples, rate = read_wav(crops[item].path("audio"))

@@ -9,16 +9,16 @@ clip whose identity drifts.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import field
 
-from vtfset.settings import ConfigError, setting
+from vtfset.settings import ConfigError, section, setting
 
 from .flag import Flag
 
 IMAGE_FORMATS = ("png", "jpeg")
 
 
-@dataclass(frozen=True)
+@section
 class FlagThresholds:
     """A QA metric past its threshold raises the flag of the same name (set on the demo corpus, where the
     fit is known to be good, and on the failures review is meant to catch)."""
@@ -41,7 +41,7 @@ class FlagThresholds:
                                   min=0.0, max=100.0)
 
 
-@dataclass(frozen=True)
+@section
 class RenderConfig:
     """QA renders: the fitted head over the crops on sampled frames, a contact sheet, a trajectory plot."""
 

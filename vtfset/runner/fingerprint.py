@@ -13,6 +13,7 @@ import json
 import os
 
 from ..manifest import Video
+from ..settings import field_meta
 from .stage import Item, Stage
 
 
@@ -30,7 +31,8 @@ def source_identity(video: Video) -> dict:
 
 def result_config(section) -> dict:
     """The keys of a config section that can change a stage's results."""
-    return {f.name: getattr(section, f.name) for f in dataclasses.fields(section) if not f.metadata.get("speed")}
+    speed = {name for name, meta in field_meta(type(section)).items() if meta["speed"]}
+    return {f.name: getattr(section, f.name) for f in dataclasses.fields(section) if f.name not in speed}
 
 
 def item_fingerprint(stage: Stage, item: Item, config, upstream: dict, prepared: dict) -> str:

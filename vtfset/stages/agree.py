@@ -15,7 +15,6 @@ carries them too).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import json
 from pathlib import Path
 from typing import TypedDict
@@ -26,7 +25,7 @@ from ..heads.layout import GLOBAL_ROTATION
 from ..pose import euler_degrees, jaw_degrees
 from ..qa.flag import Flag
 from ..runner import Budget, ConfigView, File, Item, ItemError, Result, Stage
-from ..settings import setting
+from ..settings import section, setting
 from . import track
 
 
@@ -38,7 +37,7 @@ class AgreeResult(TypedDict):
     flags: list
 
 
-@dataclass(frozen=True)
+@section
 class AgreeConfig:
     """The encoder against Face Mesh: jaw vs mouth opening, yaw/pitch vs the mesh's head pose (the agree stage)."""
 

@@ -9,7 +9,6 @@ stats (vtfset/dataset/identity.py has the rule).
 
 from __future__ import annotations
 
-from collections.abc import Iterable
 from pathlib import Path
 from typing import TypedDict
 
@@ -29,17 +28,6 @@ FAR = Flag(FLAG, "identity_distance", "identity.flag_distance", "above",
 class IdentityResult(TypedDict):
     """What the shards and the review page read of a subject's record."""
     clips: dict  # {clip id: {"distance", "flagged", ...}}
-
-
-def far_clips(results: Iterable[dict]) -> set[str]:
-    """The clips this stage flagged, from its finished subjects' results."""
-    return {clip for result in results for clip, figures in result["clips"].items() if figures["flagged"]}
-
-
-def clip_flags(flags: list[str], far: bool) -> list[str]:
-    """A clip's flags as every reader sees them (the QA index, the shards): its review record's
-    (QA and every stage before it), then this stage's."""
-    return list(flags) + ([FLAG] if far and FLAG not in flags else [])
 
 
 def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, out: Path, budget: Budget) -> dict:

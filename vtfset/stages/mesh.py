@@ -24,7 +24,6 @@ degrees), envelope N (the audio's log RMS per frame), sync_lags and sync_curve (
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 import time
 from functools import lru_cache
 from pathlib import Path
@@ -40,7 +39,7 @@ from ..media.decode import codec_threads
 from ..media.sync import NO_SYNC, OFFSET, SyncModel, SyncModelError, envelope, measure, model_path, sha256
 from ..qa.flag import Flag
 from ..runner import Budget, ConfigView, File, Item, ItemError, Resources, Result, Stage, StageRefused
-from ..settings import setting
+from ..settings import section, setting
 from . import track
 
 av = lazy_module("av")
@@ -54,7 +53,7 @@ class MeshResult(TypedDict):
     flags: list
 
 
-@dataclass(frozen=True)
+@section
 class MeshConfig:
     """Dense face landmarks (MediaPipe Face Mesh) on every crop frame and the mouth opening (the mesh stage)."""
 

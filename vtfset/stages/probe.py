@@ -10,7 +10,6 @@ codecs. A file that cannot be read as a video fails with a reason instead of cra
 from __future__ import annotations
 
 import shutil
-from dataclasses import dataclass
 from fractions import Fraction
 from pathlib import Path
 
@@ -18,12 +17,12 @@ import numpy as np
 
 from ..lazy import lazy_module
 from ..runner import Budget, ConfigView, Item, ItemError, Result, Stage, StageRefused
-from ..settings import setting
+from ..settings import section, setting
 
 av = lazy_module("av")
 
 
-@dataclass(frozen=True)
+@section
 class ProbeConfig:
     scan_packets: bool = setting(
         True, "demux every video packet to count frames and measure the real frame rate "

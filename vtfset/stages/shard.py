@@ -19,7 +19,7 @@ from ..dataset.config import SampleConfig, ShardConfig
 from ..dataset.format import SampleError, build_sample
 from ..dataset.shards import ShardWriter, admit_clips, shard_order
 from ..runner import DIR, Budget, ConfigView, File, Item, Listed, Result, Stage
-from .identity import clip_flags
+from ..dataset.identity import clip_flags
 
 VERSION = "4"  # 4: the fit (motion, declared arrays); 2: samples say whether they are synthetic; 3: audio-visual sync and encoder agreement
 OUTPUTS = {"shards": File("shards", DIR)}

@@ -36,7 +36,7 @@ from ..media.quality import camera_shake
 from ..media.shots import ShotDetector
 from ..qa.flag import Flag
 from ..runner import EMPTY, Budget, ConfigView, File, Item, ItemError, PerClip, Resources, Result, Stage
-from ..settings import ConfigError, setting
+from ..settings import ConfigError, section, setting
 
 
 class TrackResult(TypedDict):
@@ -47,7 +47,7 @@ class TrackResult(TypedDict):
     clips: list  # {"id", "track", "start_frame", "stop_frame", picture checks}: the per-clip items
 
 
-@dataclass(frozen=True)
+@section
 class TrackConfig:
     """Shot cuts, face detection and tracking, and clip segmentation (the track stage)."""
 

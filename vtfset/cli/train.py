@@ -1,5 +1,7 @@
-"""The trainer's commands: `train`, `eval`, `animate`. The CLI calls add_commands(subparsers);
-every handler returns an exit code and raises TrainerError (a ValueError) for a user error."""
+"""`vtfset train`, `eval` and `animate`: the bundled trainer's commands. A workspace given as
+`--shards` is resolved to its dataset folder here, so the trainer itself only ever reads a folder
+of shards and imports nothing of the pipeline. Handlers raise TrainerError (a ValueError) for a
+user error."""
 
 from __future__ import annotations
 
@@ -7,6 +9,8 @@ import argparse
 import json
 import time
 from pathlib import Path
+
+from ..recipe import dataset_root
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv")
 
@@ -41,10 +45,8 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from vtfset.trainer.config import load_config
-    from vtfset.trainer.training import train
-
-    from vtfset.stages import dataset_root
+    from ..trainer.config import load_config
+    from ..trainer.training import train
 
     config = load_config(args.config)
     started = time.perf_counter()
@@ -55,9 +57,7 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from vtfset.trainer.eval import evaluate, format_report
-
-    from vtfset.stages import dataset_root
+    from ..trainer.eval import evaluate, format_report
 
     report = evaluate(Path(args.run), dataset_root(args.shards, require_index=False), split=args.split,
                       device=args.device, pack=args.pack, regions=args.regions)
@@ -66,8 +66,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_animate(args: argparse.Namespace) -> int:
-    from vtfset.trainer.animation import animate
-    from vtfset.trainer.errors import TrainerError
+    from ..trainer.animation import animate
+    from ..trainer.errors import TrainerError
 
     out = Path(args.out)
     if out.suffix.lower() not in VIDEO_SUFFIXES:

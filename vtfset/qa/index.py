@@ -1,25 +1,26 @@
-"""The review page's clip index and the early QA records, read from a workspace's finished items."""
+"""The review page's clip index and the early QA records, read from a workspace's finished items.
+
+Both take a workspace view (vtfset.recipe.workspace_view: anything with `ws`, `stages` and
+`finished(stage)`), so this module needs nothing above the QA package.
+"""
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from . import view
-from .identity import clip_flags, far_clips
+from ..dataset.identity import clip_flags, far_clips
+from .errors import NoRenderRecords
 
 
-def clips_index(workdir: str) -> list[dict]:
-    from ..qa.errors import NoRenderRecords
-    from ..qa.server import clip_entry
+def clips_index(workspace) -> list[dict]:
+    from .server import clip_entry  # loaded when an index is made, so `vtfset --help` stays light
 
-    workspace = view(workdir)
+    workdir = workspace.ws.root
     renders = workspace.finished("render")
     if not renders:
         raise NoRenderRecords(f"{workdir}: no finished render records; run the pipeline through the render stage "
                               f"first (vtfset run ... --until render)")
     far = far_clips(r.result for r in workspace.finished("identity").values())
     crops = workspace.finished("crop")
-    root = Path(workdir).resolve()
+    root = workdir.resolve()
     index = []
     for clip, result in sorted(renders.items()):
         entry = clip_entry(clip, result.result, str(result.dir.relative_to(root)), result.result.get("subject"))
@@ -33,11 +34,10 @@ def clips_index(workdir: str) -> list[dict]:
     return index
 
 
-def early_records(workdir: str) -> dict[str, dict]:
+def early_records(workspace) -> dict[str, dict]:
     """Each cropped clip's figures and flags from the stages run so far (track to agree)."""
-    from ..qa.upstream import upstream_record
+    from .upstream import upstream_record
 
-    workspace = view(workdir)
     ran = {s.name for s in workspace.stages}
     results = {name: workspace.finished(name) if name in ran else {} for name in ("mesh", "fit", "agree")}
     clips = {c["id"]: c for r in workspace.finished("track").values() for c in r.result.get("clips", [])}
