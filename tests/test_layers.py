@@ -70,3 +70,45 @@ def test_the_graph_reader_finds_a_cycle_when_there_is_one():
 
 def test_no_module_imports_one_that_imports_it_back():
     assert cycles(top_level_imports()) == []
+
+
+# The layers of docs/architecture.md ("Layers"), bottom up: a module imports only its own layer
+# and those below, at its top level or inside a function.
+LAYERS = (
+    ("foundation", {"vtfset", "settings", "atomic", "workspace", "geometry", "manifest", "lazy"}),
+    ("domain", {"config", "pose", "smoothing", "media", "face", "heads", "packs", "encoder", "fit", "qa", "dataset",
+                "synth", "trainer"}),
+    ("runner", {"runner"}),
+    ("stages", {"stages"}),
+    ("recipe", {"recipe"}),
+    ("commands", {"cli", "bench", "entry"}),
+)
+
+
+def layer(module: str) -> int:
+    part = module.split(".")[1] if "." in module else module
+    return next(i for i, (_, names) in enumerate(LAYERS) if part in names)
+
+
+def all_imports() -> dict[str, set[str]]:
+    """Each module's imports of other vtfset modules anywhere in it (function-level ones too)."""
+    modules = {module_name(p): p for p in PACKAGE.rglob("*.py")}
+    graph = {}
+    for name, path in modules.items():
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        found = set()
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                found |= {a.name for a in node.names}
+            elif isinstance(node, ast.ImportFrom):
+                base = package.split(".")[:len(package.split(".")) - node.level + 1] if node.level else []
+                found.add(".".join(base + ([node.module] if node.module else [])) if node.level else node.module)
+        graph[name] = {m for m in found if m in modules and m != name}
+    return graph
+
+
+def test_every_module_has_a_layer_and_imports_none_above_it():
+    upward = sorted((name, target) for name, targets in all_imports().items() for target in targets
+                    if layer(target) > layer(name))
+    assert upward == []
+    assert layer("vtfset.recipe") > layer("vtfset.stages.fit") > layer("vtfset.runner.plan") > layer("vtfset.qa.flag")
