@@ -61,4 +61,16 @@ def test_configuration_doc_has_the_current_key_table():
 
     doc = (ROOT / "docs" / "configuration.md").read_text()
     assert markdown_reference() in doc, ("docs/configuration.md is out of date: paste "
-                                         "`python -c 'from vtfset.config import markdown_reference as m; print(m())'`")
+                                         "`python -c 'from vtfset.recipe import markdown_reference as m; print(m())'`")
+
+
+def test_the_refusals_docs_configuration_md_shows_are_the_ones_a_user_gets():
+    from vtfset.recipe import parse_config
+
+    doc = (Path(__file__).parent.parent / "docs" / "configuration.md").read_text(encoding="utf-8")
+    for table, where in (({"probe": {"scan_pakets": True}}, "bad.toml"), ({"media": {"fps": "thirty"}}, ""),
+                         ({"media": {"sample_rate": 100}}, ""), ({"smooth": {"weights": [0.5, 0.5]}}, "")):
+        with pytest.raises(ConfigError) as refused:
+            parse_config(table, where)
+        shown = str(refused.value) if where else str(refused.value).split(": ", 1)[1]
+        assert f"`{shown}`" in doc

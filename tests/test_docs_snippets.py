@@ -41,7 +41,11 @@ def stage_api(tmp: Path, monkeypatch: pytest.MonkeyPatch) -> tuple[dict, dict, c
 
     def check(ns: dict) -> None:
         assert ns["STAGE"].name == "smooth" and ns["STAGE"].outputs["coefficients"].name == "smoothed.npz"
-        assert ns["STAGE"].sections == ("media", "smooth")  # its own section joins the shared ones it reads
+        from vtfset.stages import smooth
+
+        # The page shows the smooth stage as it is declared: what it reads and its own section.
+        assert (ns["STAGE"].after, ns["STAGE"].sections) == (smooth.STAGE.after, smooth.STAGE.sections) == (
+            ("fit",), ("smooth",))
 
     return {"Path": Path, "Item": Item, "ConfigView": ConfigView, "Budget": Budget, "File": File,
             "PerClip": PerClip, "Resources": Resources, "Stage": Stage, "SmoothConfig": SmoothConfig,

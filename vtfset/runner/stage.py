@@ -196,8 +196,8 @@ class Stage:
     # media work is spent first (the split stage: fewer subjects than splits; the probe stage: too
     # little free disk for what the run will write).
     check: Callable[[ConfigView, list, Path], None] | None = None
-    # The stage's own config section, named after the stage: a frozen dataclass of
-    # `vtfset.settings.setting` fields, joined into the recipe's PipelineConfig (and its docs table).
+    # The stage's own config section, named after the stage: a `vtfset.settings.section` of
+    # `setting` fields, joined into the recipe's PipelineConfig (vtfset/recipe.py) and its docs table.
     # Such a stage reads it as config.<name>; it is part of its fingerprint like any declared section.
     settings: type | None = None
     ships: tuple[Ship, ...] = ()  # arrays of its outputs that every shard sample carries
