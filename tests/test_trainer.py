@@ -11,6 +11,7 @@ from pathlib import Path
 
 import av
 import numpy as np
+import pydantic
 import pytest
 import torch
 
@@ -520,29 +521,52 @@ def test_configs_presets_ablations_and_toml(tmp_path):
     config = load_config(path)
     assert config.window == 8 and config.vqvae.ema and config.vqvae.layers == 12
     path.write_text("[vqvae]\nlayerz = 3\n")
-    with pytest.raises(TrainerError, match="unknown key 'layerz'"):
+    with pytest.raises(TrainerError, match="vqvae.layerz: unknown key"):
         load_config(path)
     path.write_bytes(b"window = 8\n# \xff\xfe\n")
     with pytest.raises(TrainerError, match="not a text config \\(byte 13 is not UTF-8\\)"):
         load_config(path)
-    for text, words in (("[transformer_optim]\nlearning_rate = nan", "transformer_optim.learning_rate = nan: "
-                                                                      "expected a positive number"),
-                        ("[transformer_optim]\ncheckpoint_every = 0", "checkpoint_every = 0: expected a whole number"),
-                        ("[vqvae_optim]\nepochs = -3", "vqvae_optim.epochs = -3"),
-                        ("[vqvae_optim]\nbatch_size = 0", "vqvae_optim.batch_size = 0"),
-                        ("[vqvae]\ncodebook_size = 0", "vqvae.codebook_size = 0"),
-                        ("[transformer]\ndropout = 2.0", "transformer.dropout = 2.0: expected in \\[0, 1\\)"),
-                        ("[vqvae]\nheads = 3", "vqvae.heads = 3: expected a divisor of d_model \\(64\\)"),
-                        ("window = 100000", "window = 100000: expected a whole number from 1 to 1024"),
-                        (f"seed = {2**63 + 5}", "seed = "),
-                        ("[features]\nn_mels = 0", "features.n_mels = 0"),
-                        ("[features]\nfps = nan", "features.fps = nan"),
-                        ("[transformer_optim]\ngrad_clip = inf", "grad_clip = inf"),
-                        ("seed = inf", "seed = inf: expected a whole number"),  # was OverflowError
-                        ("[vqvae]\nlayers = nan", "layers = nan: expected a whole number")):
+    # Each refusal names the file, the dotted key, the value and what is allowed.
+    for text, words in (("[transformer_optim]\nlearning_rate = nan", "transformer_optim.learning_rate: got nan, "
+                                                                      "expected finite numbers"),
+                        ("[transformer_optim]\nlearning_rate = 0", "learning_rate: got 0, expected a value in "
+                                                                    "\\(0.0, inf\\)"),
+                        ("[transformer_optim]\ncheckpoint_every = 0", "checkpoint_every: got 0, expected a value in "
+                                                                       "\\[1, inf\\)"),
+                        ("[vqvae_optim]\nepochs = -3", "vqvae_optim.epochs: got -3"),
+                        ("[vqvae_optim]\nbatch_size = 0", "vqvae_optim.batch_size: got 0"),
+                        ("[vqvae_optim]\nlr_gamma = 0", "lr_gamma: got 0, expected a value in \\(0.0, 1.0\\]"),
+                        ("[vqvae]\ncodebook_size = 0", "vqvae.codebook_size: got 0"),
+                        ("[transformer]\ndropout = 2.0", "transformer.dropout: got 2.0, expected a value in "
+                                                         "\\[0.0, 1.0\\)"),
+                        ("[transformer]\ndropout = 1.0", "transformer.dropout: got 1.0"),
+                        ("[vqvae]\nheads = 3", "vqvae.heads: got 3, expected a divisor of d_model \\(64\\)"),
+                        ("[features]\nf_max = 9000", "features.f_max: got 9000.0, expected above f_min \\(20.0\\) "
+                                                     "and at most half the sample rate \\(8000\\)"),
+                        ("window = 100000", "window: got 100000, expected a value in \\[1, 1024\\]"),
+                        (f"seed = {2**63 + 5}", "seed: got "),
+                        ("[features]\nn_mels = 0", "features.n_mels: got 0"),
+                        ("[features]\nfps = nan", "features.fps: got nan"),
+                        ("[transformer_optim]\ngrad_clip = inf", "grad_clip: got inf"),
+                        ("seed = inf", "seed: got inf \\(float\\), expected int"),  # was OverflowError
+                        ("[vqvae]\nlayers = nan", "layers: got nan \\(float\\), expected int"),
+                        ("[vqvae]\nlayers = 2.0", "layers: got 2.0 \\(float\\), expected int"),
+                        ("amp = 1", "amp: got 1 \\(int\\), expected bool"),
+                        ("model = \"frames\"", "model: got 'frames', expected one of 'window', 'frame'"),
+                        ("vqvae = 3", "vqvae: got 3, expected a table"),
+                        ("base = \"huge\"", "base: got 'huge', expected one of 'tiny', 'paper'")):
         path.write_text(text + "\n")
-        with pytest.raises(TrainerError, match=words):
+        with pytest.raises(TrainerError, match=words) as refused:
             load_config(path)
+        assert str(refused.value).startswith(f"{path}: ") and "\n" not in str(refused.value), text
+    # An int where a float is wanted is taken (as a float); the largest seed too.
+    path.write_text(f"seed = {2**63 - 1}\n[transformer_optim]\nlearning_rate = 1\n")
+    config = load_config(path)
+    assert config.seed == 2**63 - 1 and config.transformer_optim.learning_rate == 1.0
+    assert isinstance(config.transformer_optim.learning_rate, float)
+    # Presets and ablations made in Python are checked the same way.
+    with pytest.raises(pydantic.ValidationError):
+        dataclasses.replace(preset("tiny"), window=0)
     repo = Path(__file__).resolve().parent.parent / "pipelines"
     # The shipped trainer recipes are the presets they name, key for key.
     for name, same_as in (("train-tiny", "tiny"), ("train-paper", "paper"), ("train-tiny-wo-dis", "tiny-wo-dis"),
@@ -728,8 +752,8 @@ def test_the_trainer_refuses_another_format_version_and_a_sample_rejected_in_qa(
 @pytest.mark.parametrize("text, words", [
     (b'{"config": [1]}', "its config is a list"),
     (b"\xff\xfe", "not a trainer run file"),
-    (b'{"config": {"seed": 1e400}}', "seed = inf: expected a whole number"),
-    (b'{"config": {"vqvae": 3}}', "vqvae must be a table"),
+    (b'{"config": {"seed": 1e400}}', "run.json: seed: got inf \\(float\\), expected int"),
+    (b'{"config": {"vqvae": 3}}', "run.json: vqvae: got 3, expected a table of vqvae settings"),
 ])
 def test_a_tampered_run_json_is_one_line_in_eval(samples, tmp_path, text, words):
     (tmp_path / "run").mkdir()

@@ -136,11 +136,28 @@ def assemble(owned: tuple[tuple[str, type], ...], module: str) -> type:
     return section(cls)
 
 
+def _interval(meta: dict) -> str:
+    """A setting's range: [ ] bounds it may equal, ( ) bounds it may not, inf where it has none."""
+    if meta.get("min") is not None:
+        low = f"[{meta['min']}"
+    elif meta.get("above") is not None:
+        low = f"({meta['above']}"
+    else:
+        low = "(-inf"
+    if meta.get("max") is not None:
+        high = f"{meta['max']}]"
+    elif meta.get("below") is not None:
+        high = f"{meta['below']})"
+    else:
+        high = "inf)"
+    return f"{low}, {high}"
+
+
 def _expected(error: dict, meta: dict, tp: Any) -> str:
     """What a key accepts, in the words of docs/configuration.md's table, for a pydantic error."""
     kind = error["type"]
-    if kind in ("greater_than_equal", "less_than_equal"):
-        return f"a value in [{meta['min']}, {meta['max']}]"
+    if kind in ("greater_than_equal", "less_than_equal", "greater_than", "less_than"):
+        return f"a value in {_interval(meta)}"
     if kind == "finite_number":
         return "finite numbers (no nan or inf)"
     if meta.get("choices") is not None:
@@ -210,25 +227,30 @@ def resolve_paths(obj: Any, base: Path) -> Any:
     return dataclasses.replace(obj, **changes)
 
 
-def describe(cls: type, prefix: str = "") -> list[tuple[str, Any, dict]]:
-    """(dotted key, default, declaration) for every key of a section and the sections in it."""
+def describe(defaults: Any, prefix: str = "") -> list[tuple[str, Any, dict]]:
+    """(dotted key, default, declaration) for every key of a section and the sections in it, the
+    defaults those of the section `defaults` (a nested section's may differ from its class's own:
+    the trainer's two optimisers)."""
     rows = []
-    defaults, meta = cls(), field_meta(cls)
-    for f in dataclasses.fields(cls):
+    meta = field_meta(type(defaults))
+    for f in dataclasses.fields(defaults):
         value = getattr(defaults, f.name)
         if pydantic.dataclasses.is_pydantic_dataclass(type(value)):
-            rows += describe(type(value), f"{prefix}{f.name}.")
+            rows += describe(value, f"{prefix}{f.name}.")
         else:
             rows.append((f"{prefix}{f.name}", value, meta[f.name]))
     return rows
 
 
 def markdown_reference(cls: type) -> str:
-    """The key table of docs/configuration.md for a config class (a test keeps the two identical)."""
+    """The key table of a config class, as docs/configuration.md (the recipe's) and docs/trainer.md
+    (the trainer's) have it (tests keep them identical)."""
     lines = ["| key | default | allowed | what it does |", "|---|---|---|---|"]
-    for key, default, meta in describe(cls):
-        if meta.get("min") is not None:
+    for key, default, meta in describe(cls()):
+        if meta.get("min") is not None and meta.get("max") is not None:
             allowed = f"{meta['min']} .. {meta['max']}"
+        elif any(meta.get(bound) is not None for bound in ("min", "max", "above", "below")):
+            allowed = _interval(meta)
         elif meta.get("choices"):
             allowed = "one of " + ", ".join(map(repr, meta["choices"]))
         else:

@@ -26,9 +26,11 @@ class ConfigError(ValueError):
 
 
 def setting(default: Any, help: str, *, min: float | None = None, max: float | None = None,
-            choices: tuple | None = None, speed: bool = False, path_unless: tuple | None = None,
-            names: bool = False) -> Any:
-    """A config field with its default, a one-line description and the range it must lie in.
+            above: float | None = None, below: float | None = None, choices: tuple | None = None,
+            speed: bool = False, path_unless: tuple | None = None, names: bool = False) -> Any:
+    """A config field with its default, a one-line description and the range it must lie in:
+    `min` / `max` are bounds the value may equal, `above` / `below` bounds it may not (a rate that
+    must be positive, a share below 1). A side with neither is unbounded (nan and inf are refused).
 
     `speed`: the key changes how fast results are made, never the results (threads, batch sizes),
     so it is left out of fingerprints and changing it reruns nothing.
@@ -36,12 +38,13 @@ def setting(default: Any, help: str, *, min: float | None = None, max: float | N
     one of these names (bundled things).
     `names`: the key is a list of names (strings), not of numbers.
     """
-    meta = {"help": help, "min": min, "max": max, "choices": choices, "speed": speed, "path_unless": path_unless,
-            "names": names}
+    meta = {"help": help, "min": min, "max": max, "above": above, "below": below, "choices": choices, "speed": speed,
+            "path_unless": path_unless, "names": names}
+    bounds = {"ge": min, "le": max, "gt": above, "lt": below}
     if isinstance(default, (list, dict)):
-        return pydantic.Field(default_factory=lambda: type(default)(default), ge=min, le=max, description=help,
+        return pydantic.Field(default_factory=lambda: type(default)(default), **bounds, description=help,
                               json_schema_extra=meta)
-    return pydantic.Field(default, ge=min, le=max, description=help, json_schema_extra=meta)
+    return pydantic.Field(default, **bounds, description=help, json_schema_extra=meta)
 
 
 def _field_type(annotation: Any, meta: dict) -> Any:
@@ -66,7 +69,7 @@ def section(cls: type) -> type:
 
 
 def field_meta(cls: type) -> dict[str, dict]:
-    """Each `setting` field's declaration (help, min, max, choices, speed, path_unless, names, and
-    whether it is a list), by name; a field that is a nested section has none."""
+    """Each `setting` field's declaration (help, min, max, above, below, choices, speed, path_unless,
+    names, and whether it is a list), by name; a field that is a nested section has none."""
     return {name: info.json_schema_extra for name, info in cls.__pydantic_fields__.items()
             if isinstance(info.json_schema_extra, dict)}
