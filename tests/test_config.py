@@ -61,4 +61,13 @@ def test_configuration_doc_has_the_current_key_table():
 
     doc = (ROOT / "docs" / "configuration.md").read_text()
     assert markdown_reference() in doc, ("docs/configuration.md is out of date: paste "
-                                         "`python -c 'from vtfset.config import markdown_reference as m; print(m())'`")
+                                         "`python -c 'from vtfset.recipe import markdown_reference as m; print(m())'`")
+
+
+def test_trainer_doc_has_the_current_key_table():
+    from vtfset.trainer.config import markdown_reference
+
+    doc = (ROOT / "docs" / "trainer.md").read_text()
+    assert markdown_reference() in doc, ("docs/trainer.md is out of date: paste "
+                                         "`python -c 'from vtfset.trainer.config import markdown_reference as m; "
+                                         "print(m())'`")
