@@ -74,3 +74,12 @@ def test_the_refusals_docs_configuration_md_shows_are_the_ones_a_user_gets():
             parse_config(table, where)
         shown = str(refused.value) if where else str(refused.value).split(": ", 1)[1]
         assert f"`{shown}`" in doc
+
+
+def test_trainer_doc_has_the_current_key_table():
+    from vtfset.trainer.config import markdown_reference
+
+    doc = (ROOT / "docs" / "trainer.md").read_text()
+    assert markdown_reference() in doc, ("docs/trainer.md is out of date: paste "
+                                         "`python -c 'from vtfset.trainer.config import markdown_reference as m; "
+                                         "print(m())'`")
