@@ -21,7 +21,7 @@ from vtfset.config import ConfigError
 from vtfset.recipe import load_config, recipe_path
 from vtfset.packs import PackError, load_pack
 from vtfset.manifest import ManifestError, load_manifest
-from vtfset.workspace import Workspace, WorkspaceBusy
+from vtfset.workspace import Workspace, WorkspaceBusy, WorkspaceError
 
 TESTS = Path(__file__).parent
 VTFSET = Path(sys.executable).parent / "vtfset"
@@ -332,7 +332,7 @@ def test_a_broken_pack_refuses_the_run_before_any_media_work(tmp_path, capsys, d
                  "--workdir", str(tmp_path / "w")])
     out, err = capsys.readouterr()
     assert code == 2 and "encode" in err
-    assert ("files: expected a table" in err) if damage == "shape" else ("onnxruntime cannot load" in err)
+    assert ("files: got 'encoder.onnx' (str), expected a table" in err) if damage == "shape" else ("onnxruntime cannot load" in err)
     assert "refused" in out and not (tmp_path / "w" / "probe").exists()  # nothing ran
     assert main(["status", str(tmp_path / "w")]) == 0
     assert "refused" in capsys.readouterr().out
@@ -422,3 +422,19 @@ def test_a_sparse_field_whose_indices_leave_its_shape_is_refused():
     state = {"_shape": (2, 3), "data": np.ones(2), "indices": np.array([0, 7]), "indptr": np.array([0, 1, 2])}
     with pytest.raises(TypeError, match="do not fit"):
         _dense(state, "csr")
+
+
+@pytest.mark.parametrize("row, expected", [
+    ({"video_id": "v", "path": "/x.mp4", "subject_id": "s", "start": "3"}, "manifest.jsonl:1: start: got '3' (str)"),
+    ({"video_id": "v", "path": "/x.mp4", "subject_id": "s", "colour": "red"}, "manifest.jsonl:1: colour: unknown key"),
+    ({"video_id": "v", "path": "/x.mp4"}, "manifest.jsonl:1: subject_id"),
+])
+def test_a_workspace_whose_stored_rows_were_edited_is_refused_naming_the_line_and_key(tmp_path, row, expected):
+    from vtfset.recipe import load_workspace
+
+    ws = Workspace(tmp_path / "w")
+    ws.root.mkdir()
+    ws.save_snapshot({"config": {}}, [row])
+    with pytest.raises(WorkspaceError, match="damaged workspace") as refused:
+        load_workspace(ws.root)
+    assert expected in str(refused.value) and len(str(refused.value).splitlines()) == 1

@@ -165,6 +165,8 @@ def _expected(error: dict, meta: dict, tp: Any) -> str:
         return f"a list of {listed}" if meta["list"] else f"one of {listed}"
     if meta.get("list"):
         return "a list of names (strings)" if meta.get("names") else "a list of numbers"
+    if tp is dict:
+        return "a table"
     return getattr(tp, "__name__", str(tp))
 
 
@@ -188,6 +190,8 @@ def build(cls: type, table: dict, where: str) -> Any:
     except pydantic.ValidationError as e:
         error = e.errors()[0]
         name = error["loc"][0]
+        if error["type"] == "missing":
+            raise ConfigError(f"{where}{name}: missing, expected {_expected(error, {}, hints[name])}") from None
         value = table[name]
         expected = _expected(error, field_meta(cls).get(name, {}), typing.get_type_hints(cls)[name])
         shown = f"{value!r} ({type(value).__name__})" if error["type"].endswith("_type") else repr(value)

@@ -10,8 +10,10 @@ import csv
 import json
 import math
 import re
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
+
+from .settings import section
 
 REQUIRED = ("video_id", "path", "subject_id")
 OPTIONAL = ("start", "end", "split", "source_url", "license")
@@ -32,9 +34,10 @@ def is_clip_id(key: str, video_id: str) -> bool:
     return re.fullmatch(re.escape(video_id) + r"-\d{3,}", key) is not None
 
 
-@dataclass(frozen=True)
+@section
 class Video:
-    """One manifest row, with `path` resolved to an absolute path."""
+    """One manifest row, with `path` resolved to an absolute path: typed like a config section
+    (pydantic checks each field), so a workspace's stored rows are checked again when read."""
 
     video_id: str
     path: str

@@ -118,9 +118,10 @@ def load_workspace(root: str | Path) -> tuple[Workspace, Recipe, list[Video], di
         raise WorkspaceError(f"{e}; the workspace was last run by vtfset {made_by}: run `vtfset run` on it again "
                              "with your recipe") from None
     try:
-        videos = [Video(**row) for row in rows]
-    except TypeError as e:
-        raise WorkspaceError(f"damaged workspace: {ws.manifest_path}: {e}") from None
+        videos = [build(Video, row if isinstance(row, dict) else {"row": row}, f"{ws.manifest_path}:{line}: ")
+                  for line, row in enumerate(rows, 1)]
+    except ConfigError as e:
+        raise WorkspaceError(f"damaged workspace: {e}") from None
     return ws, recipe, videos, snapshot
 
 

@@ -22,12 +22,13 @@ goes into the provenance of everything made with it.
 from __future__ import annotations
 
 import hashlib
-import math
 import os
 import tomllib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
+from ..config import build
+from ..settings import ConfigError, section, setting
 from .registry import KINDS
 
 ROLES = ("encoder", "encoder_int8", "detail_decoder", "head", "landmarks", "mesh_embedding")
@@ -39,6 +40,32 @@ DECA_FRAMING = {"box_scale": 1.25, "centre_shift": 0.12}
 
 class PackError(ValueError):
     pass
+
+
+# pack.toml, declared as the recipe's sections are: one error format, checked by pydantic.
+@section
+class PackFile:
+    path: str = setting("", "the file, relative to the pack folder")
+    sha256: str = setting("", "its sha256, as hex")
+
+
+@section
+class Framing:
+    """How the faces an encoder was trained on were cropped (the ranges of the recipe's crop keys)."""
+
+    box_scale: float = setting(DECA_FRAMING["box_scale"], "crop side = face-box side x this", min=0.5, max=4.0)
+    centre_shift: float = setting(DECA_FRAMING["centre_shift"], "crop centre moved down by this x the side",
+                                  min=-1.0, max=1.0)
+
+
+@section
+class PackToml:
+    kind: str = setting("", "the pack's kind: a name in vtfset/packs/registry.py (checked when loaded, so a kind "
+                            "added to the registry is known)")
+    name: str = setting("", "the pack's name (default: its folder's)")
+    version: str = setting("", "the pack's version, recorded in provenance")
+    framing: Framing = field(default_factory=Framing)
+    files: dict = setting({}, "files.<role> tables, each a path and its sha256")
 
 
 def sha256_of(path: Path) -> str:
@@ -85,34 +112,39 @@ def load_pack(ref: str | Path, verify: bool = True, need: tuple[str, ...] = REQU
         raise PackError(f"{manifest}: no pack.toml (encode.pack = {str(ref)!r} should name a bundled pack "
                         f"({', '.join(BUNDLED)}) or a folder made by `vtfset models export-deca`)")
     try:
-        table = tomllib.loads(manifest.read_text(encoding="utf-8"))
+        table = build(PackToml, tomllib.loads(manifest.read_text(encoding="utf-8")), f"{manifest}: ")
+        entries = {role: _entry(role, entry, manifest) for role, entry in table.files.items()}
+        if table.kind not in KINDS:
+            raise PackError(f"{manifest}: kind: got {table.kind!r}, expected one of {', '.join(map(repr, KINDS))}")
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise PackError(f"{manifest}: not valid TOML ({e})") from None
-    if not isinstance(table.get("files", {}), dict):
-        raise PackError(f"{manifest}: files: expected a table of files.<role> tables")
-    kind = table.get("kind")
-    if kind not in KINDS:
-        raise PackError(f"{manifest}: kind is {kind!r}, expected one of {', '.join(KINDS)}")
+    except ConfigError as e:
+        raise PackError(str(e)) from None
     files = {}
-    for role, entry in table.get("files", {}).items():
-        if role not in ROLES:
-            raise PackError(f"{manifest}: files.{role}: unknown role, expected one of {', '.join(ROLES)}")
-        if not isinstance(entry, dict) or not {"path", "sha256"} <= set(entry):
-            raise PackError(f"{manifest}: files.{role}: expected a table with path and sha256")
-        path = _inside(root, entry["path"], f"{manifest}: files.{role}")
+    for role, entry in entries.items():
+        path = _inside(root, entry.path, f"{manifest}: files.{role}")
         if not path.is_file():
             raise PackError(f"{manifest}: files.{role}: {path} is missing")
         if verify:
             digest = sha256_of(path)
-            if digest != entry["sha256"]:
+            if digest != entry.sha256:
                 raise PackError(f"{manifest}: files.{role}: {path.name} has sha256 {digest}, the pack says "
-                                f"{entry['sha256']}: the file was changed or damaged")
-        files[role] = (path, entry["sha256"])
+                                f"{entry.sha256}: the file was changed or damaged")
+        files[role] = (path, entry.sha256)
     missing = [r for r in need if r not in files]
     if missing:
         raise PackError(f"{manifest}: missing files.{', files.'.join(missing)}")
-    return ModelPack(root, kind, str(table.get("name", root.name)), str(table.get("version", "")), files,
-                     _framing(table.get("framing", {}), manifest))
+    return ModelPack(root, table.kind, table.name or root.name, table.version, files,
+                     {"box_scale": table.framing.box_scale, "centre_shift": table.framing.centre_shift})
+
+
+def _entry(role: str, entry: object, manifest: Path) -> PackFile:
+    where = f"{manifest}: files.{role}"
+    if role not in ROLES:
+        raise PackError(f"{where}: unknown role, expected one of {', '.join(ROLES)}")
+    if not isinstance(entry, dict) or not {"path", "sha256"} <= set(entry):
+        raise PackError(f"{where}: expected a table with path and sha256")
+    return build(PackFile, entry, f"{where}.")
 
 
 def _inside(root: Path, name: object, where: str) -> Path:
@@ -124,17 +156,6 @@ def _inside(root: Path, name: object, where: str) -> Path:
     if not path.resolve().is_relative_to(root.resolve()):
         raise PackError(f"{where}: {name} leads outside the pack folder (a symlink?); copy the file in")
     return path
-
-
-def _framing(table: object, manifest: Path) -> dict[str, float]:
-    if not isinstance(table, dict) or set(table) - set(DECA_FRAMING):
-        raise PackError(f"{manifest}: framing: expected a table with {', '.join(DECA_FRAMING)}")
-    framing = dict(DECA_FRAMING)
-    for key, value in table.items():
-        if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
-            raise PackError(f"{manifest}: framing.{key}: got {value!r}, expected a finite number")
-        framing[key] = float(value)
-    return framing
 
 
 def write_pack(root: Path, kind: str, name: str, version: str, files: dict[str, str],
