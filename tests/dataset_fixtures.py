@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 
 from vtfset.dataset.config import SampleConfig, ShardConfig
-from vtfset.dataset.format import COEFFICIENTS, SAMPLE_RATE, build_sample, expected_audio_samples
+from vtfset.dataset.format import build_sample, expected_audio_samples
+from vtfset.dataset.schema import COEFFICIENTS, RAW_PREFIX, SAMPLE_RATE
 from vtfset.dataset.shards import ShardWriter, shard_order, write_index
 from vtfset.media.audio import write_wav
 
@@ -61,7 +62,7 @@ def write_clip_audio(path: Path, frames: int, seed: int = 0) -> Path:
 def clip_members(spec: ClipSpec, workdir: Path, seed: int = 0, identity_shape: np.ndarray | None = None,
                  mp4: bytes | None = None, meta_extra: dict | None = None) -> dict[str, bytes]:
     arrays = clip_arrays(spec, seed)
-    raw = {name: value + np.float32(0.01) for name, value in arrays.items()}
+    raw = {RAW_PREFIX + name: value + np.float32(0.01) for name, value in arrays.items()}
     n = spec.frames
     transform = np.tile(np.array([[2.0, 0, -10], [0, 2.0, -20], [0, 0, 1]], np.float32), (n, 1, 1))
     landmarks = np.full((n, 5, 2), 256.0, np.float32)
@@ -71,7 +72,8 @@ def clip_members(spec: ClipSpec, workdir: Path, seed: int = 0, identity_shape: n
             "pack": {"name": "standin", "sha256": {"encoder": "0" * 64}}, "fingerprints": {"smooth": "f" * 16},
             "qa": {"verdict": "accepted", "flags": []}, "coefficients": "smoothed", **(meta_extra or {})}
     shape = identity_shape if identity_shape is not None else arrays["shape"][0]
-    return build_sample(meta, audio, arrays, raw, shape, arrays["tex"][0], transform, landmarks, mp4, SampleConfig())
+    return build_sample(meta, audio, {**arrays, **raw, "identity_shape": shape, "identity_tex": arrays["tex"][0],
+                                      "crop_transform": transform, "landmarks": landmarks}, mp4, SampleConfig())
 
 
 def write_dataset(root: Path, specs: list[ClipSpec], workdir: Path, config: ShardConfig = ShardConfig(),

@@ -197,19 +197,20 @@ def test_build_sample_refuses_misaligned_audio_and_bad_keys(tmp_path):
     assert set(members) == {"json", "npz", "flac"}
     meta = json.loads(members["json"])
     assert meta["frames"] == 30 and meta["audio_samples"] == 16000 and meta["fps"] == 30.0
-    arrays = {k: np.zeros((30, w), np.float32) for k, w in
-              {"shape": 100, "tex": 50, "exp": 50, "pose": 6, "cam": 3, "light": 27, "detail": 128}.items()}
+    coefficients = {k: np.zeros((30, w), np.float32) for k, w in
+                    {"shape": 100, "tex": 50, "exp": 50, "pose": 6, "cam": 3, "light": 27, "detail": 128}.items()}
+    arrays = {**coefficients, **{"raw_" + k: v for k, v in coefficients.items()}, "identity_shape": np.zeros(100),
+              "identity_tex": np.zeros(50), "crop_transform": np.zeros((30, 3, 3)), "landmarks": np.zeros((30, 5, 2))}
     base = {**meta}
     short = (np.zeros(15990, np.float32), SAMPLE_RATE)
     with pytest.raises(SampleError, match="15990 audio samples for 30 frames.*expected 16000"):
-        build_sample(base, short, arrays, arrays, arrays["shape"][0], arrays["tex"][0],
-                     np.zeros((30, 3, 3)), np.zeros((30, 5, 2)))
+        build_sample(base, short, arrays)
     with pytest.raises(SampleError, match="no dots"):
-        build_sample({**base, "key": "a.b"}, (np.zeros(16000), SAMPLE_RATE), arrays, arrays, arrays["shape"][0],
-                     arrays["tex"][0], np.zeros((30, 3, 3)), np.zeros((30, 5, 2)))
+        build_sample({**base, "key": "a.b"}, (np.zeros(16000), SAMPLE_RATE), arrays)
     with pytest.raises(SampleError, match="pose has shape"):
-        build_sample(base, (np.zeros(16000), SAMPLE_RATE), {**arrays, "pose": np.zeros((30, 3))}, arrays,
-                     arrays["shape"][0], arrays["tex"][0], np.zeros((30, 3, 3)), np.zeros((30, 5, 2)))
+        build_sample(base, (np.zeros(16000), SAMPLE_RATE), {**arrays, "pose": np.zeros((30, 3))})
+    with pytest.raises(SampleError, match="array raw_detail is missing"):
+        build_sample(base, (np.zeros(16000), SAMPLE_RATE), {k: v for k, v in arrays.items() if k != "raw_detail"})
 
 
 # --- shards ----------------------------------------------------------------------------------------

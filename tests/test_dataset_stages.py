@@ -94,6 +94,35 @@ def test_webdataset_and_tarfile_readers_give_the_stages_arrays(built):
             assert np.array_equal(sample["npz"]["raw_pose"], z["pose"])  # the encoder's, for comparison
 
 
+def test_the_shard_stage_writes_what_the_sample_spec_declares(built):
+    """Every member, array and json field the shard stage writes is one SAMPLE declares, in its
+    dtype and shape; a field or array added to the stage and not to the spec fails here."""
+    import tarfile
+
+    from vtfset.dataset.format import decode_npz
+    from vtfset.dataset.schema import DECLARED, SAMPLE
+    from vtfset.dataset.shards import iter_tar_samples
+
+    root, _ = built
+    dataset = dataset_of(root / "w")
+    top_level = {field.name for field in SAMPLE.fields if "." not in field.name}
+    for path in sorted(dataset.glob("*/*.tar")):
+        with tarfile.open(path) as tar:  # read alone, not through the readers that use the spec
+            assert all(m.isreg() and m.name.split(".", 1)[1] in SAMPLE.extensions for m in tar.getmembers())
+        with open(path, "rb") as file:
+            for key, members in iter_tar_samples(file):
+                assert SAMPLE.member_problems(members) == [], key
+                meta = json.loads(members["json"])
+                assert SAMPLE.field_problems(meta) == [] and set(meta) <= top_level, (key, set(meta) - top_level)
+                arrays = decode_npz(members["npz"])
+                expected = {a.name: a for a in SAMPLE.arrays}
+                expected.update({name: SAMPLE.declared(name, entry) for name, entry in meta[DECLARED].items()})
+                assert set(arrays) == set(expected), key
+                for name, value in arrays.items():
+                    assert (value.dtype, value.shape) == (np.dtype(expected[name].dtype),
+                                                          expected[name].shape_of(meta["frames"])), (key, name)
+
+
 def test_a_rebuild_gives_the_same_bytes(built, tmp_path):
     root, args = built
     copy = tmp_path / "w"

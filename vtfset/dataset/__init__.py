@@ -3,7 +3,8 @@ statistics and readers (format: docs/data-format.md).
 
     identity     subject_identity(clips, config) -> subject shape/tex, spread, flagged clips
     split        assign_splits(subjects, ratios, seed) -> {subject: split};  split_sizes(...)
-    format       build_sample(meta, audio, coefficients, raw, ...) -> {extension: bytes};  decode_sample
+    schema       SAMPLE: the sample's members, arrays, json fields and format version (SampleSpec)
+    format       build_sample(meta, audio, arrays, ...) -> {extension: bytes};  decode_sample
     shards       admit_clips (QA gate), write_split, ShardWriter, shard_order, write_index, read_index, shard_paths
     validate     validate(root) -> [Problem]
     stats        dataset_stats(root), to_markdown, dataset_card, write_plots, write_stats
@@ -14,6 +15,7 @@ statistics and readers (format: docs/data-format.md).
 from .config import (IdentityConfig, ReaderConfig, SampleConfig, ShardConfig, SplitConfig, StatsConfig,
                      WindowConfig)
 from .format import SampleError, build_sample, check_key, decode_sample
+from .schema import SAMPLE, SampleSpec
 from .identity import identity_json, subject_identity
 from .reader import iter_samples, windows
 from .shards import (ShardInfo, ShardWriter, admit_clips, read_index, shard_order, shard_paths, write_index,
@@ -24,7 +26,7 @@ from .validate import Problem, validate
 
 __all__ = [
     "IdentityConfig", "ReaderConfig", "SampleConfig", "ShardConfig", "SplitConfig", "StatsConfig", "WindowConfig",
-    "SampleError", "build_sample", "check_key", "decode_sample", "subject_identity", "identity_json", "iter_samples", "windows",
+    "SAMPLE", "SampleSpec", "SampleError", "build_sample", "check_key", "decode_sample", "subject_identity", "identity_json", "iter_samples", "windows",
     "ShardInfo", "ShardWriter", "admit_clips", "write_split", "read_index", "shard_order", "shard_paths",
     "write_index", "SplitError",
     "SubjectInfo", "assign_splits", "split_sizes", "dataset_card", "dataset_stats", "to_markdown", "write_stats",

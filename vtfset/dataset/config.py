@@ -1,8 +1,9 @@
 """The dataset's settings: the dataset stages' own sections of the recipe (identity, split, shard,
 stats; their tables in docs/configuration.md), and the readers' and the sample builder's.
 
-The shard format's constants (sample rate, array widths, tar conventions) are not settings: they
-live in `vtfset.dataset.format` and docs/data-format.md, because a reader must be able to rely on them.
+The shard format's constants (sample rate, members, array widths, tar conventions) are not
+settings: they live in `vtfset.dataset.schema`, `shards` and docs/data-format.md, because a reader
+must be able to rely on them.
 """
 
 from __future__ import annotations
@@ -10,6 +11,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from vtfset.settings import ConfigError, setting
+
+from .schema import COEFFICIENTS
 
 
 @dataclass(frozen=True)
@@ -26,7 +29,7 @@ class WindowConfig:
     # The clip's tail shorter than a window: padded with zeros and masked, or dropped.
     pad_last: bool = True
     # Per-frame arrays a window carries (any of the npz's N-row arrays).
-    arrays: tuple[str, ...] = ("shape", "tex", "exp", "pose", "cam", "light", "detail")
+    arrays: tuple[str, ...] = tuple(COEFFICIENTS)
 
 
 @dataclass(frozen=True)

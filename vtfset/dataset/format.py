@@ -1,4 +1,5 @@
-"""One shard sample: what its members hold and how they are encoded (docs/data-format.md).
+"""One shard sample: how its members are encoded and decoded (docs/data-format.md); what they are
+is `schema.SAMPLE`.
 
 A sample is a clip: `<key>.json` (metadata), `<key>.flac` (or `.wav`, 16 kHz mono), `<key>.npz`
 (per-frame arrays) and optionally `<key>.mp4` (the 512 crops). Every encoder here is byte-
@@ -12,7 +13,6 @@ import hashlib
 import io
 import json
 import math
-import re
 import wave
 import zipfile
 from collections.abc import Collection, Mapping
@@ -22,44 +22,11 @@ import numpy as np
 
 from ..lazy import lazy_module
 from vtfset import __version__
-from vtfset.encoder.contract import OUTPUTS
 
 from .config import SampleConfig
+from .schema import DECLARED, FRAMES, KEY_PATTERN, MAX_KEY_LENGTH, SAMPLE, SAMPLE_RATE, SampleSpec
 
 av = lazy_module("av")
-
-FORMAT_NAME = "vtfset-webdataset"
-# 2: samples may carry arrays their stages declare (listed in the json's "arrays"), "motion" says
-# whether the coefficients were fitted to the face mesh or are the encoder's.
-# 3: every key is its clip's id, `<video_id>-NNN` (truth shards used `<video_id>-c00` before).
-FORMAT_VERSION = 3
-READABLE_VERSIONS = (1, 2, FORMAT_VERSION)  # 2 only adds optional, declared members; 3 fixes the key
-SAMPLE_RATE = 16000
-AUDIO_EXTENSIONS = ("flac", "wav")
-EXTENSIONS = ("json", "flac", "wav", "npz", "mp4")
-
-# The contract's per-frame coefficient arrays and their widths, in the contract's order.
-COEFFICIENTS: dict[str, int] = dict(OUTPUTS)
-RAW_PREFIX = "raw_"
-IDENTITY_WIDTHS = {"identity_shape": COEFFICIENTS["shape"], "identity_tex": COEFFICIENTS["tex"]}
-# Per-frame arrays besides the coefficients: name -> (trailing shape, dtype).
-PER_FRAME_EXTRA: dict[str, tuple[tuple[int, ...], str]] = {
-    "crop_transform": ((3, 3), "float32"),
-    "landmarks": ((5, 2), "float32"),
-    "time": ((), "float64"),
-}
-COEFFICIENT_KINDS = ("smoothed", "truth")
-# A declared array's json entry: {"dtype": ..., "shape": [trailing dims after the frame axis], "stage": ...}.
-DECLARED_ARRAYS = "arrays"
-DTYPES = ("float32", "float64", "int32", "uint8", "bool")
-QA_VERDICTS = ("accepted", "rejected", "unreviewed")
-REQUIRED_META = ("key", "video_id", "clip_id", "subject", "split", "fps", "sample_rate", "frames",
-                 "audio_samples", "start_s", "end_s", "source", "vtfset_version", "pack", "fingerprints",
-                 "qa", "coefficients")
-
-# Letters, digits, '_' and '-': WebDataset splits a member's name at its first dot, so a key has none.
-KEY_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_-]*$")
-MAX_KEY_LENGTH = 200
 
 # PCM scale shared with vtfset.media.audio (write_wav / read_wav), so a clip's float samples read
 # from its audio.wav and from its shard are the same numbers.
@@ -166,7 +133,7 @@ def decode_audio(data: bytes, extension: str) -> tuple[np.ndarray, int]:
                                   f"{8 * w.getsampwidth()} bits")
             return from_pcm16(np.frombuffer(w.readframes(w.getnframes()), dtype="<i2")), w.getframerate()
     if extension != "flac":
-        raise SampleError(f"audio member .{extension}: expected one of {AUDIO_EXTENSIONS}")
+        raise SampleError(f"audio member .{extension}: expected one of {SAMPLE.member('audio').extensions}")
     depth = _flac_bits_per_sample(data)
     if depth is not None and depth != 16:  # FFmpeg would widen it to int16; the format is 16-bit
         raise SampleError(f"flac: expected 16-bit samples, the stream has {depth}-bit")
@@ -302,133 +269,121 @@ def _plain(value):
 
 # --- building one sample ---------------------------------------------------------------------------
 
-def build_sample(meta: Mapping, audio: str | Path | tuple[np.ndarray, int], coefficients: Mapping[str, np.ndarray],
-                 raw: Mapping[str, np.ndarray] | None, identity_shape: np.ndarray, identity_tex: np.ndarray,
-                 crop_transform: np.ndarray, landmarks: np.ndarray, mp4: bytes | None = None,
-                 config: SampleConfig = SampleConfig(),
-                 declared: Mapping[str, tuple[np.ndarray, dict]] | None = None) -> dict[str, bytes]:
-    """The members {extension: bytes} of one clip's sample.
+AUDIO_ENCODERS = {"flac": encode_flac, "wav": encode_wav}
+
+
+def build_sample(meta: Mapping, audio: str | Path | tuple[np.ndarray, int], arrays: Mapping[str, np.ndarray],
+                 mp4: bytes | None = None, config: SampleConfig = SampleConfig(),
+                 declared: Mapping[str, tuple[np.ndarray, dict]] | None = None,
+                 spec: SampleSpec = SAMPLE) -> dict[str, bytes]:
+    """The members {extension: bytes} of one clip's sample, checked against the spec.
 
     meta: the provenance fields of docs/data-format.md (key, video_id, clip_id, subject, split,
       start_s, end_s, source, pack, fingerprints, qa, coefficients, and any extra fields); `fps`
       defaults to 30, `sample_rate` to 16000, `vtfset_version` to this package's; `frames` and
       `audio_samples` are filled in from the arrays and checked against any given.
     audio: the clip's 16-bit PCM mono WAV (the crop stage's audio.wav) or (samples, rate).
-    coefficients: the seven contract arrays, N rows each (smoothed, or the truth); raw: the
-      encoder's raw arrays under the same names (None for truth sets).
+    arrays: the spec's npz arrays by name (the seven coefficients, their `raw_` twins unless the
+      coefficients are the truth, the identity, crop transforms, landmarks), cast to the spec's
+      dtypes; all but `time`, which is made here from fps.
     declared: further per-frame arrays a stage declares it ships, {name: (array, {"dtype",
       "shape" (the trailing dims), "stage"})}; listed in the json's "arrays" so readers and the
       validator know them without the pipeline.
     """
     meta = dict(meta)
     key = check_key(meta.get("key", ""))
-    fps = float(meta.setdefault("fps", 30.0))
-    rate = int(meta.setdefault("sample_rate", SAMPLE_RATE))
+    meta.setdefault("fps", 30.0)
+    meta.setdefault("sample_rate", SAMPLE_RATE)
     meta.setdefault("vtfset_version", __version__)
-    if rate != SAMPLE_RATE:
-        raise SampleError(f"{key}: sample_rate {rate}, expected {SAMPLE_RATE}")
-    if not math.isfinite(fps) or fps <= 0:
-        raise SampleError(f"{key}: fps {fps}, expected a positive number")
-
-    n = len(coefficients.get("pose", ()))
-    arrays: dict[str, np.ndarray] = {}
-    for prefix, source in (("", coefficients), (RAW_PREFIX, raw)):
-        if source is None:
-            continue
-        for name, width in COEFFICIENTS.items():
-            arrays[prefix + name] = _rows(key, prefix + name, source.get(name), n, (width,), np.float32)
-    for name, width in IDENTITY_WIDTHS.items():
-        value = identity_shape if name == "identity_shape" else identity_tex
-        value = np.asarray(value, dtype=np.float32)
-        if value.shape != (width,):
-            raise SampleError(f"{key}: {name} has shape {value.shape}, expected ({width},)")
-        arrays[name] = value
-    arrays["crop_transform"] = _rows(key, "crop_transform", crop_transform, n, (3, 3), np.float32)
-    arrays["landmarks"] = _rows(key, "landmarks", landmarks, n, (5, 2), np.float32)
-    arrays["time"] = np.arange(n, dtype=np.float64) / fps
-    listed = {}
-    for name, (value, spec) in sorted((declared or {}).items()):
-        if name in arrays or not KEY_PATTERN.match(name) or spec.get("dtype") not in DTYPES:
-            raise SampleError(f"{key}: declared array {name!r}: the name is taken or invalid, or its dtype "
-                              f"{spec.get('dtype')!r} is not one of {DTYPES}")
-        arrays[name] = _rows(key, name, value, n, tuple(spec.get("shape", ())), np.dtype(spec["dtype"]))
-        listed[name] = {"dtype": spec["dtype"], "shape": list(spec.get("shape", ())), "stage": spec.get("stage")}
-    if listed:
-        meta[DECLARED_ARRAYS] = listed
-    for name, value in arrays.items():
-        if not np.all(np.isfinite(value)):
-            row = int(np.flatnonzero(~np.isfinite(value.reshape(value.shape[0], -1)).all(axis=1))[0])
-            raise SampleError(f"{key}: {name} has NaN or Inf (first at row {row})")
-
+    if "time" in arrays:
+        raise SampleError(f"{key}: time is i / fps; build_sample writes it")
+    unknown = sorted(set(arrays) - {a.name for a in spec.arrays})
+    if unknown:
+        raise SampleError(f"{key}: arrays {unknown} are not in the sample's spec (a stage's own arrays are `declared`)")
+    per_frame = [a.name for a in spec.arrays if a.shape[:1] == (FRAMES,) and a.name in arrays]
+    n = len(arrays[per_frame[0]]) if per_frame else 0
     if isinstance(audio, tuple):
         pcm, audio_rate = to_pcm16(audio[0]), int(audio[1])
     else:
         pcm, audio_rate = read_wav_pcm(audio)
+    listed = {name: {"dtype": entry.get("dtype"), "shape": list(entry.get("shape", ())), "stage": entry.get("stage")}
+              for name, (_, entry) in sorted((declared or {}).items())}
+    if listed:
+        meta[DECLARED] = listed
+    problems = [message for _, message in spec.field_problems({"frames": n, "audio_samples": len(pcm), **meta})]
+    if problems:
+        raise SampleError(f"{key}: {'; '.join(problems)}")
+    fps, rate = float(meta["fps"]), meta["sample_rate"]
     if audio_rate != rate:
         raise SampleError(f"{key}: audio at {audio_rate} Hz, expected {rate}")
-    expected = expected_audio_samples(n, fps, rate)
-    if abs(len(pcm) - expected) > config.audio_tolerance:
-        raise SampleError(f"{key}: {len(pcm)} audio samples for {n} frames at {fps:g} fps, expected {expected} "
-                          f"(+-{config.audio_tolerance})")
+    expected_samples = expected_audio_samples(n, fps, rate)
+    if abs(len(pcm) - expected_samples) > config.audio_tolerance:
+        raise SampleError(f"{key}: {len(pcm)} audio samples for {n} frames at {fps:g} fps, expected "
+                          f"{expected_samples} (+-{config.audio_tolerance})")
     for field_name, value in (("frames", n), ("audio_samples", len(pcm))):
         if field_name in meta and meta[field_name] != value:
             raise SampleError(f"{key}: meta says {field_name} {meta[field_name]}, the data holds {value}")
         meta[field_name] = value
-    if meta.get("coefficients") not in COEFFICIENT_KINDS:
-        raise SampleError(f"{key}: coefficients {meta.get('coefficients')!r}, expected one of {COEFFICIENT_KINDS}")
-    if meta["coefficients"] == "smoothed" and raw is None:
-        raise SampleError(f"{key}: smoothed coefficients need the raw ones beside them")
-    verdict = (meta.get("qa") or {}).get("verdict")
-    if verdict not in QA_VERDICTS:
-        raise SampleError(f"{key}: qa.verdict {verdict!r}, expected one of {QA_VERDICTS}")
-    missing = [name for name in REQUIRED_META if name not in meta]
-    if missing:
-        raise SampleError(f"{key}: metadata lacks {missing}")
 
-    if config.audio_format == "flac":
-        audio_member = ("flac", encode_flac(pcm, rate))
-    elif config.audio_format == "wav":
-        audio_member = ("wav", encode_wav(pcm, rate))
-    else:
-        raise SampleError(f"audio_format {config.audio_format!r}, expected one of {AUDIO_EXTENSIONS}")
-    members = {"json": encode_json(meta), "npz": encode_npz(arrays), audio_member[0]: audio_member[1]}
+    given = {**arrays, "time": np.arange(n, dtype=np.float64) / fps}
+    expected = [(a, a.required(meta["coefficients"])) for a in spec.arrays]
+    for name, entry in listed.items():
+        try:
+            expected.append((spec.declared(name, entry), True))
+        except ValueError as e:
+            raise SampleError(f"{key}: {e}") from None
+        given[name] = declared[name][0]
+    out: dict[str, np.ndarray] = {}
+    for array, required in expected:
+        if array.name not in given:
+            if required:
+                raise SampleError(f"{key}: array {array.name} is missing")
+            continue
+        value = np.asarray(given[array.name])
+        if value.shape != array.shape_of(n):
+            raise SampleError(f"{key}: {array.name} has shape {value.shape}, expected {array.shape_of(n)}")
+        out[array.name] = value = value.astype(array.dtype, copy=False)
+        if not np.all(np.isfinite(value)):
+            row = int(np.flatnonzero(~np.isfinite(value.reshape(value.shape[0], -1)).all(axis=1))[0])
+            raise SampleError(f"{key}: {array.name} has NaN or Inf (first at row {row})")
+
+    if config.audio_format not in spec.member("audio").extensions:
+        raise SampleError(f"audio_format {config.audio_format!r}, expected one of {spec.member('audio').extensions}")
+    members = {"json": encode_json(meta), "npz": encode_npz(out),
+               config.audio_format: AUDIO_ENCODERS[config.audio_format](pcm, rate)}
     if mp4 is not None:
         members["mp4"] = bytes(mp4)
     return members
 
 
-def _rows(key: str, name: str, value, n: int, trailing: tuple[int, ...], dtype) -> np.ndarray:
-    if value is None:
-        raise SampleError(f"{key}: array {name} is missing")
-    array = np.asarray(value)
-    if array.shape != (n, *trailing):
-        raise SampleError(f"{key}: {name} has shape {array.shape}, expected {(n, *trailing)}")
-    return array.astype(dtype, copy=False)
-
-
 # --- reading one sample ----------------------------------------------------------------------------
 
 def decode_sample(members: Mapping[str, bytes], key: str | None = None,
-                  arrays: Collection[str] | None = None) -> dict:
+                  arrays: Collection[str] | None = None, spec: SampleSpec = SAMPLE) -> dict:
     """The reader's dict for one sample's raw members ({extension: bytes}, as tarfile or WebDataset
-    gives them): {"__key__", "json", "npz", "audio", "sample_rate"}, plus "mp4" bytes when present.
-    `arrays`: the npz arrays to read (default all)."""
+    gives them): "__key__", then each member of the spec present under its name: "json" parsed,
+    "npz" its arrays (only `arrays`, when given), "audio" float32 samples beside "sample_rate",
+    any other (the mp4) its bytes."""
     key = key if key is not None else members.get("__key__")
-    try:
-        meta = json.loads(members["json"])
-        npz = decode_npz(members["npz"], arrays)
-    except KeyError as e:
-        raise SampleError(f"{key}: no .{e.args[0]} member") from None
-    except (ValueError, zipfile.BadZipFile, OSError) as e:
-        raise SampleError(f"{key}: cannot decode its json or npz ({e})") from None
-    extension = next((ext for ext in AUDIO_EXTENSIONS if ext in members), None)
-    if extension is None:
-        raise SampleError(f"{key}: no audio member (.flac or .wav)")
-    try:
-        audio, rate = decode_audio(members[extension], extension)
-    except SampleError as e:
-        raise SampleError(f"{key}: {e}") from None
-    sample = {"__key__": key, "json": meta, "npz": npz, "audio": audio, "sample_rate": rate}
-    if "mp4" in members:
-        sample["mp4"] = members["mp4"]
+    problems = spec.member_problems(members)
+    if problems:
+        raise SampleError(f"{key}: {problems[0]}")
+    sample: dict = {"__key__": key}
+    for member in spec.members:
+        extension = next((ext for ext in member.extensions if ext in members), None)
+        if extension is None:
+            continue
+        data = members[extension]
+        if member.name == "audio":
+            try:
+                sample["audio"], sample["sample_rate"] = decode_audio(data, extension)
+            except SampleError as e:
+                raise SampleError(f"{key}: {e}") from None
+        elif member.name in ("json", "npz"):
+            try:
+                sample[member.name] = json.loads(data) if member.name == "json" else decode_npz(data, arrays)
+            except (ValueError, zipfile.BadZipFile, OSError) as e:
+                raise SampleError(f"{key}: cannot decode its json or npz ({e})") from None
+        else:
+            sample[member.name] = data
     return sample

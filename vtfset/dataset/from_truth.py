@@ -25,7 +25,8 @@ from vtfset.media.audio import read_span, sample_range
 from vtfset.synth.truth import load_truth
 
 from .config import SampleConfig, ShardConfig
-from .format import SAMPLE_RATE, build_sample, check_key
+from .format import build_sample, check_key
+from .schema import COEFFICIENTS, SAMPLE_RATE
 from .shards import ShardInfo, write_index, write_split
 from .split import SubjectInfo, assign_splits, split_sizes
 
@@ -131,6 +132,6 @@ def _sample(corpus_dir: Path, row, key: str, split: str, arrays: dict[str, np.nd
         "fingerprints": {"truth": digest}, "qa": {"verdict": "unreviewed", "flags": []},
         "coefficients": "truth", "synthetic": True, "license": row.license,
     }
-    coefficients = {name: arrays[name] for name in ("shape", "tex", "exp", "pose", "cam", "light", "detail")}
-    return build_sample(sample_meta, (audio, SAMPLE_RATE), coefficients, None, arrays["shape"][0],
-                        arrays["tex"][0], transform, landmarks, None, config)
+    sample_arrays = {**{name: arrays[name] for name in COEFFICIENTS}, "identity_shape": arrays["shape"][0],
+                     "identity_tex": arrays["tex"][0], "crop_transform": transform, "landmarks": landmarks}
+    return build_sample(sample_meta, (audio, SAMPLE_RATE), sample_arrays, None, config)

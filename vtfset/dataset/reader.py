@@ -29,7 +29,8 @@ from pathlib import Path
 import numpy as np
 
 from .config import WindowConfig
-from .format import READABLE_VERSIONS, SampleError, check_key, decode_sample
+from .format import SampleError, check_key, decode_sample
+from .schema import READABLE_VERSIONS, SAMPLE, SampleSpec
 from .shards import INDEX, TarMemberError, iter_tar_samples, read_index, shard_file
 
 HASH_CHUNK = 1 << 20
@@ -144,17 +145,17 @@ def resolve_shards(paths: str | Path | Iterable[str | Path], split: str | None =
 
 
 def iter_samples(paths: str | Path | Iterable[str | Path], split: str | None = None,
-                 arrays: Collection[str] | None = None) -> Iterator[dict]:
+                 arrays: Collection[str] | None = None, spec: SampleSpec = SAMPLE) -> Iterator[dict]:
     """Every sample of the shards, in order, as {"__key__", "json", "npz", "audio", "sample_rate"}
-    (and "mp4" bytes when the sample has one), reading each tar as a stream; a dataset through its
-    index (`verified_shards`), every sample through `SampleChecks`. `arrays`: the npz arrays to
-    read (default all of them)."""
+    (and "mp4" bytes when the sample has one: `format.decode_sample`), reading each tar as a stream;
+    a dataset through its index (`verified_shards`), every sample through `SampleChecks`. `arrays`:
+    the npz arrays to read (default all of them)."""
     checks = SampleChecks()
     for path in resolve_shards(paths, split):
         with open(path, "rb") as file:
             try:
                 for key, members in iter_tar_samples(file):
-                    yield checks(decode_sample(members, key, arrays), path)
+                    yield checks(decode_sample(members, key, arrays, spec), path)
             except (TarMemberError, SampleError) as e:  # which file, as well as which member or sample
                 raise type(e)(f"{path}: {e}") from None
 

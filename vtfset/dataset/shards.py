@@ -2,16 +2,16 @@
 
 A shard is a POSIX pax tar (ustar headers; a pax extended header only for a member name over 100
 bytes) of regular files `<key>.<extension>`, a sample's members adjacent and in extension order,
-each with mtime 0, uid/gid 0, empty user and group names and mode 0644. The same samples in the
-same order therefore give the same bytes. A shard is written under a temporary name in its folder,
-fsynced and renamed, so a killed writer leaves at most a hidden `.<name>.*.tmp`, never a partial
-file under a shard's name.
+each with mtime 0, uid/gid 0, empty user and group names and mode 0644, as webdataset's TarWriter
+writes them with the options below. The same samples in the same order therefore give the same
+bytes. A shard is written under a temporary name in its folder, fsynced and renamed, so a killed
+writer leaves at most a hidden `.<name>.*.tmp`, never a partial file under a shard's name.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
-import io
 import json
 import os
 import tarfile
@@ -24,15 +24,17 @@ from typing import BinaryIO
 from vtfset import __version__
 from vtfset.atomic import atomic_write_bytes, fsync_dir
 
+from ..lazy import lazy_module
 from .config import ShardConfig
-from .format import EXTENSIONS, FORMAT_NAME, FORMAT_VERSION, QA_VERDICTS, SampleError, check_key
+from .format import SampleError, check_key
+from .schema import FORMAT_NAME, FORMAT_VERSION, SAMPLE, SampleSpec
+
+wds = lazy_module("webdataset")  # it imports torch (1.6 s): loaded by the first shard written, not with vtfset
 
 INDEX = "index.json"
-TAR_FORMAT = tarfile.PAX_FORMAT
-MEMBER_MODE = 0o644
-MEMBER_MTIME = 0
+# The review's verdicts, which the QA gate reads; a shipped sample's are only accepted or unreviewed.
+QA_VERDICTS = ("accepted", "rejected", "unreviewed")
 _BLOCK = tarfile.BLOCKSIZE
-_RECORD = tarfile.RECORDSIZE
 
 
 @dataclass
@@ -83,8 +85,13 @@ class _HashingWriter:
         self.size += len(data)
         return self.file.write(data)
 
-    def tell(self) -> int:
-        return self.size
+
+def tar_writer(file: BinaryIO):
+    """webdataset's TarWriter set to write vtfset's bytes (docs/data-format.md, section 2): members
+    as given (no encoding), owner and group empty (uid and gid are tarfile's 0), mode 0644, mtime 0.
+    webdataset 1.0 passes no format on to tarfile, whose default is pax; it is named here so that
+    a webdataset that does pass it on still writes pax."""
+    return wds.TarWriter(file, user="", group="", mode=0o644, mtime=0, encoder=False, format="PAX_FORMAT")
 
 
 class ShardWriter:
@@ -101,9 +108,9 @@ class ShardWriter:
     """
 
     def __init__(self, directory: str | Path, split: str, config: ShardConfig = ShardConfig(),
-                 paths_relative_to: str | Path | None = None):
+                 paths_relative_to: str | Path | None = None, spec: SampleSpec = SAMPLE):
         check_key(split)
-        self.directory, self.split, self.config = Path(directory), split, config
+        self.directory, self.split, self.config, self.spec = Path(directory), split, config, spec
         self.root = Path(paths_relative_to) if paths_relative_to is not None else self.directory.parent
         self.directory.mkdir(parents=True, exist_ok=True)
         # Left by a killed writer of this split: never a shard, so safe to drop.
@@ -111,7 +118,7 @@ class ShardWriter:
             stale.unlink()
         self.shards: list[ShardInfo] = []
         self._keys: set[str] = set()
-        self._tar: tarfile.TarFile | None = None
+        self._tar = None
         self._file: BinaryIO | None = None
         self._hashing: _HashingWriter | None = None
         self._temporary: Path | None = None
@@ -130,9 +137,10 @@ class ShardWriter:
         check_key(key)
         if key in self._keys:
             raise SampleError(f"{self.split}: sample key {key!r} written twice")
-        unknown = sorted(set(members) - set(EXTENSIONS))
+        unknown = sorted(set(members) - set(self.spec.extensions))
         if unknown:
-            raise SampleError(f"{key}: unknown member extension(s) {unknown}, expected some of {EXTENSIONS}")
+            raise SampleError(f"{key}: unknown member extension(s) {unknown}, expected some of "
+                              f"{self.spec.extensions}")
         try:
             meta = json.loads(members["json"])
         except KeyError:
@@ -147,18 +155,11 @@ class ShardWriter:
             self._finish()
         if self._current is None:
             self._start()
-        for extension in sorted(members):
-            data = members[extension]
-            info = tarfile.TarInfo(f"{key}.{extension}")
-            info.size, info.mtime, info.mode = len(data), MEMBER_MTIME, MEMBER_MODE
-            info.uid = info.gid = 0
-            info.uname = info.gname = ""
-            info.type = tarfile.REGTYPE
-            self._tar.addfile(info, io.BytesIO(data))
+        self._tar.write({"__key__": key, **members})  # members in extension order
         self._keys.add(key)
         shard = self._current
         shard.samples += 1
-        shard.bytes = self._hashing.size
+        shard.bytes = self._tar.tarstream.offset  # the file lags: tarfile's stream buffers a record
         shard.frames += int(meta.get("frames", 0))
         fps = float(meta.get("fps") or 0)
         shard.seconds += int(meta.get("frames", 0)) / fps if fps > 0 else 0.0
@@ -173,6 +174,10 @@ class ShardWriter:
     def abort(self) -> None:
         """Drop the shard being written (its temporary file); finished shards stay."""
         if self._tar is not None:
+            # Closed before its file, or tarfile flushes its buffer into the closed file when collected;
+            # what it writes is deleted below, and an error in it would hide the one that aborted.
+            with contextlib.suppress(OSError, ValueError):
+                self._tar.close()
             self._file.close()
         if self._temporary is not None and self._temporary.exists():
             self._temporary.unlink()
@@ -183,7 +188,7 @@ class ShardWriter:
         self._temporary = self.directory / f".{name}.{uuid.uuid4().hex[:8]}.tmp"
         self._file = open(self._temporary, "wb")
         self._hashing = _HashingWriter(self._file)
-        self._tar = tarfile.open(fileobj=self._hashing, mode="w", format=TAR_FORMAT)
+        self._tar = tar_writer(self._hashing)
         path = (self.directory / name).resolve().relative_to(self.root.resolve()).as_posix()
         self._current = ShardInfo(path=path, split=self.split, samples=0, bytes=0, sha256="")
 

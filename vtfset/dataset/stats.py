@@ -26,7 +26,8 @@ from vtfset import __version__
 from ..heads.layout import GLOBAL_ROTATION
 from ..pose import jaw_degrees
 from .config import StatsConfig
-from .format import READABLE_VERSIONS, decode_npz
+from .format import decode_npz
+from .schema import READABLE_VERSIONS, SAMPLE
 from .shards import INDEX, TarMemberError, iter_tar_samples, read_index, shard_file
 
 TABLE1_COLUMNS = ("Dataset", "Subjects", "Sentences", "Hours", "Mouth movement", "Detailed shape", "Head pose",
@@ -87,12 +88,12 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
             for key, members in _samples_of(file, entry["path"]):
                 try:
                     meta = json.loads(members["json"])
+                    problems = SAMPLE.field_problems(meta)
+                    if problems:
+                        raise ValueError("; ".join(message for _, message in problems))
                     arrays = decode_npz(members["npz"])
                     if meta["frames"] != len(arrays["pose"]):  # hours come from the count: it must be the arrays'
                         raise ValueError(f"its json says {meta['frames']!r} frames, its arrays hold {len(arrays['pose'])}")
-                    fps = meta["fps"]
-                    if isinstance(fps, bool) or not isinstance(fps, (int, float)) or not fps > 0:
-                        raise ValueError(f"fps {fps!r}, expected a positive number")
                     seconds = meta["frames"] / meta["fps"]
                     figures = clip_motion(arrays)
                     per_clip.append({"seconds": seconds, **figures, **_checks(meta)})

@@ -22,10 +22,8 @@ import numpy as np
 
 from ..lazy import lazy_module
 from ..manifest import is_clip_id
-from .format import (AUDIO_EXTENSIONS, COEFFICIENT_KINDS, COEFFICIENTS, DECLARED_ARRAYS, DTYPES, EXTENSIONS,
-                     FORMAT_VERSION, READABLE_VERSIONS,
-                     IDENTITY_WIDTHS, PER_FRAME_EXTRA, QA_VERDICTS, RAW_PREFIX, REQUIRED_META, SAMPLE_RATE,
-                     SampleError, check_key, decode_audio, decode_npz, expected_audio_samples)
+from .format import SampleError, check_key, decode_audio, decode_npz, expected_audio_samples
+from .schema import DECLARED, FORMAT_VERSION, READABLE_VERSIONS, SAMPLE, SAMPLE_RATE, SampleSpec
 from .shards import INDEX, TarMemberError, iter_tar_samples, read_index, shard_file
 
 av = lazy_module("av")
@@ -61,11 +59,11 @@ class _HashingReader:
             pass
 
 
-def validate(root: str | Path) -> list[Problem]:
-    return list(iter_problems(root))
+def validate(root: str | Path, spec: SampleSpec = SAMPLE) -> list[Problem]:
+    return list(iter_problems(root, spec))
 
 
-def iter_problems(root: str | Path) -> Iterator[Problem]:
+def iter_problems(root: str | Path, spec: SampleSpec = SAMPLE) -> Iterator[Problem]:
     root = Path(root)
     try:
         index = read_index(root)
@@ -112,7 +110,7 @@ def iter_problems(root: str | Path) -> Iterator[Problem]:
                         yield Problem(shard, key, "duplicate", f"key also in {keys[key]}")
                     else:
                         keys[key] = shard
-                    yield from check_sample(shard, split, key, members)
+                    yield from check_sample(shard, split, key, members, spec)
                     meta = _meta(members)
                     if version >= 3 and meta is not None and isinstance(meta.get("video_id"), str) \
                             and not is_clip_id(key, meta["video_id"]):
@@ -156,7 +154,8 @@ def _meta(members: dict[str, bytes]) -> dict | None:
     return meta if isinstance(meta, dict) else None
 
 
-def check_sample(shard: str, split: str, key: str, members: dict[str, bytes]) -> Iterator[Problem]:
+def check_sample(shard: str, split: str, key: str, members: dict[str, bytes],
+                 spec: SampleSpec = SAMPLE) -> Iterator[Problem]:
     """The problems of one sample of a shard of `split`."""
     def problem(kind: str, message: str) -> Problem:
         return Problem(shard, key, kind, message)
@@ -169,15 +168,11 @@ def check_sample(shard: str, split: str, key: str, members: dict[str, bytes]) ->
     for ext in dotted:
         yield problem("member", f"member {key}.{ext}: a dot in its key (WebDataset reads key {key!r}, "
                                 f"extension {ext!r}); keys have no dots")
-    unknown = sorted(set(members) - set(EXTENSIONS) - set(dotted))
+    unknown = sorted(set(members) - set(spec.extensions) - set(dotted))
     if unknown:
-        yield problem("member", f"unknown member extension(s) {unknown}, expected some of {EXTENSIONS}")
-    for extension in ("json", "npz"):
-        if extension not in members:
-            yield problem("schema", f"no .{extension} member")
-    audio_members = [ext for ext in AUDIO_EXTENSIONS if ext in members]
-    if len(audio_members) != 1:
-        yield problem("schema", f"audio members {audio_members}, expected exactly one of {AUDIO_EXTENSIONS}")
+        yield problem("member", f"unknown member extension(s) {unknown}, expected some of {spec.extensions}")
+    for message in spec.member_problems(members):
+        yield problem("schema", message)
     if "json" not in members:
         return
     try:
@@ -188,34 +183,17 @@ def check_sample(shard: str, split: str, key: str, members: dict[str, bytes]) ->
     if not isinstance(meta, dict):
         yield problem("schema", "json is not an object")
         return
-    missing = [name for name in REQUIRED_META if name not in meta]
-    if missing:
-        yield problem("schema", f"json lacks {missing}")
-    if "subject" in meta and not (isinstance(meta["subject"], str) and meta["subject"]):
-        yield problem("schema", f"subject {meta['subject']!r}, expected the subject's id (text)")
+    wrong = set()
+    for name, message in spec.field_problems(meta):
+        wrong.add(name)
+        yield problem("schema", message)
     if meta.get("key") != key:
         yield problem("schema", f"json key {meta.get('key')!r} differs from the member key")
     if meta.get("split") != split:
         yield problem("schema", f"json split {meta.get('split')!r} in a shard of split {split!r}")
-    if meta.get("sample_rate") != SAMPLE_RATE:
-        yield problem("schema", f"sample_rate {meta.get('sample_rate')!r}, expected {SAMPLE_RATE}")
-    if meta.get("coefficients") not in COEFFICIENT_KINDS:
-        yield problem("schema", f"coefficients {meta.get('coefficients')!r}, expected one of {COEFFICIENT_KINDS}")
-    qa = meta.get("qa") or {}
-    if not isinstance(qa, dict):
-        yield problem("schema", f"qa {qa!r}, expected an object with a verdict")
-    elif qa.get("verdict") not in QA_VERDICTS:
-        yield problem("schema", f"qa.verdict {qa.get('verdict')!r}, expected one of {QA_VERDICTS}")
-    elif qa["verdict"] == "rejected":
-        yield problem("schema", "a clip rejected in QA is in a shard")
-    fps, frames = meta.get("fps"), meta.get("frames")
-    fps_ok = isinstance(fps, (int, float)) and fps > 0
-    frames_ok = isinstance(frames, int) and frames >= 0
-    if not fps_ok:
-        yield problem("schema", f"fps {fps!r}, expected a positive number")
-    if not frames_ok:
-        yield problem("schema", f"frames {frames!r}, expected a non-negative integer")
-    if fps_ok and frames_ok and isinstance(meta.get("audio_samples"), int):
+    fps = meta["fps"] if "fps" not in wrong else None
+    frames = meta["frames"] if "frames" not in wrong else None
+    if fps is not None and frames is not None and "audio_samples" not in wrong:
         expected = expected_audio_samples(frames, fps, SAMPLE_RATE)
         if abs(meta["audio_samples"] - expected) > AUDIO_TOLERANCE:
             yield problem("alignment", f"audio_samples {meta['audio_samples']} for {frames} frames at {fps:g} fps, "
@@ -227,9 +205,8 @@ def check_sample(shard: str, split: str, key: str, members: dict[str, bytes]) ->
         except (ValueError, OSError, zipfile.BadZipFile, EOFError) as e:
             yield problem("array", f"npz does not load ({e})")
         else:
-            yield from (problem(kind, message) for kind, message in
-                        check_arrays(arrays, frames if frames_ok else None, fps if fps_ok else None,
-                                     meta.get("coefficients"), meta.get(DECLARED_ARRAYS)))
+            yield from (problem(kind, message) for kind, message in check_arrays(arrays, frames, fps, meta, spec))
+    audio_members = [ext for ext in spec.member("audio").extensions if ext in members]
     if len(audio_members) == 1:
         extension = audio_members[0]
         try:
@@ -244,50 +221,36 @@ def check_sample(shard: str, split: str, key: str, members: dict[str, bytes]) ->
                                            f"{meta.get('audio_samples')!r}")
             if not np.all(np.isfinite(audio)):
                 yield problem("nonfinite", f".{extension} has NaN or Inf samples")
-    if "mp4" in members and frames_ok:
+    if "mp4" in members and frames is not None:
         yield from (problem("member", m) for m in _check_mp4(members["mp4"], frames))
 
 
-def check_arrays(arrays: dict[str, np.ndarray], frames: int | None, fps: float | None,
-                 coefficients: str | None, declared: object = None) -> Iterator[tuple[str, str]]:
-    """(kind, message) for each array that misses docs/data-format.md; `declared`: the json's
-    "arrays" (the stage-declared ones the sample says it carries)."""
+def check_arrays(arrays: dict[str, np.ndarray], frames: int | None, fps: float | None, meta: dict,
+                 spec: SampleSpec = SAMPLE) -> Iterator[tuple[str, str]]:
+    """(kind, message) for each array that misses the spec or the json's own declarations (its
+    "arrays"); `frames` and `fps` None where the json's are wrong."""
     n = frames if frames is not None else len(arrays.get("pose", ()))
-    expected: dict[str, tuple[tuple[int, ...], str]] = {}
-    for name, width in COEFFICIENTS.items():
-        expected[name] = ((n, width), "float32")
-    raw_present = [RAW_PREFIX + name for name in COEFFICIENTS if RAW_PREFIX + name in arrays]
-    if coefficients == "smoothed" or raw_present:
-        for name, width in COEFFICIENTS.items():
-            expected[RAW_PREFIX + name] = ((n, width), "float32")
-    for name, width in IDENTITY_WIDTHS.items():
-        expected[name] = ((width,), "float32")
-    for name, (trailing, dtype) in PER_FRAME_EXTRA.items():
-        expected[name] = ((n, *trailing), dtype)
-    if declared is not None:
-        if not isinstance(declared, dict):
-            yield "schema", f"json {DECLARED_ARRAYS} is {type(declared).__name__}, expected an object"
-            declared = {}
-        for name, spec in declared.items():
-            shape = spec.get("shape") if isinstance(spec, dict) else None
-            if (name in expected or not isinstance(shape, list) or not all(isinstance(d, int) and d > 0 for d in shape)
-                    or spec.get("dtype") not in DTYPES):
-                yield "schema", f"json {DECLARED_ARRAYS}.{name}: expected a new name, a dtype of {DTYPES} and a " \
-                                "shape list of positive integers"
-                continue
-            expected[name] = ((n, *shape), spec["dtype"])
-    for name, (shape, dtype) in expected.items():
-        if name not in arrays:
-            yield "array", f"npz lacks {name} ({dtype} {shape})"
+    expected = [(array, array.required(meta.get("coefficients"))) for array in spec.arrays]
+    declared = meta.get(DECLARED)
+    for name, entry in (declared.items() if isinstance(declared, dict) else ()):
+        try:
+            expected.append((spec.declared(name, entry), True))
+        except ValueError as e:
+            yield "schema", str(e)
+    for array, required in expected:
+        shape = array.shape_of(n)
+        if array.name not in arrays:
+            if required:
+                yield "array", f"npz lacks {array.name} ({array.dtype} {shape})"
             continue
-        value = arrays[name]
-        if value.shape != shape or value.dtype != np.dtype(dtype):
-            yield "array", f"{name} is {value.dtype} {value.shape}, expected {dtype} {shape}"
+        value = arrays[array.name]
+        if value.shape != shape or value.dtype != np.dtype(array.dtype):
+            yield "array", f"{array.name} is {value.dtype} {value.shape}, expected {array.dtype} {shape}"
             continue
         finite = np.isfinite(value.reshape(value.shape[0], -1)).all(axis=1) if value.size else np.ones(0, bool)
         if not finite.all():
-            yield "nonfinite", f"{name} has NaN or Inf (first at row {int(np.flatnonzero(~finite)[0])})"
-    extra = sorted(set(arrays) - set(expected))
+            yield "nonfinite", f"{array.name} has NaN or Inf (first at row {int(np.flatnonzero(~finite)[0])})"
+    extra = sorted(set(arrays) - {array.name for array, _ in expected})
     if extra:
         yield "array", f"npz has arrays the format does not define: {extra}"
     time = arrays.get("time")

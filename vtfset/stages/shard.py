@@ -17,6 +17,7 @@ import numpy as np
 
 from ..dataset.config import SampleConfig, ShardConfig
 from ..dataset.format import SampleError, build_sample
+from ..dataset.schema import COEFFICIENTS, RAW_PREFIX
 from ..dataset.shards import ShardWriter, admit_clips, shard_order
 from ..runner import DIR, Budget, ConfigView, File, Item, Listed, Result, Stage
 from .identity import clip_flags
@@ -63,9 +64,11 @@ def _sample(clip: Item, split: str, inputs: dict[str, dict[str, Result]], config
     }
     c, raw, smooth, ident = (_arrays(crop.path("arrays")), _arrays(encoded.path("coefficients")),
                              _arrays(smoothed.path("coefficients")), _arrays(identity.path("identity")))
+    arrays = {**{name: smooth[name] for name in COEFFICIENTS}, **{RAW_PREFIX + name: raw[name] for name in COEFFICIENTS},
+              "identity_shape": ident["shape"], "identity_tex": ident["tex"], "crop_transform": c["transform"],
+              "landmarks": c["landmarks"]}
     mp4 = crop.path("video").read_bytes() if config.shard.include_video else None
-    return build_sample(meta, crop.path("audio"), smooth, raw, ident["shape"], ident["tex"], c["transform"],
-                        c["landmarks"], mp4, SampleConfig(audio_format=config.shard.audio_format),
+    return build_sample(meta, crop.path("audio"), arrays, mp4, SampleConfig(audio_format=config.shard.audio_format),
                         declared=shipped(clip, inputs))
 
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from vtfset.dataset.schema import SAMPLE
 from vtfset.dataset.shards import INDEX
 from vtfset.trainer.config import FeatureConfig
 from vtfset.trainer.errors import TrainerError
@@ -64,7 +65,8 @@ class Clip:
         return len(self.motion)
 
 
-MOTION_ARRAYS = {"pose": 6, "exp": 50, "detail": 128}  # what the trainer reads of a sample's npz, and widths
+# What the trainer reads of a sample's npz, and their widths, in the motion vector's order.
+MOTION_ARRAYS = {name: SAMPLE.array(name).shape[1] for name in ("pose", "exp", "detail")}
 
 
 def motion_from_npz(npz: dict[str, np.ndarray], where: str = "sample") -> np.ndarray:
@@ -74,16 +76,15 @@ def motion_from_npz(npz: dict[str, np.ndarray], where: str = "sample") -> np.nda
             raise TrainerError(f"{where}: npz lacks {name!r} (expected N x {width})")
         if npz[name].ndim != 2 or npz[name].shape[1] != width:
             raise TrainerError(f"{where}: npz {name!r} is {npz[name].shape}, expected N x {width}")
-    n = len(npz["pose"])
-    if len(npz["exp"]) != n or len(npz["detail"]) != n:
-        raise TrainerError(f"{where}: pose, exp and detail differ in frame count")
-    return np.concatenate([npz["pose"], npz["exp"], npz["detail"]], 1).astype(np.float32)
+    if len({len(npz[name]) for name in MOTION_ARRAYS}) > 1:
+        raise TrainerError(f"{where}: {', '.join(MOTION_ARRAYS)} differ in frame count")
+    return np.concatenate([npz[name] for name in MOTION_ARRAYS], 1).astype(np.float32)
 
 
 def motion_to_arrays(motion: np.ndarray) -> dict[str, np.ndarray]:
     """The inverse of motion_from_npz: pose N x 6, exp N x 50, detail N x 128."""
-    return {"pose": motion[:, :6].astype(np.float32), "exp": motion[:, 6:56].astype(np.float32),
-            "detail": motion[:, 56:].astype(np.float32)}
+    parts = np.split(motion, np.cumsum(list(MOTION_ARRAYS.values()))[:-1], axis=1)
+    return {name: part.astype(np.float32) for name, part in zip(MOTION_ARRAYS, parts)}
 
 
 def clip_from_sample(sample: dict, features: FeatureConfig) -> Clip:

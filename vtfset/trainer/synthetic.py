@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from vtfset.dataset.schema import SAMPLE
 from vtfset.heads.layout import N_SHAPE
 from vtfset.manifest import clip_id
 from vtfset.heads.standin import N_ALBEDO, STANDIN_NAME
@@ -62,9 +63,10 @@ def synthetic_samples(config: SyntheticConfig = SyntheticConfig()) -> list[dict]
                 "shape": np.broadcast_to(shape, (n, N_SHAPE)).copy(), "tex": np.broadcast_to(tex, (n, N_ALBEDO)).copy(),
                 "exp": track.exp, "pose": track.pose, "detail": track.detail,
                 "cam": np.tile(np.array([7.0, 0.0, 0.015], np.float32), (n, 1)),
-                "light": np.zeros((n, 27), np.float32), "identity_shape": shape, "identity_tex": tex,
+                "light": np.zeros(SAMPLE.array("light").shape_of(n), np.float32), "identity_shape": shape,
+                "identity_tex": tex,
                 "crop_transform": np.tile(np.eye(3, dtype=np.float32), (n, 1, 1)),
-                "landmarks": np.zeros((n, 5, 2), np.float32), "time": times,
+                "landmarks": np.zeros(SAMPLE.array("landmarks").shape_of(n), np.float32), "time": times,
             }
             meta = {"key": key, "video_id": f"{subject}-u{u + 1:02d}", "clip_id": key, "subject": subject,
                     "split": split, "fps": config.fps, "sample_rate": rate, "frames": n, "audio_samples": len(audio),
@@ -90,12 +92,9 @@ def write_sample_shards(samples: list[dict], root: str | Path) -> Path:
         with ShardWriter(root / split, split) as writer:
             for key in shard_order(members):
                 s = members[key]
-                npz = s["npz"]
-                coefficients = {name: npz[name] for name in ("shape", "tex", "exp", "pose", "cam", "light", "detail")}
+                arrays = {name: value for name, value in s["npz"].items() if name != "time"}  # the builder's
                 meta = {k: v for k, v in s["json"].items() if k not in ("frames", "audio_samples")}
-                writer.write(key, build_sample(meta, (s["audio"], s["sample_rate"]), coefficients, None,
-                                               npz["identity_shape"], npz["identity_tex"], npz["crop_transform"],
-                                               npz["landmarks"]))
+                writer.write(key, build_sample(meta, (s["audio"], s["sample_rate"]), arrays))
         infos += writer.shards
     write_index(root, infos)
     return root
