@@ -269,7 +269,7 @@ def _plain(value):
 
 # --- building one sample ---------------------------------------------------------------------------
 
-AUDIO_ENCODERS = {"flac": encode_flac, "wav": encode_wav}
+_AUDIO_ENCODERS = {"flac": encode_flac, "wav": encode_wav}
 
 
 def build_sample(meta: Mapping, audio: str | Path | tuple[np.ndarray, int], arrays: Mapping[str, np.ndarray],
@@ -350,7 +350,7 @@ def build_sample(meta: Mapping, audio: str | Path | tuple[np.ndarray, int], arra
     if config.audio_format not in spec.member("audio").extensions:
         raise SampleError(f"audio_format {config.audio_format!r}, expected one of {spec.member('audio').extensions}")
     members = {"json": encode_json(meta), "npz": encode_npz(out),
-               config.audio_format: AUDIO_ENCODERS[config.audio_format](pcm, rate)}
+               config.audio_format: _AUDIO_ENCODERS[config.audio_format](pcm, rate)}
     if mp4 is not None:
         members["mp4"] = bytes(mp4)
     return members

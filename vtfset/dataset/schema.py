@@ -3,7 +3,7 @@ its json and the format's version (docs/data-format.md, sections 4 and 5).
 
 The writer (`format.build_sample`, `shards.ShardWriter`), `vtfset shards validate`, the readers,
 the statistics and the trainer take from `SAMPLE` what they need, so a new member is one line here
-plus the code that produces it (docs/data-format.md, "Adding a member").
+plus the code that produces it (docs/data-format.md, section 4.4).
 
     SAMPLE.member("audio").extensions        ("flac", "wav")
     SAMPLE.array("pose").shape_of(90)        (90, 6)
@@ -97,7 +97,6 @@ class SampleSpec:
     members: tuple[Member, ...]
     arrays: tuple[Array, ...]
     fields: tuple[Field, ...]
-    version: int = FORMAT_VERSION
 
     @property
     def extensions(self) -> tuple[str, ...]:
