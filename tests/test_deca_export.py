@@ -116,7 +116,7 @@ def test_pack_loads_with_checksums_and_holds_the_flame_file(exported: tuple[Path
 def test_qa_measures_landmark_figures_with_the_exported_pack(exported: tuple[Path, str], tmp_path: Path) -> None:
     """QA with a deca pack: the landmark file gives FLAME its five points, so the landmark error is
     measured and the WORST frames are chosen by it (a random head is far off: the error is large)."""
-    from vtfset.qa.fixture import FixtureClip, write_fixture_clip
+    from vtfset.bench.clip import KnownClip, write_known_clip
     from vtfset.qa.panels import RenderModel
     from vtfset.qa.render import render_clip
     from vtfset.qa.config import RenderConfig
@@ -124,7 +124,7 @@ def test_qa_measures_landmark_figures_with_the_exported_pack(exported: tuple[Pat
     out, _ = exported
     model = RenderModel.from_pack(load_pack(out))
     assert model.head.landmarks68 is not None and model.head.landmarks5 is not None
-    clip = write_fixture_clip(tmp_path / "clip", FixtureClip(frames=8, size=96))
+    clip = write_known_clip(tmp_path / "clip", KnownClip(frames=8, size=96))
     record = render_clip(clip, model, RenderConfig(sample_frames=2, worst_frames=1, worst_min_gap_s=0.05,
                                                    detail_subdivisions=0, sheet_panel_px=64), tmp_path / "qa")
     assert record["metrics"]["landmark_error"] is not None and record["worst_by"] == "landmarks"

@@ -18,7 +18,7 @@ from vtfset.packs import load_pack
 from vtfset.qa import (ClipFiles, ClipInputError, Decision, DecisionError, DecisionLogWarning, FlagThresholds,
                        RenderConfig, RenderModel, append_decision, export, load_decisions, render_clip)
 from vtfset.qa.decisions import now
-from vtfset.qa.fixture import FixtureClip, write_fixture_clip
+from vtfset.bench.clip import KnownClip, write_known_clip
 from vtfset.qa.inputs import load_clip
 from vtfset.qa.metrics import bridged_frames, choose_frames, clip_metrics, crop_view, flags, model_landmarks, project
 from vtfset.qa.panels import PanelRenderer, Subdivision
@@ -35,7 +35,7 @@ def model():
 
 @pytest.fixture(scope="module")
 def clip(tmp_path_factory):
-    return write_fixture_clip(tmp_path_factory.mktemp("clip"), FixtureClip(frames=10, size=SIZE), subject="s1")
+    return write_known_clip(tmp_path_factory.mktemp("clip"), KnownClip(frames=10, size=SIZE), subject="s1")
 
 
 def copy_clip(clip: ClipFiles, folder, **changes) -> ClipFiles:

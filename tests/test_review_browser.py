@@ -19,7 +19,7 @@ import pytest
 
 from vtfset.packs import load_pack
 from vtfset.qa import RenderConfig, RenderModel, clip_entry, load_decisions, make_server, render_clip
-from vtfset.qa.fixture import FixtureClip, write_fixture_clip
+from vtfset.bench.clip import KnownClip, write_known_clip
 from vtfset.qa.server import MAX_BODY
 
 pytestmark = pytest.mark.slow
@@ -35,7 +35,7 @@ CLIPS = ("vid-a-000", "vid-b-000", "vid-c-000")
 def workspace(tmp_path_factory):
     """A workspace with one rendered fixture clip; the other index entries show its sheet too."""
     root = tmp_path_factory.mktemp("ws")
-    files = write_fixture_clip(root / "fixture", FixtureClip(frames=8, size=96), clip_id=CLIPS[0], subject="s1")
+    files = write_known_clip(root / "fixture", KnownClip(frames=8, size=96), clip_id=CLIPS[0], subject="s1")
     config = RenderConfig(sample_frames=2, worst_frames=1, worst_min_gap_s=0.05, detail_subdivisions=1,
                           sheet_panel_px=96, full_video=True)
     record = render_clip(files, RenderModel.from_pack(load_pack("standin")), config, root / "render" / CLIPS[0])

@@ -2,7 +2,7 @@
 
 - renders/s at 512: the overlay render (the stand-in head, SH-shaded, over a crop) and the detail
   render (subdivided, displaced) timed separately over `repeats` frames after one warm-up frame.
-- seconds per clip at the default sampling: render_clip on a fixture clip (write_fixture_clip) of
+- seconds per clip at the default sampling: render_clip on a clip whose truth is known (bench/clip.py) of
   `clip_seconds`, with RenderConfig() defaults, end to end (arrays, metrics, decode, renders,
   images, sheet, plot).
 """
@@ -16,11 +16,11 @@ from pathlib import Path
 import numpy as np
 
 from ..qa.config import RenderConfig
-from ..qa.fixture import FixtureClip, write_fixture_clip
 from ..qa.inputs import load_clip
 from ..qa.metrics import crop_view
 from ..qa.panels import PanelRenderer, RenderModel
 from ..qa.render import render_clip
+from .clip import KnownClip, write_known_clip
 from .common import step
 
 
@@ -33,8 +33,8 @@ def bench_render(model: RenderModel | None = None, size: int = 512, repeats: int
         model = RenderModel.from_pack(load_pack("standin"))
     config = config or RenderConfig()
     with tempfile.TemporaryDirectory(prefix="vtfset-bench-render-") as tmp:
-        fixture = FixtureClip(frames=max(3, round(clip_seconds * 30)), size=size)
-        files = write_fixture_clip(Path(tmp) / "clip", fixture, clip_id="bench")
+        spec = KnownClip(frames=max(3, round(clip_seconds * 30)), size=size)
+        files = write_known_clip(Path(tmp) / "clip", spec, clip_id="bench")
         arrays = load_clip(files)
         crop = np.zeros((size, size, 3), dtype=np.uint8)
         sm = arrays.smoothed

@@ -1,5 +1,8 @@
-"""A small self-consistent clip for tests and for `bench render`: the stand-in head rendered with
-known coefficients into a crop video, with the crop, encode and smooth stages' files beside it.
+"""The render bench's input: a clip whose truth is known, made here rather than read from a
+workspace, so `vtfset bench render` runs anywhere. The stand-in head is rendered with known
+coefficients into a crop video, with the crop, encode and smooth stages' files beside it, laid out
+as those stages lay them out (the render stage's inputs). The tests of the render stage and the
+review page use it too, for the same reason.
 
 The "detected" landmarks are the model's own five points projected through the same camera (plus
 a little noise), so a correct render stage measures a small landmark error on it, and a wrong
@@ -21,12 +24,12 @@ from vtfset.media.audio import write_wav
 from vtfset.media.encode import VideoWriter
 from vtfset.synth.scene import sample_light
 
-from .inputs import ClipFiles
-from .metrics import crop_view, model_landmarks, project
+from ..qa.inputs import ClipFiles
+from ..qa.metrics import crop_view, model_landmarks, project
 
 
 @dataclass(frozen=True)
-class FixtureClip:
+class KnownClip:
     frames: int = 12
     size: int = 128  # crop side in pixels
     fps: float = 30.0
@@ -42,8 +45,8 @@ def _crop224_from_crop(size: int) -> np.ndarray:
     return np.array([[r, 0, 0.5 * r - 0.5], [0, r, 0.5 * r - 0.5], [0, 0, 1]])
 
 
-def write_fixture_clip(folder: str | Path, spec: FixtureClip = FixtureClip(), standin: Standin | None = None,
-                       clip_id: str = "fixture-clip", subject: str | None = None) -> ClipFiles:
+def write_known_clip(folder: str | Path, spec: KnownClip = KnownClip(), standin: Standin | None = None,
+                     clip_id: str = "known-clip", subject: str | None = None) -> ClipFiles:
     """Write one clip's inputs of the render stage (crop video and arrays, audio, raw and smoothed
     coefficients, as those stages lay them out) into folder; returns them as ClipFiles."""
     folder = Path(folder)
