@@ -13,6 +13,7 @@ import sys
 
 from .. import __version__
 from ..config import ConfigError
+from ..extras import missing_line
 from ..manifest import ManifestError
 from ..runner import Interrupted, StageRefused
 from ..workspace import WorkspaceError
@@ -55,6 +56,12 @@ def main(argv: list[str] | None = None) -> int:
             SplitError) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except ModuleNotFoundError as e:  # a library of an extra that is not installed: one line, which extra
+        line = missing_line(e, _command(args), getattr(args, "extra", None))
+        if line is None:
+            raise
+        print(f"error: {line}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     except (Interrupted, KeyboardInterrupt):
         print("interrupted: finished items are kept; run the same command again to resume", file=sys.stderr)
         return EXIT_INTERRUPTED
@@ -65,3 +72,10 @@ def main(argv: list[str] | None = None) -> int:
         where = f"{e.filename}: " if e.filename else ""
         print(f"error: {where}{e.strerror or e}", file=sys.stderr)
         return EXIT_BAD_INPUT
+
+
+def _command(args: argparse.Namespace) -> str:
+    """The command's words, e.g. `models export-deca`."""
+    words = [args.command] + [value for key, value in sorted(vars(args).items())
+                              if key.endswith("_command") and isinstance(value, str)]
+    return " ".join(words)

@@ -21,7 +21,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                    help="pipeline bench: encoder precision (fp16 is meant for a GPU)")
     b.add_argument("--corpus", default=None,
                    help="fit bench: a folder with manifest.csv (e.g. real videos) instead of the synthetic corpus")
-    b.set_defaults(fn=cmd_bench)
+    b.set_defaults(fn=cmd_bench, extra="tools")
 
 
 def cmd_bench(args: argparse.Namespace) -> int:

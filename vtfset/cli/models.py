@@ -25,7 +25,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     me.add_argument("--landmarks", default=None,
                     help="DECA's landmark_embedding.npy (yours): QA's landmark figures measure with its 68 points "
                          "(without it, with a Face Mesh embedding from `vtfset models embed-mesh`, or not at all)")
-    me.set_defaults(fn=cmd_models_export_deca)
+    me.set_defaults(fn=cmd_models_export_deca, extra="tools")
     mt = models.add_parser("train-standin", help="render the stand-in head and train the bundled stand-in encoder")
     mt.add_argument("--seed", type=int, default=None, help="renders and training seed (default: the shipped one)")
     mt.add_argument("--samples", type=int, default=None, help="training renders (default: the shipped recipe's)")
@@ -33,13 +33,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     mt.add_argument("--refine-epochs", type=int, default=None,
                     help="stage 2 epochs, on the faces stage 1 aligns (0: stage 1 alone, as the v1 encoder)")
     mt.add_argument("--out", default=None, help="pack folder to write (default: the bundled pack, vtfset/assets)")
-    mt.set_defaults(fn=cmd_models_train_standin)
+    mt.set_defaults(fn=cmd_models_train_standin, extra="tools")
 
     mq = models.add_parser("quantize", help="add an int8 encoder to a pack, calibrated on a workspace's crops")
     mq.add_argument("pack", help="a pack folder (or 'standin' for the bundled one)")
     mq.add_argument("--crops", required=True, help="a workspace whose crop stage has finished clips")
     mq.add_argument("--frames", type=int, default=256, help="calibration frames")
-    mq.set_defaults(fn=cmd_models_quantize)
+    mq.set_defaults(fn=cmd_models_quantize, extra="tools")
 
     mm = models.add_parser("embed-mesh", help="give a pack's head its Face Mesh embedding (measured, or a file)")
     mm.add_argument("--pack", required=True, help="a pack folder (or 'standin' for the bundled one)")
@@ -47,7 +47,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                     help="a published FLAME-to-MediaPipe embedding file to use instead of measuring (docs/deca.md)")
     mm.add_argument("--views", type=int, default=48, help="renders the embedding is measured on")
     mm.add_argument("--seed", type=int, default=0, help="seed of the render views")
-    mm.set_defaults(fn=cmd_models_embed_mesh)
+    mm.set_defaults(fn=cmd_models_embed_mesh, extra="tools")
 
 
 def cmd_models_check(args: argparse.Namespace) -> int:

@@ -18,7 +18,7 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default="tiny", help="tiny, paper, <preset>-wo-dis|-wo-wint|-wo-both, or a .toml file")
     p.add_argument("--out", required=True, help="run folder (resumed when it holds checkpoints)")
     p.add_argument("--device", default=None, help="torch device (default: cuda when present, else cpu)")
-    p.set_defaults(func=cmd_train)
+    p.set_defaults(func=cmd_train, extra="train")
 
     p = subparsers.add_parser("eval", help="evaluate a run on a split, beside the mean-motion and retrieval baselines")
     p.add_argument("--run", required=True)
@@ -30,14 +30,14 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
                    "vertex metrics; default: the stand-in)")
     p.add_argument("--regions", default=None, help="FLAME_masks.pkl from the FLAME download: the lip and upper-face "
                    "regions of a deca pack's head (without it, LVE, FDD and MOD are unavailable on FLAME clips)")
-    p.set_defaults(func=cmd_eval)
+    p.set_defaults(func=cmd_eval, extra="train")
 
     p = subparsers.add_parser("animate", help="animate the stand-in head from an audio file with a trained run")
     p.add_argument("--run", required=True)
     p.add_argument("--audio", required=True, help="any audio file PyAV reads (wav, flac, mp3, m4a; any rate)")
     p.add_argument("--out", required=True, help="output video, .mp4 (the coefficients go to the same name .npz)")
     p.add_argument("--force", action="store_true", help="replace an existing video and its .npz")
-    p.set_defaults(func=cmd_animate)
+    p.set_defaults(func=cmd_animate, extra="train")
 
 
 def cmd_train(args: argparse.Namespace) -> int:
