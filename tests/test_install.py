@@ -22,6 +22,7 @@ import pytest
 
 import toystages
 from dataset_fixtures import clip_specs, write_dataset
+from processes import as_from_a_shell
 from vtfset.extras import missing_line
 from vtfset.recipes import recipe_path
 
@@ -46,7 +47,8 @@ def run_blocked(tmp_path: Path, *args: str, **kwargs) -> tuple[int, str, str, li
 
 def serve_blocked(tmp_path: Path, workdir: Path, paths: list[str]) -> tuple[list[bytes], list[str]]:
     """`vtfset qa serve W --port 0` under the blocker: GET each path, stop it; the bodies and the refusals."""
-    proc, report = blocked(tmp_path, "qa", "serve", str(workdir), "--port", "0", "--reviewer", "t")
+    proc, report = blocked(tmp_path, "qa", "serve", str(workdir), "--port", "0", "--reviewer", "t",
+                           preexec_fn=as_from_a_shell)
     try:
         line = proc.stdout.readline()
         assert line.startswith("review page: http://"), line + proc.stderr.read()
