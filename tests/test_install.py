@@ -24,7 +24,7 @@ import toystages
 from dataset_fixtures import clip_specs, write_dataset
 from processes import as_from_a_shell
 from vtfset.extras import missing_line
-from vtfset.recipes import recipe_path
+from vtfset.recipe import recipe_path
 
 TESTS = Path(__file__).parent
 BLOCKER = TESTS / "blocked_imports.py"

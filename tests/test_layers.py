@@ -75,7 +75,7 @@ def test_no_module_imports_one_that_imports_it_back():
 # The layers of docs/architecture.md ("Layers"), bottom up: a module imports only its own layer
 # and those below, at its top level or inside a function.
 LAYERS = (
-    ("foundation", {"vtfset", "settings", "atomic", "workspace", "geometry", "manifest", "lazy"}),
+    ("foundation", {"vtfset", "settings", "atomic", "workspace", "geometry", "manifest", "lazy", "extras"}),
     ("domain", {"config", "pose", "smoothing", "media", "face", "heads", "packs", "encoder", "fit", "qa", "dataset",
                 "synth", "trainer"}),
     ("runner", {"runner"}),
