@@ -18,7 +18,9 @@ import pydantic
 import pydantic.dataclasses
 from pydantic.fields import FieldInfo
 
-STRICT = pydantic.ConfigDict(extra="forbid", strict=True, allow_inf_nan=False)
+# defer_build: a section's validator is built when it is first used, not when its module is imported, so
+# `vtfset --help` builds none of them.
+STRICT = pydantic.ConfigDict(extra="forbid", strict=True, allow_inf_nan=False, defer_build=True)
 
 
 class ConfigError(ValueError):
