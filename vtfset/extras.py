@@ -13,7 +13,7 @@ from __future__ import annotations
 
 # Libraries the extras bring (top-level module name -> extra). A command's own extra wins (torch is
 # both the trainer's and the model builders').
-EXTRA_OF = {"torch": "train", "tomli_w": "tools", "ray": "ray",
+EXTRA_OF = {"torch": "train", "tomli_w": "tools", "fast_simplification": "tools", "ray": "ray",
             "pytest": "dev", "playwright": "dev", "hypothesis": "dev"}
 # The base install's libraries (module -> distribution): one of these missing is a broken install.
 BASE = {"numpy": "numpy", "pydantic": "pydantic", "scipy": "scipy", "av": "av", "cv2": "opencv-contrib-python-headless",

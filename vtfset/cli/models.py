@@ -49,6 +49,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     mm.add_argument("--seed", type=int, default=0, help="seed of the render views")
     mm.set_defaults(fn=cmd_models_embed_mesh, extra="tools")
 
+    mb = models.add_parser("build-head", help="convert ICT-FaceKit's head (MIT) into the stand-in's head asset "
+                           "(FLAME's layout; docs/models.md)")
+    mb.add_argument("--ict", required=True, help="ICT-FaceKit's FaceXModel folder (github.com/ICT-VGL/ICT-FaceKit)")
+    mb.add_argument("--out", required=True, help="the asset to write (.npz), e.g. standin_head_v3.npz")
+    mb.add_argument("--force", action="store_true", help="replace an existing file")
+    mb.set_defaults(fn=cmd_models_build_head, extra="tools")
+
 
 def cmd_models_check(args: argparse.Namespace) -> int:
     from ..encoder.contract import CHECK_MEMORY_MB, check_model
@@ -145,4 +152,22 @@ def cmd_models_embed_mesh(args: argparse.Namespace) -> int:
                 if error.get("median") is not None else "")
     say(f"Face Mesh embedding: {path} ({figures.get('points', 468)} points{measured}), listed in "
          f"{path.parent / 'pack.toml'} as mesh_embedding")
+    return 0
+
+
+def cmd_models_build_head(args: argparse.Namespace) -> int:
+    from ..heads.ict_build import FaceKitError, write_asset
+
+    out = Path(args.out)
+    if out.suffix != ".npz":
+        raise CliError(f"--out {out}: expected a .npz file")
+    if out.exists() and not args.force:
+        raise CliError(f"{out} exists: choose another --out, or --force to replace it")
+    say(f"converting {args.ict} (ICT-FaceKit: 158 meshes, about 30 s)")
+    try:
+        path = write_asset(Path(args.ict), out)
+    except FaceKitError as e:
+        raise CliError(str(e)) from None
+    say(f"head asset: {path} ({path.stat().st_size / 1e6:.1f} MB); ICT-FaceKit's MIT licence notice goes beside it "
+        "wherever it ships (vtfset/assets/ICT-FaceKit-LICENSE.txt)")
     return 0

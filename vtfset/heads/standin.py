@@ -29,6 +29,9 @@ from vtfset.heads.model import HeadModel, LandmarkEmbedding, UVMap
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets"
 STANDIN_ASSET = ASSET_DIR / "standin_head_v2.npz"
 STANDIN_NAME = "standin_head_v2"
+# Head v3: ICT-FaceKit's human head in FLAME's layout (vtfset/heads/ict_build.py, `vtfset models
+# build-head`), shipped with its MIT notice (ICT-FaceKit-LICENSE.txt); no pack uses it yet (issue 41).
+STANDIN_V3_ASSET = ASSET_DIR / "standin_head_v3.npz"
 N_ALBEDO = 50
 
 
@@ -83,24 +86,32 @@ def load_standin(path: str | os.PathLike[str] = STANDIN_ASSET) -> Standin:
 
 
 def standin_from_arrays(arrays: dict[str, np.ndarray], name: str = STANDIN_NAME) -> Standin:
+    """A stand-in from an asset's arrays: v2's (procedural, with UVs, no pose correctives) or v3's
+    (ICT-FaceKit's head, vtfset/heads/ict_build.py: bases stored as float16, the jaw's pose
+    correctives, no UVs yet)."""
+    def f32(key: str) -> np.ndarray:
+        return arrays[key].astype(np.float32)
+
     faces = arrays["faces"].astype(np.int64)
     landmarks68 = LandmarkEmbedding(
         vertex_index=arrays["landmarks68_vertex_index"].astype(np.int64),
         weights=arrays["landmarks68_weights"].astype(np.float64),
     )
+    uv = UVMap(coords=arrays["uv_coords"], faces=arrays["uv_faces"].astype(np.int64)) if "uv_coords" in arrays else None
     head = HeadModel(
         name=name,
-        template=arrays["template"],
-        shape_basis=arrays["shape_basis"],
-        expression_basis=arrays["expression_basis"],
-        pose_correctives=None,  # the stand-in has none: its jaw is a plain hinge
+        template=f32("template"),
+        shape_basis=f32("shape_basis"),
+        expression_basis=f32("expression_basis"),
+        # v2 has none (its jaw is a plain hinge); v3's make its jaw rotation reproduce ICT-FaceKit's jawOpen
+        pose_correctives=f32("pose_correctives") if "pose_correctives" in arrays else None,
         joint_regressor=arrays["joint_regressor"],
         skinning_weights=arrays["skinning_weights"],
         parents=tuple(int(p) for p in arrays["parents"]),
         faces=faces,
-        uv=UVMap(coords=arrays["uv_coords"], faces=arrays["uv_faces"].astype(np.int64)),
+        uv=uv,
         landmarks5=landmarks68.averaged(IBUG68_FIVE_POINT_GROUPS),
         landmarks68=landmarks68,
     )
-    return Standin(head=head, albedo=AlbedoModel(arrays["albedo_mean"], arrays["albedo_basis"]),
+    return Standin(head=head, albedo=AlbedoModel(f32("albedo_mean"), f32("albedo_basis")),
                    vertex_part=arrays["vertex_part"])
