@@ -138,18 +138,10 @@ def assemble(owned: tuple[tuple[str, type], ...], module: str) -> type:
 
 def _interval(meta: dict) -> str:
     """A setting's range: [ ] bounds it may equal, ( ) bounds it may not, inf where it has none."""
-    if meta.get("min") is not None:
-        low = f"[{meta['min']}"
-    elif meta.get("above") is not None:
-        low = f"({meta['above']}"
-    else:
-        low = "(-inf"
-    if meta.get("max") is not None:
-        high = f"{meta['max']}]"
-    elif meta.get("below") is not None:
-        high = f"{meta['below']})"
-    else:
-        high = "inf)"
+    low = (f"[{meta['min']}" if meta.get("min") is not None
+           else f"({meta['above']}" if meta.get("above") is not None else "(-inf")
+    high = (f"{meta['max']}]" if meta.get("max") is not None
+            else f"{meta['below']})" if meta.get("below") is not None else "inf)")
     return f"{low}, {high}"
 
 
