@@ -26,9 +26,10 @@ What the conversion does, and why:
 - **Expression.** The other 52 shapes less two left/right pairs merged (browInnerUp, cheekPuff, as
   MediaPipe's blendshapes have them) are exactly FLAME's 50. Unlike FLAME's, these coefficients are
   blendshape weights in [0, 1].
-- **Albedo.** ICT-FaceKit ships no texture: the per-vertex albedo is ours (a skin tone, redder lips,
-  darker brows, white sclera, dark iris, teeth, gums, a dark mouth), with a small linear model of
-  tone and redness across people.
+- **Albedo.** ICT-FaceKit ships no texture. The per-vertex albedo is ours (a skin tone, redder lips,
+  darker brows, white sclera with the iris on its cornea, teeth, gums, a dark mouth, and a small
+  linear model of tone and redness across people); `write_asset` then takes the skin's from a
+  photograph of a person (`photo_albedo`), which Face Mesh reads far better on renders.
 - **No UVs yet**: the detail decoder's UV layout for this head is not made (issue 41).
 """
 
@@ -41,7 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from vtfset.heads.layout import FLAME_PARENTS, N_EXPRESSION, N_JOINTS, N_POSE_FEATURES, N_SHAPE, Joint
-from vtfset.heads.standin import N_ALBEDO, Part
+from vtfset.heads.standin import N_ALBEDO, Part, standin_from_arrays
 
 CM = 0.01  # ICT-FaceKit's unit, in metres
 ASSET_NAME = "standin_head_v3"
@@ -105,6 +106,16 @@ CORNEA_BULGE = 1.03  # sclera vertices this much further from the eye's centre t
 MOUTH = np.array([0.12, 0.03, 0.03])
 TEETH = np.array([0.78, 0.74, 0.62])
 GUMS = np.array([0.55, 0.20, 0.20])
+
+
+# The photo albedo (photo_albedo): the head's render that Face Mesh reads against the photograph.
+PHOTO_FRAMING = 1.45  # the render's side over the 68 points' span, as the crop stage frames a face
+PHOTO_RENDER_PX = 512
+# Light from the viewer's side and above (SH bands z and y, in the crop camera's frame: y down, z away)
+# on top of the renderer's ambient: a face Face Mesh can read (a flat-lit face has no nose).
+PHOTO_LIGHT_BANDS = {3: -0.35, 2: -0.15}
+SHADING_M = 0.02  # the photograph's broad light: brightness averaged over this radius
+FADE_M = 0.015  # where the photograph stops, its colour fades into the face's median over this
 
 
 class FaceKitError(ValueError):
@@ -416,6 +427,79 @@ def build_arrays(kit: FaceKit, layout: FaceKitLayout = FACEKIT) -> dict[str, np.
     }
 
 
+def photo_albedo(arrays: dict[str, np.ndarray], photo: np.ndarray) -> np.ndarray:
+    """The skin's albedo taken from a photograph of a face (RGB uint8): the head rendered from the
+    front and the photograph both read by Face Mesh, the render's points carried onto the photo's by
+    a piecewise-affine warp, each front skin vertex coloured from the photo where its point lands.
+    The photograph's broad shading is divided out (a vertex's brightness over its neighbourhood's),
+    so brows, lips and skin tone come from the person and the light from the renderer. Skin the
+    photo does not show (scalp, ears, neck) takes the face's median colour, fading in at the edge."""
+    from scipy.spatial import cKDTree
+    from skimage.transform import PiecewiseAffineTransform
+
+    from vtfset.face.mesh import FaceMesh, roi_from_five, roi_from_landmarks
+    from vtfset.face.retinaface import RetinaFace
+    from vtfset.heads.render import AMBIENT_LIGHT, HeadRenderer, crop_view, vertex_normals
+
+    standin = standin_from_arrays(arrays)
+    head, mean = standin.head, standin.albedo.mean.astype(np.float64)
+    rest = head.landmarks68.locate(head.template[None])[0]
+    view = crop_view(np.array([2.0 / (PHOTO_FRAMING * np.ptp(rest[:, 0])), *(-rest[:, :2].mean(0))]), PHOTO_RENDER_PX)
+    light = np.array(AMBIENT_LIGHT, dtype=np.float64).reshape(9, 3)
+    for band, value in PHOTO_LIGHT_BANDS.items():
+        light[band] += value
+    with HeadRenderer(head.faces) as renderer:
+        render = renderer.render(head.template, mean, light, view).rgb
+    render = np.where(render.any(-1, keepdims=True), render, np.uint8(128))
+    mesh = FaceMesh(1)
+
+    def read(image: np.ndarray, five: np.ndarray) -> np.ndarray:
+        points, _ = mesh.landmarks(image, roi_from_five(five, tuple(five.mean(0)), 4 * np.ptp(five[:, 0])))
+        for _ in range(2):
+            points, presence = mesh.landmarks(image, roi_from_landmarks(points))
+        if presence < 0.5:
+            raise FaceKitError("Face Mesh finds no face on the head's render or the photograph")
+        return points[:, :2]
+
+    faces = RetinaFace().detect(photo)
+    if not faces:
+        raise FaceKitError("no face found on the albedo photograph")
+    on_photo = read(photo, max(faces, key=lambda f: f.score).landmarks)
+    on_render = read(render, view.project(head.landmarks5.locate(head.template[None])[0]) - 0.5)
+    warp = PiecewiseAffineTransform.from_estimate(on_render, on_photo)
+    part = arrays["vertex_part"]
+    skin = np.flatnonzero(part == Part.SKIN)
+    facing = vertex_normals(head.template, head.faces)[skin, 2] > 0.3
+    seen = skin[facing]
+    at = warp(view.project(head.template[seen]) - 0.5)
+    inside = np.isfinite(at).all(1) & (at >= 0).all(1) & (at < [photo.shape[1] - 1, photo.shape[0] - 1]).all(1)
+    seen, at = seen[inside], at[inside]
+    colour = cv2_bilinear(photo, at) / 255.0
+    # The photograph's broad light: each vertex's brightness over its neighbours' within SHADING_M.
+    tree = cKDTree(head.template[seen])
+    brightness = colour.mean(1)
+    broad = np.array([brightness[group].mean() for group in tree.query_ball_point(head.template[seen], SHADING_M)])
+    colour *= (np.median(broad) / broad)[:, None]
+    out = mean.copy()
+    tone = np.median(colour, 0)
+    out[skin] = tone
+    # Fade from the photo's colour to the tone over FADE_M towards where the photo stops.
+    edge = cKDTree(head.template[seen]).query(head.template[skin])[0]
+    share = np.clip(1 - edge / FADE_M, 0, 1)
+    nearest = cKDTree(head.template[seen]).query(head.template[skin])[1]
+    out[skin] = share[:, None] * colour[nearest] + (1 - share[:, None]) * tone
+    out[seen] = colour
+    return np.clip(out, 0, 1)
+
+
+def cv2_bilinear(image: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """The image's colours at continuous pixel positions (x, y), bilinear."""
+    import cv2
+
+    x, y = at[:, 0].astype(np.float32)[None], at[:, 1].astype(np.float32)[None]
+    return cv2.remap(image.astype(np.float32), x, y, cv2.INTER_LINEAR)[0]
+
+
 def rotvec_of(rotation: np.ndarray) -> np.ndarray:
     from scipy.spatial.transform import Rotation
 
@@ -423,8 +507,12 @@ def rotvec_of(rotation: np.ndarray) -> np.ndarray:
 
 
 def write_asset(folder: Path, out: Path, layout: FaceKitLayout = FACEKIT) -> Path:
-    """Convert an ICT-FaceKit FaceXModel folder into the stand-in head asset `out` (.npz)."""
+    """Convert an ICT-FaceKit FaceXModel folder into the stand-in head asset `out` (.npz), its skin's
+    albedo from scikit-image's astronaut photograph (Eileen Collins, NASA: public domain)."""
+    from skimage import data
+
     arrays = build_arrays(read_facekit(folder), layout)
+    arrays["albedo_mean"] = photo_albedo(arrays, data.astronaut()).astype(np.float32)
     out = Path(out)
     partial = out.with_name(out.name + ".partial.npz")
     np.savez_compressed(partial, **arrays)
