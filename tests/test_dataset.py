@@ -420,6 +420,16 @@ def test_a_clean_dataset_validates(dataset):
     assert validate(root) == []
 
 
+def test_a_dataset_without_a_train_split_is_a_problem(tmp_path):
+    """A dataset whose train split was emptied (every clip of it rejected) must not pass as valid:
+    the trainer would find nothing."""
+    specs = [s for s in clip_specs() if s.split != "train"]
+    write_dataset(tmp_path / "d", specs, tmp_path / "work")
+    problems = [str(p) for p in validate(tmp_path / "d")]
+    assert problems == ["index.json: split: no 'train' split (the index lists 'test', 'val'): a trainer finds "
+                        "nothing to train on"]
+
+
 def _copy(root: Path, tmp_path: Path) -> Path:
     import shutil
     return Path(shutil.copytree(root, tmp_path / "copy"))

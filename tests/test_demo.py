@@ -117,3 +117,30 @@ def test_a_review_decision_after_the_build_names_the_rebuild_and_the_rerun_makes
     assert "is out of date" in err and f"vtfset run --workdir {work}" in err
     assert main(["run", "--workdir", str(work)]) == 0
     assert main(["stats", str(work)]) == 0
+
+
+def test_rejecting_the_last_clips_of_a_split_fails_that_split_naming_them(demo_run, tmp_path, capsys):
+    """A review that would empty a split is refused before its shards are written, naming the split
+    and the rejected clips (issue 43); the dataset commands then say the dataset is out of date."""
+    import json
+    import shutil
+
+    from vtfset.qa.decisions import Decision, append_decision, decisions_path, now
+
+    work = tmp_path / "w"
+    shutil.copytree(demo_run.work, work, ignore=shutil.ignore_patterns("train"))
+    (split,) = finished(work, "split").values()
+    train = next(s["members"] for s in split.result["splits"] if s["id"] == "train")
+    for clip in train:
+        append_decision(decisions_path(work), Decision(clip, "reject", "", now(), "test"))
+    capsys.readouterr()
+    assert main(["run", "--workdir", str(work)]) == 1  # items failed: the train split
+    failure = json.loads((work / "shard" / "_failed" / "train.json").read_text())
+    assert failure["reason"] == "split_too_small" and all(clip in failure["message"] for clip in train)
+    assert "shard.min_samples" in failure["message"]
+    assert sorted(finished(work, "shard")) == ["test", "val"]  # the other splits were rebuilt
+    stats = json.loads((work / "stats" / "_failed" / "dataset.json").read_text())
+    assert stats["reason"] == "split_missing" and "train" in stats["message"]  # no dataset without its train split
+    capsys.readouterr()
+    assert main(["shards", "validate", str(work)]) == 2
+    assert "is out of date" in capsys.readouterr().err

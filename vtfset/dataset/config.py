@@ -86,6 +86,9 @@ class ShardConfig:
     include_unreviewed: bool = setting(True, "clips no reviewer decided on enter the shards (rejected ones never do)")
     include_video: bool = setting(False, "add each clip's 512 crops as <key>.mp4")
     audio_format: str = setting("flac", "audio member of each sample", choices=("flac", "wav"))
+    min_samples: int = setting(1, "fewest clips a split's shards may hold: a rebuild that would leave fewer (the "
+                                  "reviewers rejected the rest) fails that split, naming its rejected clips, and "
+                                  "writes nothing for it; 0 allows an empty split", min=0, max=10**9)
 
 
 @section

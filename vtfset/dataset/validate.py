@@ -21,13 +21,14 @@ from typing import BinaryIO
 import numpy as np
 
 from ..lazy import lazy_module
-from ..manifest import is_clip_id
+from ..manifest import SPLITS, is_clip_id
 from .format import SampleError, check_key, decode_audio, decode_npz, expected_audio_samples
 from .schema import DECLARED, FORMAT_VERSION, READABLE_VERSIONS, SAMPLE, SAMPLE_RATE, SampleSpec
 from .shards import INDEX, TarMemberError, iter_tar_samples, read_index, shard_file
 
 av = lazy_module("av")
 
+TRAIN = SPLITS[0]  # the split a trainer reads
 AUDIO_TOLERANCE = 1  # samples: frames vs audio may differ by this rounding (docs/data-format.md)
 _TIME_TOLERANCE = 1e-9  # seconds
 
@@ -36,7 +37,7 @@ _TIME_TOLERANCE = 1e-9  # seconds
 class Problem:
     shard: str  # relative to the dataset root; "index.json" for the index itself
     key: str | None
-    kind: str  # index, checksum, size, tar, member, schema, array, nonfinite, audio, alignment, duplicate, leak
+    kind: str  # index, split, checksum, size, tar, member, schema, array, nonfinite, audio, alignment, duplicate, leak
     message: str
 
     def __str__(self) -> str:
@@ -136,6 +137,13 @@ def iter_problems(root: str | Path, spec: SampleSpec = SAMPLE) -> Iterator[Probl
         if len(splits) > 1:
             where = ", ".join(f"{split} (e.g. {key})" for split, key in sorted(splits.items()))
             yield Problem(INDEX, None, "leak", f"subject {subject!r} is in {len(splits)} splits: {where}")
+    splits = index.get("splits", {})
+    if TRAIN not in splits:
+        yield Problem(INDEX, None, "split", f"no {TRAIN!r} split (the index lists {', '.join(map(repr, splits)) or 'none'}): "
+                                            "a trainer finds nothing to train on")
+    for split, summary in sorted(splits.items()):
+        if not counts.get(split, {}).get("samples"):
+            yield Problem(INDEX, None, "split", f"split {split!r} holds no samples")
     for split, summary in sorted(index.get("splits", {}).items()):
         found = counts.get(split, {"samples": 0, "subjects": set()})
         if summary.get("samples") != found["samples"]:

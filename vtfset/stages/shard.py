@@ -19,7 +19,7 @@ from ..dataset.config import SampleConfig, ShardConfig
 from ..dataset.format import SampleError, build_sample
 from ..dataset.schema import COEFFICIENTS, RAW_PREFIX
 from ..dataset.shards import ShardWriter, admit_clips, shard_order
-from ..runner import DIR, Budget, ConfigView, File, Item, Listed, Result, Stage
+from ..runner import DIR, Budget, ConfigView, File, Item, ItemError, Listed, Result, Stage
 from ..dataset.identity import clip_flags
 
 VERSION = "4"  # 4: the fit (motion, declared arrays); 2: samples say whether they are synthetic; 3: audio-visual sync and encoder agreement
@@ -84,11 +84,27 @@ def shipped(clip: Item, inputs: dict[str, dict[str, Result]]) -> dict:
     return arrays
 
 
+def _enough(split: str, samples: int, verdicts: dict[str, str], config: ShardConfig, dropped: tuple = ()) -> None:
+    """Refuse a split that would hold fewer than shard.min_samples clips, naming why: a trainer would
+    find it empty, and `shards validate` would call it a problem, long after the review that did it."""
+    if samples >= config.min_samples:
+        return
+    rejected = sorted(clip for clip, verdict in verdicts.items() if verdict == "rejected")
+    left_out = [] if config.include_unreviewed else sorted(c for c, v in verdicts.items() if v == "unreviewed")
+    why = [f"rejected in review: {', '.join(rejected)}" if rejected else "",
+           f"unreviewed, left out by shard.include_unreviewed = false: {', '.join(left_out)}" if left_out else "",
+           f"unreadable: {', '.join(d['clip'] for d in dropped)}" if dropped else ""]
+    raise ItemError("split_too_small", f"split {split!r} would hold {samples} of its {len(verdicts)} clip(s), fewer "
+                    f"than shard.min_samples = {config.min_samples} ({'; '.join(w for w in why if w)}): accept some "
+                    "again in the review page (vtfset qa serve W) and rerun, or set shard.min_samples = 0")
+
+
 def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, out: Path, budget: Budget) -> dict:
     split = item.id
     members = {clip.id: clip for clip in item.members}
     verdicts = {clip: inputs["review"][clip].result["verdict"] for clip in members}
     admitted, qa = admit_clips(verdicts, config.shard.include_unreviewed)
+    _enough(split, len(admitted), verdicts, config.shard)
     dropped = []
     folder = out / OUTPUTS["shards"].name
     with ShardWriter(folder, split, config.shard, paths_relative_to=out) as writer:
@@ -99,6 +115,7 @@ def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, ou
                 dropped.append({"clip": key, "reason": str(e)})
                 continue
             writer.write(key, sample)
+    _enough(split, sum(s.samples for s in writer.shards), verdicts, config.shard, dropped)
     shards = [{"path": f"{split}/{s.name}", "file": s.name, "split": split, "samples": s.samples, "bytes": s.bytes,
                "sha256": s.sha256, "subjects": s.subjects, "seconds": s.seconds, "frames": s.frames}
               for s in writer.shards]

@@ -17,7 +17,7 @@ from pathlib import Path
 from ..dataset.config import StatsConfig
 from ..dataset.shards import INDEX, ShardInfo, write_index
 from ..dataset.stats import FILES, PLOTS, write_stats
-from ..runner import DIR, Budget, ConfigView, File, Item, PerGroup, Result, Stage
+from ..runner import DIR, Budget, ConfigView, File, Item, ItemError, PerGroup, Result, Stage
 
 VERSION = "2"  # 2: whole clip counts on the histograms' axis
 SPLITS = ("train", "val", "test")
@@ -40,6 +40,14 @@ def _link(source: Path, target: Path) -> None:
 
 
 def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, out: Path, budget: Budget) -> dict:
+    # A split whose shards failed (a review that emptied it: the shard stage's split_too_small) is
+    # no dataset: one without its train split would validate and then starve the trainer.
+    (split,) = inputs["split"].values()
+    missing = sorted({s["id"] for s in split.result["splits"]} - set(inputs["shard"]))
+    if missing:
+        raise ItemError("split_missing", f"split(s) {', '.join(missing)} have no finished shards (the reason: "
+                        f"{', '.join(f'W/shard/_failed/{m}.json' for m in missing)}; `vtfset status W`): the "
+                        "dataset is not built without them")
     infos, qa = [], {}
     for split, shard in sorted(inputs["shard"].items()):
         for s in shard.result["shards"]:
@@ -55,5 +63,5 @@ def run(item: Item, inputs: dict[str, dict[str, Result]], config: ConfigView, ou
             "table1": stats["table1"], "qa": qa}
 
 
-STAGE = Stage(name="stats", version=VERSION, run=run, settings=StatsConfig, after=("shard",),
+STAGE = Stage(name="stats", version=VERSION, run=run, settings=StatsConfig, after=("shard", "split"),
               items=PerGroup("shard", by="dataset"), outputs=OUTPUTS)
