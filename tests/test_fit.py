@@ -281,6 +281,11 @@ def test_embed_mesh_refuses_a_missing_pack_or_file_in_one_line(tmp_path, capsys)
     assert main(["models", "embed-mesh", "--pack", str(tmp_path / "nope")]) == 2
     assert "nope/pack.toml: no pack.toml" in capsys.readouterr().err
     (tmp_path / "bad.npz").write_bytes(b"not a zip")
-    assert main(["models", "embed-mesh", "--pack", "standin", "--embedding", str(tmp_path / "bad.npz")]) == 2
+    assert main(["models", "embed-mesh", "--pack", "standin", "--embedding", str(tmp_path / "bad.npz"),
+                 "--out", str(tmp_path / "copy")]) == 2
     assert "bad.npz: not an npz embedding file" in capsys.readouterr().err
+    # The bundled pack lives inside the installed package: it gets no file of the user's, only a copy does.
+    assert main(["models", "embed-mesh", "--pack", "standin", "--embedding", str(tmp_path / "bad.npz")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: --pack ") and "inside the installed vtfset package" in err
     assert {p.name: p.read_bytes() for p in bundled.iterdir() if p.is_file()} == before  # the pack is untouched

@@ -19,6 +19,7 @@ from ..runner import Interrupted, StageRefused
 from ..workspace import WorkspaceError
 from . import bench, dataset, demo, models, qa, run, synth, train
 from .common import EXIT_BAD_INPUT, EXIT_FAILED_ITEMS, EXIT_INTERRUPTED, CliError
+from .outputs import OutputRefused
 
 __all__ = ["EXIT_BAD_INPUT", "EXIT_FAILED_ITEMS", "EXIT_INTERRUPTED", "CliError", "build_parser", "main"]
 
@@ -49,7 +50,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}\nfinished work is kept; fix the cause and run again", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (ConfigError, CliError, WorkspaceError, FileNotFoundError, ClipsIndexError, TrainerError,
-            SplitError) as e:
+            SplitError, OutputRefused) as e:
         print(f"error: {e}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except ModuleNotFoundError as e:  # a library of an extra that is not installed: one line, which extra

@@ -7,6 +7,7 @@ from pathlib import Path
 
 from ..recipe import finished_outputs
 from .common import CliError, say
+from .outputs import check_output
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -47,6 +48,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
                     help="a published FLAME-to-MediaPipe embedding file to use instead of measuring (docs/deca.md)")
     mm.add_argument("--views", type=int, default=48, help="renders the embedding is measured on")
     mm.add_argument("--seed", type=int, default=0, help="seed of the render views")
+    mm.add_argument("--out", default=None, help="write a copy of the pack with the embedding to this new folder "
+                    "(needed for the bundled standin pack, which lives inside the installed package)")
     mm.set_defaults(fn=cmd_models_embed_mesh, extra="tools")
 
     mb = models.add_parser("build-head", help="convert ICT-FaceKit's head (MIT) into the stand-in's head asset "
@@ -75,6 +78,7 @@ def cmd_models_check(args: argparse.Namespace) -> int:
 def cmd_models_export_deca(args: argparse.Namespace) -> int:
     from ..encoder.deca_export import DecaExportError, export_deca
 
+    check_output(args.out, folder=True)
     say(f"exporting {args.checkpoint} and {args.flame} to a deca pack (two ResNet-50s: seconds to a minute)")
     try:
         report = export_deca(Path(args.checkpoint), Path(args.flame), Path(args.out),
@@ -143,8 +147,19 @@ def cmd_models_embed_mesh(args: argparse.Namespace) -> int:
     from ..heads import HeadModelError
     from ..packs import EmbeddingError, PackError
 
+    from ..packs.files import resolve
+
+    pack = resolve(args.pack)
+    if args.out:
+        import shutil
+
+        check_output(args.out, folder=True)
+        shutil.copytree(pack, args.out, dirs_exist_ok=True)
+        pack = Path(args.out)
+    else:  # the pack itself gets the file: never the bundled one inside the installed package
+        check_output(pack / "mesh_embedding.npz", force=True, option="--pack")
     try:
-        path, figures = embed_pack(args.pack, DeriveConfig(views=args.views, seed=args.seed), source)
+        path, figures = embed_pack(pack, DeriveConfig(views=args.views, seed=args.seed), source)
     except (PackError, EmbeddingError, HeadModelError) as e:
         raise CliError(str(e)) from None
     error = figures.get("held_out_error_px", {})
@@ -158,11 +173,9 @@ def cmd_models_embed_mesh(args: argparse.Namespace) -> int:
 def cmd_models_build_head(args: argparse.Namespace) -> int:
     from ..heads.ict_build import FaceKitError, write_asset
 
-    out = Path(args.out)
+    out = check_output(args.out, force=args.force)
     if out.suffix != ".npz":
         raise CliError(f"--out {out}: expected a .npz file")
-    if out.exists() and not args.force:
-        raise CliError(f"{out} exists: choose another --out, or --force to replace it")
     say(f"converting {args.ict} (ICT-FaceKit: 158 meshes, about 30 s)")
     try:
         path = write_asset(Path(args.ict), out)

@@ -12,6 +12,7 @@ from ..stages import declared_flags
 from ..qa.index import clips_index, early_records
 from ..atomic import dumps
 from .common import CliError, say
+from .outputs import check_output
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -84,11 +85,8 @@ def cmd_qa_export(args: argparse.Namespace) -> int:
 
     index = clips_index(workspace_view(args.workdir))
     log = decisions_path(args.workdir)
-    target = Path(args.out) if args.out else Path(args.workdir) / "qa" / "export.json"
-    if target.resolve() == log.resolve() or (target.exists() and log.exists() and target.samefile(log)):
-        raise CliError(f"--out {target}: that is the workspace's decision log; the export goes anywhere else")
-    if args.out and target.exists() and not args.force:
-        raise CliError(f"{target} exists: choose another --out, or --force to replace it")
+    default = Path(args.workdir) / "qa" / "export.json"  # the command's own file, replaced each time
+    target = check_output(args.out or default, force=args.force, owned=(default,))
     lists = export(load_decisions(log), [e["clip"] for e in index])
     out = write_export(target, lists)
     say(f"{out}: " + ", ".join(f"{len(v)} {k}" for k, v in lists.items()) +
@@ -101,8 +99,8 @@ def cmd_qa_calibrate(args: argparse.Namespace) -> int:
 
     if not 50 <= args.percentile < 100:
         raise CliError(f"--percentile {args.percentile}: expected 50 <= p < 100")
-    if args.out and Path(args.out).exists() and not args.force:
-        raise CliError(f"{args.out} exists: choose another --out, or --force to replace it")
+    if args.out:
+        check_output(args.out, force=args.force)
     config = load_workspace(args.workdir)[1].config
     records = early_records(workspace_view(args.workdir)) if args.early else \
         {item: result.result for item, result in finished(args.workdir, "render").items()}
@@ -156,11 +154,10 @@ def cmd_qa_defects(args: argparse.Namespace) -> int:
     unknown = [k for k in kinds if k not in KINDS]
     if unknown:
         raise CliError(f"--kind {', '.join(unknown)}: expected one of {', '.join(KINDS)}")
-    videos = load_manifest(args.manifest)
     out = Path(args.out)
     for kind in kinds:
-        if (out / kind / "manifest.csv").exists() and not args.force:
-            raise CliError(f"{out / kind / 'manifest.csv'} exists: choose another --out, or --force to replace it")
+        check_output(out / kind, force=args.force, folder=True)
+    videos = load_manifest(args.manifest)
     written: dict[str, list] = {k: [] for k in kinds}
     failed = 0
     for video in videos:
@@ -193,8 +190,8 @@ def cmd_qa_sync_model(args: argparse.Namespace) -> int:
     from ..media.sync import SyncModelError
     from ..media.sync_training import distributions, fit, leave_one_out, summary, workspace_clips
 
-    if args.out and Path(args.out).exists() and not args.force:
-        raise CliError(f"{args.out} exists: choose another --out, or --force to replace it")
+    if args.out:
+        check_output(args.out, force=args.force)
     views = [workspace_view(workdir) for workdir in args.workdir]  # each one's own check, the first one's config
     config = views[0].config
     clips = workspace_clips(views)

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from ..recipe import dataset_root
+from .outputs import check_output
 
 VIDEO_SUFFIXES = (".mp4", ".mov", ".mkv")
 
@@ -45,10 +46,12 @@ def add_commands(subparsers: argparse._SubParsersAction) -> None:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from ..trainer.config import load_config
+    from ..trainer.config import RUN_FILE, load_config
     from ..trainer.training import train
 
     config = load_config(args.config)
+    if not (Path(args.out) / RUN_FILE).is_file():  # a run folder resumes; anything else must be new or empty
+        check_output(args.out, folder=True, in_workspace=True)
     started = time.perf_counter()
     path = train(dataset_root(args.shards, require_index=False), config, Path(args.out), log=lambda line: print(line, flush=True), device=args.device)
     print(f"trained {config.name} in {time.perf_counter() - started:.0f} s: {path} "
@@ -73,9 +76,8 @@ def cmd_animate(args: argparse.Namespace) -> int:
     if out.suffix.lower() not in VIDEO_SUFFIXES:
         raise TrainerError(f"--out {out}: expected a video file name ({', '.join(VIDEO_SUFFIXES)}); the "
                            "coefficients are written beside it as .npz")
-    existing = [p for p in (out, out.with_suffix(".npz")) if p.exists()]
-    if existing and not args.force:
-        raise TrainerError(f"{existing[0]} exists: choose another --out, or --force to replace it")
+    for target in (out, out.with_suffix(".npz")):
+        check_output(target, force=args.force)
     video, npz = animate(Path(args.run), Path(args.audio), Path(args.out), log=lambda line: print(line, flush=True))
     print(f"animated {args.audio}: video {video}, coefficients {npz}")
     return 0

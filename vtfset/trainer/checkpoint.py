@@ -18,7 +18,7 @@ from typing import Any
 
 import torch
 
-from vtfset.trainer.config import TrainConfig, from_dict
+from vtfset.trainer.config import RUN_FILE, TrainConfig, from_dict
 from vtfset.trainer.data import Normaliser
 from vtfset.trainer.errors import TrainerError
 
@@ -65,7 +65,7 @@ def check_run_config(run: Path, config: TrainConfig) -> bool:
     """Whether run.json exists; an existing one must hold the same config (a run resumes, it does
     not change), else TrainerError. Reads only: asked before the data loads, so a wrong --out is
     refused at once and a refused start writes nothing."""
-    path = run / "run.json"
+    path = run / RUN_FILE
     if not path.is_file():
         return False
     try:
@@ -79,18 +79,18 @@ def check_run_config(run: Path, config: TrainConfig) -> bool:
 
 def write_run_config(run: Path, config: TrainConfig) -> None:
     """run.json, unless it is there already (with the same config: check_run_config)."""
-    path = run / "run.json"
+    path = run / RUN_FILE
     wanted = {"config": config.to_dict()}
     if check_run_config(run, config):
         return
     run.mkdir(parents=True, exist_ok=True)
-    temporary = path.with_name("run.json.partial")
+    temporary = path.with_name(RUN_FILE + ".partial")
     temporary.write_text(json.dumps(wanted, indent=2, sort_keys=True) + "\n")
     os.replace(temporary, path)
 
 
 def read_run_config(run: Path) -> TrainConfig:
-    path = run / "run.json"
+    path = run / RUN_FILE
     if not path.is_file():
         raise TrainerError(f"{run}: not a trainer run (no run.json); train one with `vtfset train`")
     try:

@@ -18,6 +18,8 @@ from vtfset.config import build, markdown_reference as config_table
 from vtfset.settings import ConfigError, section, setting
 from vtfset.trainer.errors import TrainerError
 
+RUN_FILE = "run.json"  # what makes a folder a training run: its config (vtfset/trainer/checkpoint.py)
+
 
 @section
 class FeatureConfig:
