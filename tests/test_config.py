@@ -83,3 +83,19 @@ def test_trainer_doc_has_the_current_key_table():
     assert markdown_reference() in doc, ("docs/trainer.md is out of date: paste "
                                          "`python -c 'from vtfset.trainer.config import markdown_reference as m; "
                                          "print(m())'`")
+
+
+def test_the_real_video_recipe_is_the_papers_with_the_bundled_pack():
+    """pipelines/real.toml (your own videos, no DECA weights) differs from the paper's recipe only in
+    its name and its pack, so the two cannot drift apart; `--pipeline real` names it."""
+    from vtfset.recipe import Recipe, recipe_file
+
+    real, paper = Recipe.named("real").config.to_dict(), Recipe.named("vtfset").config.to_dict()
+    assert real["encode"]["pack"] == "standin"
+    for config in (real, paper):
+        config["encode"].pop("pack")
+        config.pop("name"), config.pop("description")
+    assert real == paper
+    assert recipe_file("real") == recipe_path("real")
+    with pytest.raises(ConfigError, match="neither a recipe file nor a shipped recipe .*demo, real, vtfset"):
+        recipe_file("rael")

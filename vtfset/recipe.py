@@ -40,6 +40,23 @@ def recipe_path(name: str) -> Path:
     raise FileNotFoundError(f"recipe {name!r} not found in {', '.join(map(str, SHIPPED))}")
 
 
+def shipped_names() -> list[str]:
+    return sorted({p.stem for folder in SHIPPED if folder.is_dir() for p in folder.glob("*.toml")
+                   if not p.stem.startswith("train-")})
+
+
+def recipe_file(name_or_path: str | Path) -> Path:
+    """`--pipeline`'s value: a recipe file, or the name of a shipped one (`--pipeline real`)."""
+    path = Path(name_or_path)
+    if path.is_file() or path.suffix == ".toml" or len(path.parts) > 1:
+        return path
+    try:
+        return recipe_path(str(name_or_path))
+    except FileNotFoundError:
+        raise ConfigError(f"--pipeline {name_or_path}: neither a recipe file nor a shipped recipe (expected a "
+                          f".toml file or one of {', '.join(shipped_names())})") from None
+
+
 def select(config: Any) -> list[Stage]:
     """The stages a config runs, in the registry's order: all, or those its `stages` key names.
 

@@ -130,13 +130,9 @@ def cmd_qa_flags(args: argparse.Namespace) -> int:
 
         config = PipelineConfig()
     else:
-        from ..config import ConfigError
-        from ..recipe import Recipe
+        from ..recipe import Recipe, recipe_file
 
-        try:
-            config = (Recipe.load(args.pipeline) if Path(args.pipeline).is_file() else Recipe.named(args.pipeline)).config
-        except (ConfigError, FileNotFoundError) as e:
-            raise CliError(f"--pipeline {args.pipeline}: {e}") from None
+        config = Recipe.load(recipe_file(args.pipeline)).config
     rows = [flag.row(stage, config) for stage, flag in declared_flags()]
     print(dumps(rows) if args.json else flags_table(rows), end="" if args.json else "\n")
     return 0

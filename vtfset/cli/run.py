@@ -10,7 +10,7 @@ from ..atomic import dumps
 from ..manifest import load_manifest
 from ..runner import RunRefused, pipeline_status
 from ..runner.executors import EXECUTORS, ExecutorOptionError, executor_kind
-from ..recipe import Recipe, load_workspace
+from ..recipe import Recipe, load_workspace, recipe_file
 from ..runner.session import run_recipe
 from ..stages import stage_names
 from ..workspace import Workspace
@@ -19,8 +19,9 @@ from .common import EXIT_FAILED_ITEMS, CliError, check_workers, print_summary, s
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("run", help="run the pipeline over a manifest into a workspace (resumes)")
-    r.add_argument("--pipeline", default=None, help="recipe TOML, e.g. pipelines/vtfset.toml (default: the one "
-                   "the workspace last ran)")
+    r.add_argument("--pipeline", default=None, help="recipe TOML, or a shipped recipe's name: real (your own videos, "
+                   "the bundled pack), vtfset (the paper's, with your DECA pack), demo (default: the one the "
+                   "workspace last ran)")
     r.add_argument("--manifest", default=None, help="CSV or JSONL manifest, see manifests/README.md (default: the "
                    "one the workspace last ran)")
     r.add_argument("--workdir", required=True, help="workspace folder (created if missing)")
@@ -113,7 +114,7 @@ def _recorded_sources(args: argparse.Namespace) -> tuple[str, str, str | None]:
 
 def cmd_run(args: argparse.Namespace) -> int:
     pipeline, manifest, pack = _recorded_sources(args)
-    summary = execute(Path(pipeline), Path(manifest), Path(args.workdir), args.workers, args.until,
+    summary = execute(recipe_file(pipeline), Path(manifest), Path(args.workdir), args.workers, args.until,
                       executor=args.executor, address=args.address, pack=pack)
     say(f"status: vtfset status {args.workdir}")
     failed = _failed(summary)
