@@ -900,3 +900,16 @@ def test_a_key_that_is_not_its_clips_id_is_caught_from_format_version_3(tmp_path
     index = json.loads((tmp_path / "d" / "index.json").read_text())
     (tmp_path / "d" / "index.json").write_text(json.dumps({**index, "format_version": 2}))
     assert validate(tmp_path / "d") == []
+
+
+def test_the_card_and_table_say_which_pack_made_the_coefficients():
+    """A dataset made with the stand-in pack says its coefficients are the stand-in head's, not
+    FLAME's; one made with a deca pack does not (issue 43)."""
+    from vtfset.dataset.stats import TABLE1_COLUMNS, made_by
+
+    standin = {"packs": {"standin standin 2": 6}}
+    assert "standin standin 2 (6 clips)" in made_by(standin) and "not FLAME's" in made_by(standin)
+    assert "not FLAME's" not in made_by({"packs": {"deca deca 1": 3}})
+    stats = {"name": "d", "table1": dict.fromkeys(TABLE1_COLUMNS, 0), "coefficients": {}, "splits": {}, "vtfset_version": "x",
+             "fingerprint": "f", "qa": {"verdicts": {}, "flags": {}}, **standin}
+    assert "stand-in head's parameters" in dataset_card(stats)

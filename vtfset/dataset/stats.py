@@ -82,6 +82,7 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
     flags: Counter = Counter()
     synthetic = Counter()
     coefficients = Counter()
+    packs = Counter()  # the model packs that made the coefficients: "kind name version"
     for entry in index.get("shards", []):
         path = shard_file(root, entry)  # ValueError for an entry without a path or one leaving the dataset
         with open(path, "rb") as file:
@@ -108,6 +109,8 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
                     flags.update(qa.get("flags") or [])
                     synthetic[bool(meta.get("synthetic", False))] += 1
                     coefficients[meta.get("coefficients")] += 1
+                    pack = meta.get("pack") or {}
+                    packs[" ".join(str(pack.get(k, "?")) for k in ("kind", "name", "version"))] += 1
                 except (KeyError, ValueError, TypeError, OSError, AttributeError, IndexError, EOFError,
                         zipfile.BadZipFile) as e:  # TypeError: also an unhashable subject, split or flag
                     raise ValueError(f"{entry['path']}:{key}: not a valid sample ({type(e).__name__}: {e}); "
@@ -147,6 +150,7 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
                        "frames": v["frames"]} for s, v in sorted(splits.items(), key=lambda kv: _split_rank(kv[0]))},
         "qa": {"verdicts": dict(sorted(verdicts.items())), "flags": dict(sorted(flags.items()))},
         "coefficients": {str(k): v for k, v in sorted(coefficients.items(), key=lambda kv: str(kv[0]))},
+        "packs": dict(sorted(packs.items())),
         # The mesh stage's sync and the encoder's agreement with it, over the clips that carry them
         # (docs/media.md): a mismatched encoder shows here on the first clips.
         "checks": {f"{name}_median": _median([c for c in per_clip if c.get(name) is not None], name)
@@ -207,7 +211,7 @@ def to_markdown(stats: dict) -> str:
         lines.append(f"| {split} | {s['subjects']} | {s['clips']} | {s['hours']:.4f} | {s['frames']} |")
     verdicts = ", ".join(f"{k} {v}" for k, v in stats["qa"]["verdicts"].items()) or "none"
     flags = ", ".join(f"{k} {v}" for k, v in stats["qa"]["flags"].items()) or "none"
-    lines += ["", f"QA verdicts: {verdicts}. QA flags: {flags}."]
+    lines += ["", f"QA verdicts: {verdicts}. QA flags: {flags}.", made_by(stats)]
     checks = {k: v for k, v in (stats.get("checks") or {}).items() if v is not None}
     if checks:
         lines.append("Sync and encoder agreement (medians over clips): "
@@ -218,6 +222,22 @@ def to_markdown(stats: dict) -> str:
             lines.append(f"{label}: min {h['min']:.2f}, median {h['median']:.2f}, max {h['max']:.2f} "
                          f"(histogram: {filename}).")
     return "\n".join(lines) + "\n"
+
+
+def made_by(stats: dict) -> str:
+    """Which packs made the coefficients, in words: a stand-in pack's are the stand-in head's, not
+    FLAME's, however FLAME-like their layout (docs/models.md)."""
+    packs = stats.get("packs") or {}
+    if not packs:
+        return "Coefficients from: no pack recorded."
+    text = "Coefficients from: " + ", ".join(f"{p} ({n} clips)" for p, n in packs.items()) + "."
+    from vtfset.packs.registry import KINDS
+
+    if any(not KINDS[p.split(" ")[0]].flame_coefficients for p in packs if p.split(" ")[0] in KINDS):
+        text += (" A stand-in pack's coefficients are vtfset's stand-in head's parameters (its own identity, "
+                 "expression and detail models), not FLAME's: they drive that head, and its detailed shape "
+                 "comes from an untrained detail decoder.")
+    return text
 
 
 def dataset_card(stats: dict, description: str = "", license: str = "", source: str = "") -> str:
@@ -253,8 +273,9 @@ def dataset_card(stats: dict, description: str = "", license: str = "", source: 
 Licence: {license or '(the licence of the videos and of the derived coefficients)'}
 
 ## Processing
-Faces cropped to 512x512 at 30 fps, audio 16 kHz mono; per-frame FLAME coefficients from the
-model pack named in each sample's json (`pack`), smoothed as recorded in `fingerprints`. QA
+Faces cropped to 512x512 at 30 fps, audio 16 kHz mono; per-frame coefficients in FLAME's parameter
+layout from the model pack named in each sample's json (`pack`), smoothed as recorded in
+`fingerprints`. {made_by(stats)} QA
 verdicts: {', '.join(f"{k} {v}" for k, v in stats['qa']['verdicts'].items()) or 'none'}; flags:
 {', '.join(f"{k} {v}" for k, v in stats['qa']['flags'].items()) or 'none'}.
 

@@ -38,4 +38,4 @@ def _regions(pack, regions: Path | None):
 
 KIND = PackKind(name="deca", made_by="vtfset models export-deca --checkpoint deca_model.tar --flame "
                                      "generic_model.pkl --out DIR (docs/deca.md)",
-                bundled=None, head=_head, albedo=_albedo, regions=_regions)
+                bundled=None, head=_head, albedo=_albedo, regions=_regions, flame_coefficients=True)

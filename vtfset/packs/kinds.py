@@ -43,6 +43,9 @@ class PackKind:
     # of them), from the pack (None: not given) and a regions file (None: not given). Raises
     # RegionsUnavailable, or ValueError naming the option at fault.
     regions: Callable[[ModelPack | None, Path | None], tuple[HeadModel, FaceRegions, str]]
+    # Whether its coefficients are FLAME's (a deca pack's), or another head's in FLAME's layout (the
+    # stand-in's), which the dataset's card and Table 1 must say.
+    flame_coefficients: bool = False
 
 
 def pack_kind(name: str) -> PackKind:
