@@ -438,3 +438,22 @@ def test_a_workspace_whose_stored_rows_were_edited_is_refused_naming_the_line_an
     with pytest.raises(WorkspaceError, match="damaged workspace") as refused:
         load_workspace(ws.root)
     assert expected in str(refused.value) and len(str(refused.value).splitlines()) == 1
+
+
+@pytest.mark.parametrize("option, words", [
+    (["--components", "-3"], "--components: got -3, expected a value in [1, 16]"),
+    (["--components", "1000000"], "--components: got 1000000"),
+    (["--ridge", "nan"], "--ridge: got nan, expected finite numbers"),
+    (["--ridge", "-1"], "--ridge: got -1.0, expected a value in [0.0, 100.0]"),
+    (["--shift", "inf"], "--shift: got inf"),
+    (["--shift", "1e9"], "--shift: got 1000000000.0, expected a value in [0.01, 2.0]"),
+])
+def test_sync_model_options_out_of_range_are_one_line(tmp_path, capsys, option, words):
+    assert main(["qa", "sync-model", "--workdir", str(tmp_path), *option]) == 2
+    err = capsys.readouterr().err
+    assert words in err and len(err.strip().splitlines()) == 1
+
+
+def test_the_same_workspace_twice_is_refused(tmp_path, capsys):
+    assert main(["qa", "sync-model", "--workdir", str(tmp_path), "--workdir", str(tmp_path) + "/"]) == 2
+    assert "is given twice" in capsys.readouterr().err

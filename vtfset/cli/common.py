@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+from ..config import ConfigError, build
 from ..runner import cores
+from ..settings import field_meta
 from ..workspace import Workspace
 
 EXIT_FAILED_ITEMS = 1
@@ -44,3 +46,20 @@ def check_workers(workers: int | None) -> None:
     if not 0 <= workers <= limit:
         raise CliError(f"--workers {workers}: expected 0 (one per core) to {limit} "
                        f"({MAX_WORKERS_PER_CORE} x the {cores()} cores this process may use)")
+
+
+def add_options(parser, cls: type) -> None:
+    """One `--name` option per setting of a section, with its type, default and help from there."""
+    defaults = cls()
+    for name, meta in field_meta(cls).items():
+        default = getattr(defaults, name)
+        parser.add_argument(f"--{name.replace('_', '-')}", type=type(default), default=default,
+                            help=f"{meta['help']} (default {default})")
+
+
+def parse_options(cls: type, args) -> object:
+    """The section from the options add_options made, checked; a bad value is one line naming it."""
+    try:
+        return build(cls, {name: getattr(args, name) for name in field_meta(cls)}, "--")
+    except ConfigError as e:
+        raise CliError(str(e)) from None

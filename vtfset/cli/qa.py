@@ -11,7 +11,8 @@ from ..recipe import finished, load_workspace, workspace_view
 from ..stages import declared_flags
 from ..qa.index import clips_index, early_records
 from ..atomic import dumps
-from .common import CliError, say
+from ..media.sync_training import TrainingOptions
+from .common import CliError, add_options, parse_options, say
 from .outputs import check_output
 
 
@@ -58,9 +59,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     qm.add_argument("--workdir", action="append", required=True, help="a workspace with finished mesh clips (repeat)")
     qm.add_argument("--out", default=None, help="write a model trained on every clip (for sync.model)")
     qm.add_argument("--force", action="store_true", help="replace an existing --out")
-    qm.add_argument("--components", type=int, default=3, help="canonical components used")
-    qm.add_argument("--ridge", type=float, default=0.1, help="ridge added to each side's covariance")
-    qm.add_argument("--shift", type=float, default=0.2, help="audio shift of the offset check, seconds")
+    add_options(qm, TrainingOptions)
     qm.add_argument("--json", action="store_true", help="the whole report as JSON")
     qm.set_defaults(fn=cmd_qa_sync_model)
 
@@ -186,6 +185,10 @@ def cmd_qa_sync_model(args: argparse.Namespace) -> int:
     from ..media.sync import SyncModelError
     from ..media.sync_training import distributions, fit, leave_one_out, summary, workspace_clips
 
+    options = parse_options(TrainingOptions, args)
+    repeated = sorted({w for w in args.workdir if [Path(x).resolve() for x in args.workdir].count(Path(w).resolve()) > 1})
+    if repeated:
+        raise CliError(f"--workdir {repeated[0]} is given twice: each of its clips would be scored twice")
     if args.out:
         check_output(args.out, force=args.force)
     views = [workspace_view(workdir) for workdir in args.workdir]  # each one's own check, the first one's config
@@ -193,10 +196,11 @@ def cmd_qa_sync_model(args: argparse.Namespace) -> int:
     clips = workspace_clips(views)
     say(f"{len(clips)} clip(s) with a finished mesh in {', '.join(args.workdir)}")
     try:
-        rows = leave_one_out(clips, config.sync, components=args.components, ridge=args.ridge, shift_s=args.shift)
+        rows = leave_one_out(clips, config.sync, components=options.components, ridge=options.ridge,
+                             shift_s=options.shift)
     except SyncModelError as e:
         raise CliError(str(e)) from None
-    report = {"summary": summary(rows, args.shift), "distributions": distributions(rows), "clips": rows}
+    report = {"summary": summary(rows, options.shift), "distributions": distributions(rows), "clips": rows}
     if args.json:
         print(dumps(report))
     else:
@@ -210,7 +214,7 @@ def cmd_qa_sync_model(args: argparse.Namespace) -> int:
         for key, value in report["summary"].items():
             print(f"  {key}: {value}")
     if args.out:
-        model = fit(clips, components=args.components, ridge=args.ridge,
+        model = fit(clips, components=options.components, ridge=options.ridge,
                     info={"clips": [c.id for c in clips], "command": "vtfset qa sync-model " + " ".join(sys.argv[3:]),
                           "leave_one_out": report["summary"]})
         partial = Path(str(args.out) + ".partial")

@@ -16,10 +16,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ..settings import section, setting
 from .audio import read_wav
 from .sync import NO_SYNC, OFFSET, Features, SyncModel, SyncModelError, clip_features, judge, sync_curve, train
 
 CASES = ("in_sync", "audio_late", "audio_early", "other_audio")
+
+
+@section
+class TrainingOptions:
+    """`vtfset qa sync-model`'s options, range-checked like every setting."""
+
+    components: int = setting(3, "canonical components used", min=1, max=16)
+    ridge: float = setting(0.1, "ridge added to each side's covariance", min=0.0, max=100.0)
+    shift: float = setting(0.2, "audio shift of the offset check, seconds", min=0.01, max=2.0)
 
 
 @dataclass(frozen=True)
