@@ -295,6 +295,32 @@ def test_files_are_served_by_byte_range_for_the_video_player(server, workspace):
     assert status == 206 and len(body) == size
     assert request(srv, "GET", f"/files/{video}", headers={"Range": f"bytes={size}-"})[0] == 416
     assert request(srv, "GET", f"/files/{video}", headers={"Range": "bytes=0-1,4-5"}) == (200, (root / video).read_bytes())
+    # Malformed or absurd headers are ignored (RFC 9110) or unsatisfiable, never a server error (issue 44).
+    whole = (200, (root / video).read_bytes())
+    for header in ("bytes=5-1", "bytes=\u0663-5", "bytes=0-" + "9" * 5000, "bytes=x-y"):
+        assert request(srv, "GET", f"/files/{video}", headers={"Range": header.encode("utf-8").decode("latin-1")}) \
+            in (whole, (206, (root / video).read_bytes()))
+    assert request(srv, "GET", f"/files/{video}", headers={"Range": "bytes=" + "9" * 5000 + "-"})[0] == 416
+
+
+def test_a_post_from_another_origin_or_with_two_hosts_is_refused(server):
+    srv, root = server
+    host = "%s:%d" % srv.server_address[:2]
+    decision = {"clip": CLIPS[0], "verdict": "accept", "note": ""}
+    assert post(srv, decision, Origin="http://evil.example")[0] == 403
+    body = json.dumps(decision).encode()
+    conn = http.client.HTTPConnection(*srv.server_address[:2], timeout=10)
+    try:  # http.client sends one Host; a second is added by hand
+        conn.putrequest("POST", "/api/decisions", skip_host=True)
+        for name, value in (("Host", host), ("Host", "evil.example"), ("Content-Type", "application/json"),
+                            ("Content-Length", str(len(body)))):
+            conn.putheader(name, value)
+        conn.endheaders(body)
+        assert conn.getresponse().status == 403
+    finally:
+        conn.close()
+    assert load_decisions(root / "qa" / "decisions.jsonl") == {}
+    assert post(srv, decision, Origin=f"http://{host}")[0] == 200  # the page itself
 
 
 @contextlib.contextmanager

@@ -84,18 +84,25 @@ def clip_entry(clip: str, record: dict, render_dir: str, subject: str | None = N
 
 def byte_range(header: str | None, size: int) -> tuple[int, int] | tuple[()] | None:
     """A single `Range: bytes=a-b` (or `a-`, or `-n`) as (first, last) inclusive; () when it cannot be
-    satisfied; None for no header or one this server does not serve ranges for (several ranges):
-    then the whole file is sent."""
+    satisfied (it starts past the end); None for no header, a malformed one (RFC 9110: ignored, as
+    `bytes=5-1` is) or one this server does not serve ranges for (several ranges): then the whole
+    file is sent. Never raises, whatever the header holds."""
     if not header or not header.startswith("bytes=") or "," in header:
         return None
     start, _, end = header[len("bytes="):].strip().partition("-")
-    if not (start.isdigit() or start == "") or not (end.isdigit() or end == "") or (start == end == ""):
+
+    def number(text: str) -> int | None:  # ASCII digits only; longer than any file: "past the end"
+        return None if not (text.isascii() and text.isdigit()) else int(text) if len(text) <= 18 else 10 ** 18
+
+    first, last = number(start), number(end)
+    if (start and first is None) or (end and last is None) or (start == end == ""):
         return None
-    if start == "":
-        first, last = max(0, size - int(end)), size - 1
-    else:
-        first, last = int(start), min(size - 1, int(end)) if end else size - 1
-    return (first, last) if first <= last and first < size else ()
+    if first is None:  # the last n bytes
+        return (max(0, size - last), size - 1) if last > 0 and size else ()
+    if last is not None and last < first:
+        return None
+    last = size - 1 if last is None else min(size - 1, last)
+    return (first, last) if first < size else ()
 
 
 def _safe_relative(path: str) -> str | None:
@@ -209,7 +216,14 @@ class ReviewHandler(BaseHTTPRequestHandler):
 
     def _host_ok(self) -> bool:
         allowed = self.server.allowed_hosts  # type: ignore[attr-defined]
-        return allowed is None or self.headers.get("Host", "") in allowed
+        hosts = self.headers.get_all("Host") or [""]
+        return len(hosts) == 1 and (allowed is None or hosts[0] in allowed)
+
+    def _same_origin(self) -> bool:
+        """A browser says where a POST comes from: only this page may post decisions (another site
+        open in the reviewer's browser must not). A client that sends no Origin (curl) is let in."""
+        origin = self.headers.get("Origin")
+        return origin is None or urlsplit(origin).netloc == self.headers.get("Host", "")
 
     # --- routes ---
     def do_HEAD(self) -> None:
@@ -270,6 +284,8 @@ class ReviewHandler(BaseHTTPRequestHandler):
     def do_POST(self) -> None:
         if not self._host_ok():
             return self._error(HTTPStatus.FORBIDDEN, "unexpected Host header")
+        if not self._same_origin():
+            return self._error(HTTPStatus.FORBIDDEN, "a decision may only come from the review page itself")
         if urlsplit(self.path).path != "/api/decisions":
             return self._error(HTTPStatus.NOT_FOUND, "not found")
         length = self.headers.get("Content-Length")
