@@ -4,6 +4,7 @@ traceback, and never with data lost or files written outside the workspace."""
 import errno
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -457,3 +458,23 @@ def test_sync_model_options_out_of_range_are_one_line(tmp_path, capsys, option, 
 def test_the_same_workspace_twice_is_refused(tmp_path, capsys):
     assert main(["qa", "sync-model", "--workdir", str(tmp_path), "--workdir", str(tmp_path) + "/"]) == 2
     assert "is given twice" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("linked", ["second", "workspace.json"])
+def test_a_stage_folder_or_workspace_file_linked_out_of_the_workspace_is_refused(tmp_path, linked):
+    """`ln -s elsewhere W/fit` once made a run write every fit output there and delete a user's file
+    in it (issue 44): now the run is refused before it writes anything."""
+    videos = toystages.make_videos(tmp_path / "in", 3)
+    work = tmp_path / "w"
+    toystages.run(work, videos, workers=1)
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "mine.txt").write_text("keep me")
+    target = work / linked
+    if target.is_dir():
+        shutil.rmtree(target)
+    target.unlink(missing_ok=True)
+    target.symlink_to(elsewhere if target.name == "second" else elsewhere / "w.json")
+    with pytest.raises(WorkspaceError, match="outside the workspace"):
+        toystages.run(work, videos, workers=1)
+    assert sorted(p.name for p in elsewhere.iterdir()) == ["mine.txt"]

@@ -159,6 +159,15 @@ class Workspace:
     def is_workspace(self) -> bool:
         return self.snapshot_path.is_file()
 
+    def check_confined(self, stages: list[str]) -> None:
+        """Refuse a run whose workspace files or stage folders lead out of W (a symbolic link, or one
+        on the way): a run writes, replaces and deletes inside them, and must never do so elsewhere."""
+        for path in (self.snapshot_path, self.manifest_path, self.events_path, *map(self.stage_dir, stages)):
+            if path.is_symlink() or (path.exists() and path.resolve().parent != self.root):
+                raise WorkspaceError(f"{path} leads to {path.resolve()}, outside the workspace {self.root}: a run "
+                                     "writes and deletes inside its stage folders, so each must be a real folder "
+                                     "inside W; replace the link with a folder (the run wrote nothing)")
+
     def check_claimable(self) -> None:
         """Refuse a folder that holds someone else's files: runs publish and delete inside W."""
         if self.root.exists() and not self.root.is_dir():

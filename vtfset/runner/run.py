@@ -61,6 +61,7 @@ def _prepare_all(stages: list[Stage], config: Any, ws: Workspace, videos: list[V
 def run_stages(stages: list[Stage], config: Any, videos: list[Video], ws: Workspace, executor: Executor,
                until: str | None = None, stream=None) -> dict:
     """Run every stage in order (up to `until`); return per-stage counts after the run."""
+    ws.check_confined([s.name for s in stages])
     selected = stages_until(stages, until)
     prepared, refused = _prepare_all(selected, config, ws, videos)
     if refused:

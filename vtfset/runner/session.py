@@ -28,6 +28,7 @@ def run_recipe(stages: list[Stage], config: Any, videos: list[Video], workdir: s
     if claim:
         ws.check_claimable()
     with ws.lock():
+        ws.check_confined([s.name for s in stages])
         ws.save_snapshot({"vtfset_version": __version__, "config": config.to_dict(), "updated": time.time(),
                           "until": until, **(sources or {})},
                          [v.to_dict() for v in videos])
