@@ -66,3 +66,19 @@ def test_an_item_that_raises_an_undeclared_flag_breaks_its_contract():
     # may be passed on, as the render stage passes on every earlier stage's.
     upstream = Result(Path("."), {"clips": [{"id": "c0", "flags": ["second_face"]}]})
     assert flag_problem(stage, {"flags": ["second_face", "too_dark"]}, {"track": upstream}) == ""
+
+
+def test_calibrate_warns_on_few_clips_and_refuses_a_threshold_that_flags_most_of_them():
+    """On 3 clips a 5th percentile of 0.9996-0.9998 rounds to 1.0, which would flag every clip: it is
+    left out with its reason, and the fragment says the sample is too small (issue 43)."""
+    from vtfset.qa.calibrate import MIN_CLIPS, calibrate, fragment
+
+    figure = next(f for _, f in declared_flags() if f.name == "detection_score")
+    records = {f"c{i}": {"metrics": {figure.figure: value}, "flags": []}
+               for i, value in enumerate((0.9996, 0.9997, 0.9998))}
+    report = calibrate(records, PipelineConfig(), [figure])
+    assert figure.threshold not in report["suggested"] and "would flag 100%" in report["refused"][figure.threshold]
+    text = fragment(report, "W")
+    assert "only 3 clips" in text and f"at least {MIN_CLIPS}" in text and "# not suggested:" in text
+    many = {f"c{i}": {"metrics": {figure.figure: 0.9 + i / 1000}, "flags": []} for i in range(MIN_CLIPS)}
+    assert calibrate(many, PipelineConfig(), [figure])["warning"] is None
