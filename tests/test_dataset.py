@@ -913,3 +913,13 @@ def test_the_card_and_table_say_which_pack_made_the_coefficients():
     stats = {"name": "d", "table1": dict.fromkeys(TABLE1_COLUMNS, 0), "coefficients": {}, "splits": {}, "vtfset_version": "x",
              "fingerprint": "f", "qa": {"verdicts": {}, "flags": {}}, **standin}
     assert "stand-in head's parameters" in dataset_card(stats)
+
+
+def test_stats_refuses_a_shard_listed_twice_instead_of_counting_it_twice(dataset, tmp_path):
+    root, _ = dataset
+    copy = _copy(root, tmp_path)
+    index = json.loads((copy / "index.json").read_text())
+    index["shards"].append(index["shards"][0])
+    (copy / "index.json").write_text(json.dumps(index))
+    with pytest.raises(ValueError, match="the sample is also in .*listed twice"):
+        dataset_stats(copy)

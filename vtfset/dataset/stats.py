@@ -83,10 +83,15 @@ def dataset_stats(root: str | Path, config: StatsConfig = StatsConfig(), name: s
     synthetic = Counter()
     coefficients = Counter()
     packs = Counter()  # the model packs that made the coefficients: "kind name version"
+    seen: dict[str, str] = {}  # key -> the shard it was first read in: a clip counts once
     for entry in index.get("shards", []):
         path = shard_file(root, entry)  # ValueError for an entry without a path or one leaving the dataset
         with open(path, "rb") as file:
             for key, members in _samples_of(file, entry["path"]):
+                if key in seen:
+                    raise ValueError(f"{entry['path']}:{key}: the sample is also in {seen[key]} (a shard listed twice "
+                                     f"in {INDEX}?); `vtfset shards validate {root}` lists every problem")
+                seen[key] = entry["path"]
                 try:
                     meta = json.loads(members["json"])
                     problems = SAMPLE.field_problems(meta)
