@@ -289,3 +289,14 @@ def test_embed_mesh_refuses_a_missing_pack_or_file_in_one_line(tmp_path, capsys)
     err = capsys.readouterr().err
     assert err.startswith("error: --pack ") and "inside the installed vtfset package" in err
     assert {p.name: p.read_bytes() for p in bundled.iterdir() if p.is_file()} == before  # the pack is untouched
+
+
+def test_a_measured_frame_with_no_finite_residual_ships_as_measured_and_bad():
+    """A diverged fit whose fallback residual is not finite shipped -1, "not measured", on frames
+    Face Mesh measured (issue 44): they ship as the crop's diagonal."""
+    from vtfset.stages.fit import OFF_CROP_PX, UNMEASURED, stored_residual
+
+    residual = np.array([2.0, np.inf, np.nan, np.nan])
+    measured = np.array([True, True, True, False])
+    assert stored_residual(residual, measured).tolist() == [2.0, np.float32(OFF_CROP_PX), np.float32(OFF_CROP_PX),
+                                                            UNMEASURED]

@@ -11,7 +11,8 @@ encoder's coefficients through unchanged.
 
 Output `fitted.npz`: the contract's arrays (what smooth reads), the encoder's transforms, and
 `residual_px` N (weighted mean point distance, 512-crop pixels; -1 where the mesh measured
-nothing, and on every frame when the fit is off). Flags: RESIDUAL and DIVERGED below.
+nothing, and on every frame when the fit is off; the crop's diagonal, 724 px, where it measured but
+the residual is not finite). Flags: RESIDUAL and DIVERGED below.
 """
 
 from __future__ import annotations
@@ -37,8 +38,13 @@ DIVERGED = Flag("fit_diverged", None, None, None,
                 "the fit ended worse than it started, or left the face model's range: the encoder's values ship")
 # What every shard sample carries of the fit: its per-frame residual.
 SHIPS = (Ship("fit_residual_px", "coefficients", "residual_px", (), "float32",
-              "the fit's per-frame reprojection residual, 512-crop pixels; -1: Face Mesh did not measure the frame"),)
+              "the fit's per-frame reprojection residual, 512-crop pixels; -1: Face Mesh did not measure the frame; "
+              "724 (the crop's diagonal): measured, with no finite residual"),)
 UNMEASURED = -1.0
+# A measured frame whose residual is not finite (the fit, or the encoder it fell back to, put the
+# points off any crop) is stored as the crop's diagonal: measured and as bad as a residual can be,
+# not "not measured".
+OFF_CROP_PX = float(np.hypot(512, 512))
 
 
 class FitResult(TypedDict):
@@ -79,6 +85,13 @@ def _arrays(path: Path) -> dict[str, np.ndarray]:
         return {k: z[k] for k in z.files}
 
 
+def stored_residual(residual_px: np.ndarray, measured: np.ndarray) -> np.ndarray:
+    """The residual as shipped: UNMEASURED where Face Mesh measured nothing, OFF_CROP_PX where it
+    did but the residual is not finite."""
+    finite = np.isfinite(residual_px)
+    return np.where(finite, residual_px, np.where(measured, OFF_CROP_PX, UNMEASURED)).astype(np.float32)
+
+
 def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, budget: Budget) -> dict:
     encoded, mesh, cfg = inputs["encode"], inputs["mesh"], config.fit
     raw = _arrays(encoded.path("coefficients"))
@@ -97,7 +110,7 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     pack = load_pack(config.encode.pack, verify=False, need=("head", MESH_EMBEDDING))
     head = _head(str(pack.root))
     outcome = fit_clip(head, head.landmarks_mesh, coefficients, points, measured, raw["crop224_from_crop"], cfg)
-    residual = np.where(np.isfinite(outcome.residual_px), outcome.residual_px, UNMEASURED).astype(np.float32)
+    residual = stored_residual(outcome.residual_px, measured)
     np.savez(out / OUTPUTS["coefficients"].name, **outcome.coefficients, **transforms, residual_px=residual)
     figures = outcome.figures
     flags = []
