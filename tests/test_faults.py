@@ -478,3 +478,28 @@ def test_a_stage_folder_or_workspace_file_linked_out_of_the_workspace_is_refused
     with pytest.raises(WorkspaceError, match="outside the workspace"):
         toystages.run(work, videos, workers=1)
     assert sorted(p.name for p in elsewhere.iterdir()) == ["mine.txt"]
+
+
+@pytest.mark.parametrize("odd", ["fifo", "zero"])
+def test_a_fifo_or_a_device_as_a_workspace_file_recipe_or_manifest_is_one_line_not_a_hang(tmp_path, capsys, odd):
+    """`status W` hung on a FIFO workspace.json and ate gigabytes on a link to /dev/zero; so did a
+    manifest or recipe of either (issue 44). Each is refused in one line naming the file."""
+    def make(path: Path) -> Path:
+        if odd == "fifo":
+            os.mkfifo(path)
+        else:
+            path.symlink_to("/dev/zero")
+        return path
+
+    work = tmp_path / "w"
+    work.mkdir()
+    make(work / "workspace.json")
+    assert main(["status", str(work)]) == 2
+    err = capsys.readouterr().err
+    assert "workspace.json: not a regular file" in err and len(err.strip().splitlines()) == 1
+    recipe, manifest = make(tmp_path / "r.toml"), make(tmp_path / "m.csv")
+    assert main(["run", "--pipeline", str(recipe), "--manifest", str(tmp_path / "none.csv"), "--workdir",
+                 str(tmp_path / "w2")]) == 2
+    assert "r.toml: not a regular file" in capsys.readouterr().err
+    with pytest.raises(ManifestError, match="(m.csv|dev/zero): not a regular file"):
+        load_manifest(manifest)

@@ -6,9 +6,49 @@ from __future__ import annotations
 import json
 import math
 import os
+import stat
 import uuid
 from pathlib import Path
 from typing import Any
+
+MB = 2 ** 20
+# How much of each kind of file vtfset reads at most: a record, a stored fact or a stage's figures is
+# a few KB, a recipe less; a manifest may list a million videos. A file past its limit, or one that is
+# not a regular file (a FIFO would block the reader, /dev/zero would fill memory), is refused.
+JSON_LIMIT = 64 * MB
+RECIPE_LIMIT = 4 * MB
+MANIFEST_LIMIT = 512 * MB
+
+
+class UnreadableFile(ValueError):
+    """A file that is not a regular file or is over its size limit; the message names it."""
+
+
+def read_bounded(path: Path, limit: int) -> bytes:
+    """A regular file's bytes, at most `limit`; UnreadableFile otherwise. Opened without blocking,
+    so a FIFO is refused rather than waited on; read with a cap, so a file that grows (or a device)
+    cannot exhaust memory."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as e:
+        if e.errno in (2, 20):  # ENOENT, ENOTDIR: absent, as the callers expect
+            raise
+        raise UnreadableFile(f"{path}: cannot read ({e.strerror})") from None
+    try:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise UnreadableFile(f"{path}: not a regular file (a FIFO, a device or a folder); expected a file")
+        chunks, size = [], 0
+        while size <= limit:
+            chunk = os.read(fd, min(MB, limit + 1 - size))
+            if not chunk:
+                break
+            chunks.append(chunk)
+            size += len(chunk)
+        if size > limit:
+            raise UnreadableFile(f"{path}: over {limit // MB} MB, more than such a file ever holds")
+        return b"".join(chunks)
+    finally:
+        os.close(fd)
 
 
 def fsync_tree(path: Path) -> None:
@@ -68,9 +108,10 @@ def atomic_write_json(path: Path, obj: Any) -> None:
     atomic_write_bytes(path, (dumps(obj, indent=2) + "\n").encode())
 
 
-def read_json(path: Path) -> Any | None:
-    """The JSON at path, or None when it is absent or unreadable (treated as not done)."""
+def read_json(path: Path, limit: int = JSON_LIMIT) -> Any | None:
+    """The JSON at path, or None when it is absent, unreadable, not a regular file or over `limit`
+    (treated as not done)."""
     try:
-        return json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError):
+        return json.loads(read_bounded(path, limit).decode("utf-8"))
+    except (OSError, ValueError):  # UnreadableFile and UnicodeDecodeError are ValueErrors
         return None

@@ -20,6 +20,7 @@ from typing import Any
 
 import pydantic
 
+from .atomic import RECIPE_LIMIT, UnreadableFile, read_bounded
 from .settings import ConfigError, field_meta, section, setting
 
 
@@ -197,9 +198,11 @@ def build(cls: type, table: dict, where: str) -> Any:
 def read_toml(path: Path) -> dict:
     """A recipe file's table, or one line saying why it is none."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_bounded(path, RECIPE_LIMIT).decode("utf-8")
     except OSError as e:
         raise ConfigError(f"{path}: cannot read the recipe ({e.strerror})") from None
+    except UnreadableFile as e:
+        raise ConfigError(str(e)) from None
     except UnicodeDecodeError as e:
         raise ConfigError(f"{path}: not a text recipe (byte {e.start} is not UTF-8); expected a TOML file") from None
     try:

@@ -13,6 +13,7 @@ import re
 from dataclasses import asdict
 from pathlib import Path
 
+from .atomic import MANIFEST_LIMIT, UnreadableFile, read_bounded
 from .settings import section
 
 REQUIRED = ("video_id", "path", "subject_id")
@@ -64,7 +65,7 @@ def _rows(path: Path) -> tuple[list[tuple[int, dict]], list[str]]:
     """(line number, raw row) pairs, plus problems found while reading the file's structure."""
     problems: list[str] = []
     rows: list[tuple[int, dict]] = []
-    text = path.read_text(encoding="utf-8-sig")
+    text = read_bounded(path, MANIFEST_LIMIT).decode("utf-8-sig")
     known = set(REQUIRED) | set(OPTIONAL)
     if path.suffix.lower() in (".jsonl", ".ndjson"):
         for lineno, line in enumerate(text.splitlines(), 1):
@@ -133,6 +134,8 @@ def load_manifest(path: str | Path, check_files: bool = True) -> list[Video]:
     path = Path(path).resolve()
     try:
         rows, problems = _rows(path)
+    except UnreadableFile as e:
+        raise ManifestError(path, [str(e)]) from None
     except (OSError, UnicodeDecodeError) as e:
         raise ManifestError(path, [f"{path}: cannot read the manifest ({e})"]) from None
     videos: list[Video] = []

@@ -25,7 +25,8 @@ import uuid
 from pathlib import Path
 from typing import Any
 
-from .atomic import atomic_write_bytes, dumps, atomic_write_json, fsync_dir, fsync_tree, read_json
+from .atomic import (JSON_LIMIT, MANIFEST_LIMIT, UnreadableFile, atomic_write_bytes, atomic_write_json, dumps, fsync_dir,
+                     fsync_tree, read_bounded, read_json)
 from .manifest import SAFE_ID, SAFE_ID_TEXT
 
 RECORD = "record.json"
@@ -183,13 +184,20 @@ class Workspace:
 
     def load_snapshot(self) -> tuple[dict, list[dict]]:
         """The snapshot and the manifest rows; WorkspaceError when either is missing or damaged."""
-        snapshot = read_json(self.snapshot_path)
+        try:
+            snapshot = json.loads(read_bounded(self.snapshot_path, JSON_LIMIT).decode("utf-8"))
+        except UnreadableFile as e:  # a FIFO or a link to /dev/zero: say so, never wait or fill memory
+            raise WorkspaceError(f"damaged workspace: {e}") from None
+        except (OSError, ValueError):
+            snapshot = None
         if not isinstance(snapshot, dict) or not isinstance(snapshot.get("config"), dict):
             raise WorkspaceError(f"{self.root}: not a vtfset workspace (no readable workspace.json); "
                                  "create one with `vtfset run`")
         rows = []
         try:
-            lines = self.manifest_path.read_text(encoding="utf-8").splitlines()
+            lines = read_bounded(self.manifest_path, MANIFEST_LIMIT).decode("utf-8").splitlines()
+        except UnreadableFile as e:
+            raise WorkspaceError(f"damaged workspace: {e}") from None
         except (OSError, UnicodeDecodeError):
             raise WorkspaceError(f"damaged workspace: {self.manifest_path} is missing or unreadable") from None
         for n, line in enumerate(lines, 1):
