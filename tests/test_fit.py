@@ -172,7 +172,7 @@ def test_a_flame_layout_head_fits_with_the_same_code(tmp_path):
 def test_embedding_files_round_trip_and_bad_ones_name_the_problem(tmp_path, head):
     faces = head.faces
     rng = np.random.default_rng(1)
-    face_index, bary, ids = rng.integers(0, len(faces), 10), rng.dirichlet(np.ones(3), 10), np.arange(10) * 7
+    face_index, bary, ids = rng.integers(0, len(faces), 120), rng.dirichlet(np.ones(3), 120), np.arange(120) * 3
     write_embedding(tmp_path / "e.npz", face_index, bary, ids, {"note": "test"})
     first = (tmp_path / "e.npz").read_bytes()
     write_embedding(tmp_path / "e.npz", face_index, bary, ids, {"note": "test"})

@@ -78,3 +78,48 @@ def test_clips_of_a_head_no_kind_names_get_the_vertex_metrics_reported_unavailab
 
     metrics, why = _vertex_setup([SimpleNamespace(head="unknown")], None, None)
     assert metrics is None and why.startswith("unavailable:") and "unknown head" in why
+
+
+def _embedding_file(path, **arrays):
+    import numpy as np
+
+    good = {"point_ids": np.arange(468, dtype=np.int32), "face_index": np.zeros(468, np.int32),
+            "barycentric": np.tile([0.2, 0.3, 0.5], (468, 1))}
+    np.savez_compressed(path, **{**good, **arrays})
+    return path
+
+
+@pytest.mark.parametrize("arrays, words", [
+    ({"point_ids": np.array(["a"] * 468)}, "point_ids holds <U1 values, expected whole numbers"),
+    ({"point_ids": np.full(468, np.nan)}, "point_ids holds float64 values, expected whole numbers"),
+    ({"barycentric": np.tile([0.2j, 0.3, 0.5], (468, 1))}, "barycentric holds complex128 values"),
+    ({"barycentric": np.tile([-0.5, 0.5, 1.0], (468, 1))}, "inside its triangle"),
+    ({"point_ids": np.arange(1), "face_index": np.zeros(1, np.int32), "barycentric": np.array([[1.0, 0, 0]])},
+     "1 points, expected at least 100"),
+    ({"barycentric": np.zeros((468, 2))}, "expected 3 per face"),
+    ({"face_index": np.zeros(468, bool)}, "face_index holds bool values"),
+    ({"figures": np.zeros(20 * 2 ** 20, np.uint8)}, "unpacks to over 16 MB"),  # a zip bomb: tiny compressed
+])
+def test_an_embedding_file_is_checked_like_data(tmp_path, arrays, words):
+    from vtfset.heads import load_standin
+    from vtfset.packs.embedding import EmbeddingError, read_embedding
+
+    path = _embedding_file(tmp_path / "e.npz", **arrays)
+    with pytest.raises(EmbeddingError, match=re.escape(words)) as refused:
+        read_embedding(path, load_standin().head.faces)
+    assert str(refused.value).startswith(str(path)) and "\n" not in str(refused.value)
+
+
+def test_an_embedding_that_is_no_npz_is_one_line(tmp_path):
+    import numpy as np
+
+    from vtfset.heads import load_standin
+    from vtfset.packs.embedding import EmbeddingError, read_embedding
+
+    faces = load_standin().head.faces
+    np.save(tmp_path / "plain.npy", np.zeros(3))
+    (tmp_path / "empty.npz").write_bytes(b"")
+    (tmp_path / "forged.npz").write_bytes(b"PK\x03\x04" + b"\xff" * 64)
+    for name in ("plain.npy", "empty.npz", "forged.npz"):
+        with pytest.raises(EmbeddingError, match="not an npz embedding file"):
+            read_embedding(tmp_path / name, faces)
