@@ -251,7 +251,7 @@ def test_no_command_overwrites_the_decision_log_or_follows_a_link_out_of_the_wor
                                "reviewer": "ana"}) + "\n")
     kept = log.read_bytes()
     assert main(["qa", "export", str(work), "--out", str(log)]) == 2  # the export never replaces the log
-    assert "decision log" in capsys.readouterr().err and log.read_bytes() == kept
+    assert "inside the workspace" in capsys.readouterr().err and log.read_bytes() == kept
     out = tmp_path / "export.json"
     assert main(["qa", "export", str(work), "--out", str(out)]) == 0
     assert main(["qa", "export", str(work), "--out", str(out)]) == 2  # an existing file needs --force
