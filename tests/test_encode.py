@@ -138,6 +138,14 @@ def test_a_model_whose_real_outputs_differ_from_its_declared_ones_is_refused_bef
     assert before == after, "no clip was encoded: the earlier records stand"
 
 
+def test_models_check_fails_an_encoder_that_gives_nan(tmp_path, capsys):
+    """`models check` said "contract: met" for an all-NaN encoder, whose clips the encode stage
+    then refused one by one (issue 44)."""
+    assert main(["models", "check", str(named_encoder(tmp_path / "nan.onnx", nan_after=0.0)), "--batch", "2"]) == 1
+    out = capsys.readouterr().out
+    assert "= nan (frame 0): expected finite values within +-1000" in out and "contract: met" not in out
+
+
 def test_models_check_runs_the_model_under_a_memory_limit(tmp_path, capsys):
     """A graph that allocates 2 GiB for two frames, from a size computed at run time: `models check`
     runs it in a child process under the limit, so the allocation fails there, in one line."""

@@ -30,6 +30,21 @@ PACKED_WIDTH = sum(OUTPUTS[k] for k in PACKED_ORDER)  # 236, DECA's E_flame outp
 # What one checked inference may take beyond the loaded model: DECA's two ResNet-50s need a few
 # hundred MB for a batch of 8 crops; 4 GiB refuses a graph that would take the machine down.
 CHECK_MEMORY_MB = 4096
+# No coefficient of a working encoder is near this (FLAME's and the stand-in's are units to tens;
+# DECA's camera scale about 10): a value past it, like NaN or Inf, is a broken model, and a clip
+# coded with it is refused rather than shipped.
+MAX_ABS_VALUE = 1e3
+
+
+def first_implausible(values: dict[str, np.ndarray]) -> tuple[str, int, float] | None:
+    """(output, frame, value) of the first non-finite or implausibly large value, or None."""
+    for name, v in values.items():
+        bad = ~(np.isfinite(v) & (np.abs(v) <= MAX_ABS_VALUE)).all(axis=1)
+        if bad.any():
+            frame = int(np.flatnonzero(bad)[0])
+            row = v[frame]
+            return name, frame, float(row[~(np.isfinite(row) & (np.abs(row) <= MAX_ABS_VALUE))][0])
+    return None
 
 
 class ContractError(ValueError):
@@ -232,7 +247,12 @@ def check_model(path: str | Path, batch: int = 8, threads: int = 1,
     encoder = Encoder(session, path)
     images = np.random.default_rng(0).random((batch, 3, INPUT_SIZE, INPUT_SIZE), dtype=np.float32)
     try:
-        encoder(images)  # warm-up: the first run allocates
+        wild = first_implausible(encoder(images))  # also the warm-up: the first run allocates
+        if wild is not None:
+            name, frame, value = wild
+            report.problems.append(f"on {batch} test frames it gives {name} = {value!r} (frame {frame}): expected "
+                                   f"finite values within +-{MAX_ABS_VALUE:g} (the encode stage refuses such clips)")
+            return report
         t0 = time.perf_counter()
         encoder(images)
     except ContractError as e:

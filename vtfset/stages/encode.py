@@ -19,7 +19,7 @@ from typing import TypedDict
 import numpy as np
 
 from ..encoder.config import EncodeConfig
-from ..encoder.contract import ContractError, Encoder
+from ..encoder.contract import MAX_ABS_VALUE, ContractError, Encoder, first_implausible
 from ..encoder.contract import OUTPUTS as CONTRACT_OUTPUTS
 from ..encoder.frames import batches, prefetch
 from ..packs import PackError, load_pack
@@ -98,11 +98,12 @@ def run(item: Item, inputs: dict[str, Result], config: ConfigView, out: Path, bu
     try:
         for images in prefetch(batches(video, config.encode.batch_size, threads=budget.threads)):
             values = encoder(images)
+            wild = first_implausible(values)
+            if wild is not None:
+                name, frame, value = wild
+                raise ItemError("non_finite", f"{video}: the encoder gave {name} = {value!r} at frame {n + frame}: "
+                                              f"expected finite values within +-{MAX_ABS_VALUE:g}")
             for name, v in values.items():
-                bad = ~np.isfinite(v).all(axis=1)
-                if bad.any():
-                    raise ItemError("non_finite", f"{video}: the encoder gave NaN or Inf "
-                                                  f"{name} at frame {n + int(np.flatnonzero(bad)[0])}")
                 parts[name].append(v.astype(np.float32))
             n += len(images)
     except av.error.FFmpegError as e:
