@@ -157,7 +157,9 @@ def test_a_flame_pack_without_a_landmark_file_takes_five_points_from_its_face_me
     expected = [mesh[[row[p] for p in group]].mean(0) for group in MESH_FIVE_POINT_GROUPS]
     np.testing.assert_allclose(head.landmarks5.locate(vertices)[0], expected)
     # Without the points a group needs, the head has no five points (and QA says so) rather than wrong ones.
-    write_embedding(folder / "mesh.npz", rng.integers(0, n_faces, 2), rng.dirichlet(np.ones(3), 2), np.array([10, 152]), {})
+    lacking = np.array([p for p in range(468) if p not in set(MESH_FIVE_POINT_GROUPS[0])][:40])  # no eye-0 point
+    write_embedding(folder / "mesh.npz", rng.integers(0, n_faces, len(lacking)), rng.dirichlet(np.ones(3), len(lacking)),
+                    lacking, {})
     write_pack(folder, "deca", "deca-mesh", "2", files)
     assert pack_head(load_pack(folder, need=("head",))).landmarks5 is None
 

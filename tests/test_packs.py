@@ -95,7 +95,7 @@ def _embedding_file(path, **arrays):
     ({"barycentric": np.tile([0.2j, 0.3, 0.5], (468, 1))}, "barycentric holds complex128 values"),
     ({"barycentric": np.tile([-0.5, 0.5, 1.0], (468, 1))}, "inside its triangle"),
     ({"point_ids": np.arange(1), "face_index": np.zeros(1, np.int32), "barycentric": np.array([[1.0, 0, 0]])},
-     "1 points, expected at least 100"),
+     "1 points, expected at least 30"),
     ({"barycentric": np.zeros((468, 2))}, "expected 3 per face"),
     ({"face_index": np.zeros(468, bool)}, "face_index holds bool values"),
     ({"figures": np.zeros(20 * 2 ** 20, np.uint8)}, "unpacks to over 16 MB"),  # a zip bomb: tiny compressed

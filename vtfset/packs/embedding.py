@@ -20,9 +20,9 @@ from vtfset.atomic import MB, UnreadableFile, read_bounded
 from vtfset.heads.model import HeadModelError, LandmarkEmbedding
 
 N_POINTS = 468
-# Fewer points than the published FLAME embedding's 105 cannot give the fit its lips, jaw line and
-# inner face (vtfset/fit/rig.py weighs each region).
-MIN_POINTS = 100
+# Fewer points give the fit fewer equations (two per point) than a frame has unknowns (jaw 3,
+# expression 50, rotation 3, camera 3): a 1-point embedding "fitted" to 0.27 px and shipped.
+MIN_POINTS = 30
 FILE_LIMIT = 16 * MB  # an embedding is a few tens of KB; a member over this is no embedding (a zip bomb)
 # Keys of the two file formats.
 VTFSET_KEYS = ("point_ids", "face_index", "barycentric")
