@@ -58,6 +58,11 @@ def test_the_dataset_validates_and_has_every_clip_once_in_one_split(built, capsy
     splits = {s: e["subject_ids"] for s, e in index["splits"].items()}
     assert sorted(sum(splits.values(), [])) == sorted(set(sum(splits.values(), [])))  # subject-disjoint
     assert sum(e["samples"] for e in index["splits"].values()) == len(finished(root / "w", "crop")) == 4
+    from vtfset.dataset.reader import iter_samples
+
+    # Each sample names its source by the manifest's URL or the file's name, never the engineer's path.
+    sources = [sample["json"]["source"] for sample in iter_samples(dataset)]
+    assert len(sources) == 4 and all("/" not in s and s.endswith(".mp4") for s in sources)
 
 
 def test_the_trainer_takes_the_workspace_as_its_shards(built, tmp_path, capsys):

@@ -22,7 +22,7 @@ from ..dataset.shards import ShardWriter, admit_clips, shard_order
 from ..runner import DIR, Budget, ConfigView, File, Item, ItemError, Listed, Result, Stage
 from ..dataset.identity import clip_flags
 
-VERSION = "4"  # 4: the fit (motion, declared arrays); 2: samples say whether they are synthetic; 3: audio-visual sync and encoder agreement
+VERSION = "5"  # 5: `source` is the URL or file name, not a local path; 4: the fit (motion, declared arrays); 2: samples say whether they are synthetic; 3: audio-visual sync and encoder agreement
 OUTPUTS = {"shards": File("shards", DIR)}
 SYNTHETIC_LICENCE = "synthetic"
 UPSTREAM = ("crop", "mesh", "encode", "fit", "smooth", "agree", "identity", "review", "split")
@@ -47,7 +47,10 @@ def _sample(clip: Item, split: str, inputs: dict[str, dict[str, Result]], config
         "key": clip.id, "video_id": clip.video.video_id, "clip_id": clip.id, "subject": clip.video.subject_id,
         "split": split, "fps": crop.result["fps"], "sample_rate": crop.result["sample_rate"],
         "start_s": crop.result["start_s"], "end_s": crop.result["start_s"] + crop.result["seconds"],
-        "source": clip.video.path, "source_url": clip.video.source_url, "license": clip.video.license,
+        # Where the video came from, never the engineer's own path (which would also make a dataset's
+        # bytes depend on the folder it was built from): the manifest's URL, else the file's name.
+        "source": clip.video.source_url or Path(clip.video.path).name,
+        "source_url": clip.video.source_url, "license": clip.video.license,
         "pack": encoded.result["pack"], "coefficients": "smoothed",
         # Whether the motion was fitted to the face mesh (the fit stage) or is the encoder's (fit off).
         "motion": "fit" if inputs["fit"][clip.id].result.get("enabled") else "encoder",
