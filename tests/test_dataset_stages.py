@@ -309,3 +309,14 @@ def test_the_trainer_reads_only_what_the_index_lists_and_vouches_for(built, tmp_
     (dataset / "index.json").write_text(json.dumps(shared))
     with pytest.raises(TrainerError, match="subject-disjoint"):
         load_clips(dataset, "test", features)
+
+
+def test_a_run_ends_with_its_dataset_table_1_and_the_review_command(built, capsys):
+    """Like the demo, a run that built its dataset says where it is, prints Table 1 and names the
+    review and training commands (issue 43; a real run ended with only the stage table)."""
+    root, args = built
+    capsys.readouterr()
+    assert main(args) == 0  # everything up to date: the same closing lines
+    out = capsys.readouterr().out
+    assert f"dataset {dataset_of(root / 'w')}" in out and "| Dataset | Subjects |" in out
+    assert f"vtfset qa serve {root / 'w'}" in out and f"vtfset train --shards {root / 'w'}" in out

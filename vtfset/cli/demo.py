@@ -9,10 +9,10 @@ from pathlib import Path
 import numpy as np
 
 from ..pose import jaw_degrees
-from ..recipe import finished_outputs, recipe_path, workspace_view
+from ..recipe import recipe_path, workspace_view
 from ..workspace import Workspace
 from .common import CliError, check_workers, say
-from .run import execute
+from .run import announce_dataset, execute
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -36,14 +36,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
         write_corpus(manifest.parent, CorpusConfig(subjects=3, utterances=2, seconds=(2.5, 3.5), size=DEMO_SIZE),
                      progress=lambda vid, seconds: say(f"  {vid}: {seconds:.1f} s"))
     execute(recipe_path("demo"), manifest, workdir, args.workers, None, claim=False)
-    datasets = finished_outputs(workdir, "stats", "table")
-    if not datasets:
+    dataset = announce_dataset(workdir)
+    if dataset is None:
         raise CliError(f"{workdir}: the demo's pipeline did not finish its dataset; see vtfset status {workdir}")
-    dataset = datasets[0].parent
-    say(f"\ndataset {dataset} (vtfset shards validate {workdir}):\n{datasets[0].read_text()}")
     _demo_trainer(workdir, dataset)
-    say(f"demo done. outputs: {workdir.resolve()}   status: vtfset status {workdir} --json\n"
-         f"review the clips: vtfset qa serve {workdir}   (then open http://127.0.0.1:8765/)")
+    say(f"demo done. outputs: {workdir.resolve()}   status: vtfset status {workdir} --json")
     return 0
 
 

@@ -10,7 +10,7 @@ from ..atomic import dumps
 from ..manifest import load_manifest
 from ..runner import RunRefused, pipeline_status
 from ..runner.executors import EXECUTORS, ExecutorOptionError, executor_kind
-from ..recipe import Recipe, load_workspace, recipe_file
+from ..recipe import Recipe, finished_outputs, load_workspace, recipe_file
 from ..runner.session import run_recipe
 from ..stages import stage_names
 from ..workspace import Workspace
@@ -76,6 +76,19 @@ def execute(pipeline: Path, manifest: Path, workdir: Path, workers: int | None, 
     return summary
 
 
+def announce_dataset(workdir: Path) -> Path | None:
+    """After a run: where its dataset is, its Table 1 row and statistics, and how to review it (the
+    demo says the same); None when the run did not build one (--until, or failures before it)."""
+    tables = finished_outputs(workdir, "stats", "table")
+    if not tables:
+        return None
+    dataset = tables[0].parent
+    say(f"\ndataset {dataset} (vtfset shards validate {workdir}):\n{tables[0].read_text()}")
+    say(f"review the clips: vtfset qa serve {workdir}   (then open http://127.0.0.1:8765/); "
+        f"train on it: vtfset train --shards {workdir} --out RUN")
+    return dataset
+
+
 def _failed(summary: dict) -> int:
     return sum(c.get("failed", 0) for c in summary["stages"].values())
 
@@ -116,6 +129,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     pipeline, manifest, pack = _recorded_sources(args)
     summary = execute(recipe_file(pipeline), Path(manifest), Path(args.workdir), args.workers, args.until,
                       executor=args.executor, address=args.address, pack=pack)
+    announce_dataset(Path(args.workdir))
     say(f"status: vtfset status {args.workdir}")
     failed = _failed(summary)
     if failed and not args.allow_failures:
