@@ -331,3 +331,21 @@ def test_a_new_executor_is_its_class_and_one_registry_entry(tmp_path, monkeypatc
     videos = toystages.make_videos(tmp_path / "in", 2)
     summary = run_recipe(toystages.STAGES, PipelineConfig(), videos, tmp_path / "mine", executor="one")
     assert summary["stages"]["dataset"]["done"] == 1
+
+
+def test_a_tampered_stats_file_counts_as_not_recorded(tmp_path):
+    """`status --json` passed a tampered `_stats.json` through verbatim (26 MB in, 56 MB out; issue
+    44): what the runner did not write is read as no figures."""
+    from vtfset.runner import last_run_stats
+    from vtfset.workspace import STATS
+
+    videos = toystages.make_videos(tmp_path / "in", 3)
+    ws = Workspace(tmp_path / "w")
+    toystages.run(ws.root, videos, workers=1)
+    written = last_run_stats(ws, "first")
+    assert written["items"] == 3 and written["item_s"]["max"] >= written["item_s"]["median"]
+    for tampered in ({**written, "extra": "x" * 100}, {**written, "items": "3"}, ["not", "an", "object"]):
+        (ws.stage_dir("first") / STATS).write_text(json.dumps(tampered))
+        assert last_run_stats(ws, "first") is None
+    (ws.stage_dir("first") / STATS).write_text(json.dumps({**written, "run": "x" * 100_000}))  # over the size cap
+    assert last_run_stats(ws, "first") is None

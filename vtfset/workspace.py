@@ -99,9 +99,10 @@ class Workspace:
         self.stage_dir(stage).mkdir(parents=True, exist_ok=True)
         atomic_write_json(self.stage_dir(stage) / name, obj)
 
-    def load_stage_file(self, stage: str, name: str) -> dict | None:
-        """The stage's file `name` (PREPARED or STATS), or None when it is absent or damaged."""
-        obj = read_json(self.stage_dir(stage) / name)
+    def load_stage_file(self, stage: str, name: str, limit: int = JSON_LIMIT) -> dict | None:
+        """The stage's file `name` (PREPARED or STATS), or None when it is absent, damaged or over
+        `limit` bytes."""
+        obj = read_json(self.stage_dir(stage) / name, limit)
         return obj if isinstance(obj, dict) else None
 
     def tmp_dir(self, stage: str) -> Path:

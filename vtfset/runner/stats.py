@@ -22,10 +22,43 @@ that span would give every stage about the same (wrong) rate.
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 
+from ..config import ConfigError, build
+from ..settings import section
 from ..workspace import STATS, Workspace
 from .execute import Outcome
+
+
+@section
+class ItemSeconds:
+    median: float
+    max: float
+
+
+@section
+class RunStats:
+    """A stage's `_stats.json`: what the runner writes, and all that a reader accepts back (a file
+    edited or replaced by anything else counts as not recorded)."""
+
+    run: str
+    run_wall_s: float
+    wall_s: float
+    busy_s: float
+    item_seconds: float
+    workers_mean: float | None
+    items: int
+    failed: int
+    items_per_s: float | None
+    frames: int | None
+    frames_per_s: float | None
+    frames_per_worker_s: float | None
+    busy_share: float | None
+    item_s: ItemSeconds
+
+
+STATS_LIMIT = 2 ** 16  # bytes: the runner's figures are a few hundred
 
 
 def _union_seconds(spans: list[tuple[float, float]]) -> float:
@@ -49,17 +82,16 @@ def stage_stats(run: str, outcomes: list[Outcome], run_started: float, run_ended
     worker_seconds = sum(seconds)
     frames = [o.frames for o in outcomes if o.ok and o.frames is not None]
     run_wall = run_ended - run_started
-    return {
-        "run": run, "run_wall_s": round(run_wall, 3), "wall_s": round(wall, 3), "busy_s": round(busy, 3),
-        "item_seconds": round(worker_seconds, 3), "workers_mean": _rate(worker_seconds, busy, 2),
-        "items": len(outcomes), "failed": sum(not o.ok for o in outcomes),
-        "items_per_s": _rate(len(outcomes), busy, 3),
-        "frames": sum(frames) if frames else None,
-        "frames_per_s": _rate(sum(frames), busy, 2) if frames else None,
-        "frames_per_worker_s": _rate(sum(frames), worker_seconds, 2) if frames else None,
-        "busy_share": _rate(busy, run_wall, 3),
-        "item_s": {"median": round(statistics.median(seconds), 4), "max": round(max(seconds), 4)},
-    }
+    return dataclasses.asdict(RunStats(
+        run=run, run_wall_s=round(run_wall, 3), wall_s=round(wall, 3), busy_s=round(busy, 3),
+        item_seconds=round(worker_seconds, 3), workers_mean=_rate(worker_seconds, busy, 2),
+        items=len(outcomes), failed=sum(not o.ok for o in outcomes),
+        items_per_s=_rate(len(outcomes), busy, 3),
+        frames=sum(frames) if frames else None,
+        frames_per_s=_rate(sum(frames), busy, 2) if frames else None,
+        frames_per_worker_s=_rate(sum(frames), worker_seconds, 2) if frames else None,
+        busy_share=_rate(busy, run_wall, 3),
+        item_s=ItemSeconds(median=round(statistics.median(seconds), 4), max=round(max(seconds), 4))))
 
 
 def save_run_stats(ws: Workspace, run: str, outcomes: dict[str, list[Outcome]], run_started: float,
@@ -71,4 +103,9 @@ def save_run_stats(ws: Workspace, run: str, outcomes: dict[str, list[Outcome]], 
 
 
 def last_run_stats(ws: Workspace, stage: str) -> dict | None:
-    return ws.load_stage_file(stage, STATS)
+    """The stage's last figures as the runner wrote them, or None (absent, damaged or tampered)."""
+    stored = ws.load_stage_file(stage, STATS, limit=STATS_LIMIT)
+    try:
+        return dataclasses.asdict(build(RunStats, stored, f"{STATS}: ")) if stored is not None else None
+    except ConfigError:
+        return None
