@@ -3,6 +3,7 @@ either the old file or the whole new one, never a part, even after a crash or a 
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -31,7 +32,7 @@ def read_bounded(path: Path, limit: int) -> bytes:
     try:
         fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
     except OSError as e:
-        if e.errno in (2, 20):  # ENOENT, ENOTDIR: absent, as the callers expect
+        if e.errno in (errno.ENOENT, errno.ENOTDIR):  # absent, as the callers expect
             raise
         raise UnreadableFile(f"{path}: cannot read ({e.strerror})") from None
     try:

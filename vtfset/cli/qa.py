@@ -186,9 +186,10 @@ def cmd_qa_sync_model(args: argparse.Namespace) -> int:
     from ..media.sync_training import distributions, fit, leave_one_out, summary, workspace_clips
 
     options = parse_options(TrainingOptions, args)
-    repeated = sorted({w for w in args.workdir if [Path(x).resolve() for x in args.workdir].count(Path(w).resolve()) > 1})
-    if repeated:
-        raise CliError(f"--workdir {repeated[0]} is given twice: each of its clips would be scored twice")
+    resolved = [Path(w).resolve() for w in args.workdir]
+    twice = next((w for i, w in enumerate(args.workdir) if resolved[i] in resolved[:i]), None)
+    if twice is not None:
+        raise CliError(f"--workdir {twice} is given twice: each of its clips would be scored twice")
     if args.out:
         check_output(args.out, force=args.force)
     views = [workspace_view(workdir) for workdir in args.workdir]  # each one's own check, the first one's config

@@ -238,7 +238,8 @@ def made_by(stats: dict) -> str:
     text = "Coefficients from: " + ", ".join(f"{p} ({n} clips)" for p, n in packs.items()) + "."
     from vtfset.packs.registry import KINDS
 
-    if any(not KINDS[p.split(" ")[0]].flame_coefficients for p in packs if p.split(" ")[0] in KINDS):
+    kinds = {p.split(" ")[0] for p in packs}
+    if any(not KINDS[kind].flame_coefficients for kind in kinds if kind in KINDS):
         text += (" A stand-in pack's coefficients are vtfset's stand-in head's parameters (its own identity, "
                  "expression and detail models), not FLAME's: they drive that head, and its detailed shape "
                  "comes from an untrained detail decoder.")

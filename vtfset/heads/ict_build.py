@@ -45,7 +45,6 @@ from vtfset.heads.layout import FLAME_PARENTS, N_EXPRESSION, N_JOINTS, N_POSE_FE
 from vtfset.heads.standin import N_ALBEDO, Part, standin_from_arrays
 
 CM = 0.01  # ICT-FaceKit's unit, in metres
-ASSET_NAME = "standin_head_v3"
 JAW_SHAPE = "jawOpen"
 # Pairs merged into one expression, as MediaPipe's blendshapes have them (ICT-FaceKit splits them).
 MERGED = {"browInnerUp": ("browInnerUp_L", "browInnerUp_R"), "cheekPuff": ("cheekPuff_L", "cheekPuff_R")}
@@ -482,11 +481,9 @@ def photo_albedo(arrays: dict[str, np.ndarray], photo: np.ndarray) -> np.ndarray
     colour *= (np.median(broad) / broad)[:, None]
     out = mean.copy()
     tone = np.median(colour, 0)
-    out[skin] = tone
     # Fade from the photo's colour to the tone over FADE_M towards where the photo stops.
-    edge = cKDTree(head.template[seen]).query(head.template[skin])[0]
+    edge, nearest = tree.query(head.template[skin])
     share = np.clip(1 - edge / FADE_M, 0, 1)
-    nearest = cKDTree(head.template[seen]).query(head.template[skin])[1]
     out[skin] = share[:, None] * colour[nearest] + (1 - share[:, None]) * tone
     out[seen] = colour
     return np.clip(out, 0, 1)
